@@ -2,71 +2,15 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from featcache.errors import TeacherError
-from featcache.teachers.vggt.config import PatchEmbedConfig, VGGTConfig
-from featcache.teachers.vggt.layers import Block, RotaryPositionEmbedding2D, grid_positions
+from featcache.teachers.dinov2 import IMAGENET_MEAN, IMAGENET_STD, Block, DinoV2ViT, imagenet_normalize
+from featcache.teachers.vggt.config import VGGTConfig
+from featcache.teachers.vggt.layers import RotaryPositionEmbedding2D, grid_positions
 
 __all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD"]
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-class _PatchConv(nn.Module):
-    def __init__(self, patch_size: int, dim: int) -> None:
-        super().__init__()
-        self.proj = nn.Conv2d(3, dim, kernel_size=patch_size, stride=patch_size)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.proj(x).flatten(2).transpose(1, 2)
-
-
-class PatchEmbedViT(nn.Module):
-    """DINOv2 ViT with registers; returns the final-normed patch tokens."""
-
-    def __init__(self, cfg: PatchEmbedConfig, img_size: int, patch_size: int, num_register_tokens: int) -> None:
-        super().__init__()
-        dim = cfg.embed_dim
-        self.patch_size = patch_size
-        self.num_register_tokens = num_register_tokens
-        self.patch_embed = _PatchConv(patch_size, dim)
-        side = img_size // patch_size
-        self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
-        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + side * side, dim))
-        self.register_tokens = nn.Parameter(torch.zeros(1, num_register_tokens, dim))
-        # Unused at inference, but part of the published checkpoint.
-        self.mask_token = nn.Parameter(torch.zeros(1, dim), requires_grad=False)
-        self.blocks = nn.ModuleList(
-            Block(dim, cfg.num_heads, cfg.mlp_ratio, norm_eps=1e-6, init_value=1.0) for _ in range(cfg.depth)
-        )
-        self.norm = nn.LayerNorm(dim, eps=1e-6)
-
-    def _position_embedding(self, rows: int, cols: int) -> torch.Tensor:
-        trained = self.pos_embed.shape[1] - 1
-        if rows * cols == trained and rows == cols:
-            return self.pos_embed
-        side = math.isqrt(trained)
-        pos = self.pos_embed.float()
-        patch_pos = pos[:, 1:].reshape(1, side, side, -1).permute(0, 3, 1, 2)
-        patch_pos = F.interpolate(patch_pos, size=(rows, cols), mode="bicubic", antialias=True)
-        patch_pos = patch_pos.permute(0, 2, 3, 1).reshape(1, rows * cols, -1)
-        return torch.cat((pos[:, :1], patch_pos), dim=1).to(self.pos_embed.dtype)
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        n, _, height, width = images.shape
-        x = self.patch_embed(images)
-        x = torch.cat((self.cls_token.expand(n, -1, -1), x), dim=1)
-        x = x + self._position_embedding(height // self.patch_size, width // self.patch_size)
-        x = torch.cat((x[:, :1], self.register_tokens.expand(n, -1, -1), x[:, 1:]), dim=1)
-        for block in self.blocks:
-            x = block(x)
-        return self.norm(x)[:, 1 + self.num_register_tokens :]
 
 
 def _first_frame_apart(tokens: nn.Parameter, batch: int, frames: int) -> torch.Tensor:
@@ -86,8 +30,16 @@ class Aggregator(nn.Module):
         super().__init__()
         self.config = config
         dim = config.embed_dim
-        self.patch_embed = PatchEmbedViT(
-            config.patch_embed, config.img_size, config.patch_size, config.num_register_tokens
+        vit = config.patch_embed
+        self.patch_embed = DinoV2ViT(
+            vit.embed_dim,
+            vit.depth,
+            vit.num_heads,
+            vit.mlp_ratio,
+            img_size=config.img_size,
+            patch_size=config.patch_size,
+            num_register_tokens=config.num_register_tokens,
+            layer_scale_init=1.0,
         )
         self.rope = RotaryPositionEmbedding2D(config.rope_freq) if config.rope_freq > 0 else None
 
@@ -110,9 +62,7 @@ class Aggregator(nn.Module):
         patch = self.config.patch_size
         if height % patch or width % patch:
             raise TeacherError(f"image height and width must be multiples of {patch}, got {height}x{width}")
-        mean = torch.tensor(IMAGENET_MEAN, device=images.device, dtype=images.dtype).view(1, 1, 3, 1, 1)
-        std = torch.tensor(IMAGENET_STD, device=images.device, dtype=images.dtype).view(1, 1, 3, 1, 1)
-        images = ((images - mean) / std).reshape(batch * frames, 3, height, width)
+        images = imagenet_normalize(images).reshape(batch * frames, 3, height, width)
 
         patches = self.patch_embed(images)
         tokens = torch.cat(
