@@ -68,7 +68,7 @@ def quiet_fd2() -> Iterator[None]:
 def sample_dataset(name: str, lengths: Sequence[int], image_size: tuple[int, int] = (256, 256),
                    vcodec: str | None = None) -> Path:
     """A procedural LeRobot v3.0 dataset with one video camera, made once under ``BENCH_DIR/data``."""
-    from featcache.sources.sample import write_sample_dataset
+    from featcache.sample import write_sample_dataset
 
     root = BENCH_DIR / "data" / name
     wanted = {"lengths": list(lengths), "image_size": list(image_size), "vcodec": vcodec, "camera": CAMERA}

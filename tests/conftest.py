@@ -22,7 +22,7 @@ def reference_dir() -> Path:
 @pytest.fixture(scope="session")
 def sample_dataset(tmp_path_factory) -> Path:
     """Two cameras (one video, one PNG-in-parquet), four episodes of different lengths."""
-    from featcache.sources.sample import write_sample_dataset
+    from featcache.sample import write_sample_dataset
 
     return write_sample_dataset(
         tmp_path_factory.mktemp("datasets") / "sample",

@@ -10,7 +10,7 @@ from click.testing import CliRunner
 
 from featcache.cli import main
 from featcache.errors import StoreError
-from featcache.sources.sample import append_sample_episodes
+from featcache.sample import append_sample_episodes
 from featcache.store import open_store
 from tests.reliability.conftest import TOP, WRIST, run_extract
 

@@ -36,7 +36,7 @@ def test_sequential_frames_equal_lerobot_items(sample_dataset, camera):
 
 
 def test_h264_video_is_read_like_av1(tmp_path):
-    from featcache.sources.sample import write_sample_dataset
+    from featcache.sample import write_sample_dataset
 
     root = write_sample_dataset(tmp_path / "h264", lengths=[4, 6], cameras={"observation.images.top": "video"},
                                 image_size=(48, 64), vcodec="h264")

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-from featcache.errors import SourceError
-from featcache.sources.sample import ACTION_NAMES, STATE_NAMES, append_sample_episodes, write_sample_dataset
+from featcache.errors import BadInputError, SourceError
+from featcache.sample import ACTION_NAMES, STATE_NAMES, append_sample_episodes, write_sample_dataset
 
 REPO_ID = "featcache/sample-test"
 VIDEO_KEY = "observation.images.top"
@@ -149,4 +149,45 @@ def test_one_frame_h264_episodes_are_refused_before_anything_is_written(tmp_path
 
     with pytest.raises(ValueError, match="h264"):
         write_sample_dataset(root, lengths=[3, 1, 3], vcodec="h264")
+    assert not root.exists()
+
+
+@pytest.mark.parametrize("episodes", [0, -1])
+def test_too_few_episodes_are_refused_naming_the_option(tmp_path, episodes):
+    root = tmp_path / "none"
+
+    with pytest.raises(BadInputError) as caught:
+        write_sample_dataset(root, episodes=episodes)
+    assert str(caught.value) == f"--episodes must be >= 1, got {episodes}"
+    assert not root.exists()
+
+
+@pytest.mark.parametrize("lengths", [[], [3, 0], [-2]])
+def test_empty_or_non_positive_lengths_are_refused_naming_the_option(tmp_path, lengths):
+    root = tmp_path / "none"
+
+    with pytest.raises(BadInputError, match=r"^lengths must be a non-empty list of frame counts >= 1, got ") as caught:
+        write_sample_dataset(root, lengths=lengths)
+    assert "\n" not in str(caught.value)
+    assert not root.exists()
+
+
+@pytest.mark.parametrize("lengths", [[], [2, 0]])
+def test_appending_empty_or_non_positive_lengths_is_refused_before_touching_the_dataset(tmp_path, lengths):
+    root = _write(tmp_path / "kept")
+    digests = _episode_file_digests(root)
+
+    with pytest.raises(BadInputError, match=r"^lengths must be a non-empty list of frame counts >= 1, got "):
+        append_sample_episodes(root, lengths)
+    assert _episode_file_digests(root) == digests
+    assert LeRobotDatasetMetadata(REPO_ID, root=root).total_episodes == len(LENGTHS)
+
+
+@pytest.mark.parametrize(("image_size", "shown"), [((0, 128), "0x128"), ((96, -4), "96x-4"), ((0, 0), "0x0")])
+def test_a_non_positive_image_size_is_refused_naming_the_option(tmp_path, image_size, shown):
+    root = tmp_path / "none"
+
+    with pytest.raises(BadInputError) as caught:
+        write_sample_dataset(root, lengths=[3], image_size=image_size)
+    assert str(caught.value) == f"--image-size must be HEIGHTxWIDTH with both >= 1, got {shown}"
     assert not root.exists()

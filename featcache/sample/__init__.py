@@ -1,0 +1,25 @@
+"""Procedural sample LeRobot v3.0 datasets: scripted tabletop episodes, drawn with OpenCV, written by lerobot.
+
+They give the demo, the tests and the benchmarks real datasets without downloading any. Everything is a pure
+function of ``(seed, episode_index)``, so the same call always writes the same frames. ``scenes`` scripts what
+happens in an episode, ``render`` draws it, ``dataset`` writes it with lerobot's own writer.
+"""
+
+from featcache.sample.dataset import (
+    DEFAULT_CAMERAS,
+    DEFAULT_LENGTHS,
+    CameraStorage,
+    append_sample_episodes,
+    write_sample_dataset,
+)
+from featcache.sample.scenes import ACTION_NAMES, STATE_NAMES
+
+__all__ = [
+    "ACTION_NAMES",
+    "DEFAULT_CAMERAS",
+    "DEFAULT_LENGTHS",
+    "STATE_NAMES",
+    "CameraStorage",
+    "append_sample_episodes",
+    "write_sample_dataset",
+]
