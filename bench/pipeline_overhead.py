@@ -113,9 +113,9 @@ def main() -> None:
                          frames_per_shard=args.frames_per_shard)
     write_path = BENCH_DIR / "stores" / "pipeline-write.zarr"
     shutil.rmtree(write_path, ignore_errors=True)
-    from featcache.runner.run import build_provenance
+    from featcache.runner.run import wanted_provenance
 
-    writer = create_store(write_path, build_provenance(info, spec_1b, layout), *info.frame_indices())
+    writer = create_store(write_path, wanted_provenance(info, spec_1b, layout), *info.frame_indices())
     with Timed() as t_write:
         for shard in range(layout.num_shards):
             start, stop = layout.shard_range(shard)

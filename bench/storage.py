@@ -33,7 +33,7 @@ def main() -> None:
     parser.add_argument("--reads", type=int, default=256, help="random single-row reads per store")
     args = parser.parse_args()
 
-    from featcache.runner.run import build_provenance
+    from featcache.runner.run import wanted_provenance
     from featcache.sources import SourceSpec, open_source
     from featcache.store import StoreLayout, create_store, open_store
     from featcache.teachers.registry import load_teacher, resolve_teacher
@@ -64,13 +64,13 @@ def main() -> None:
                 shutil.rmtree(path, ignore_errors=True)
                 layout = StoreLayout(cameras=(CAMERA,), num_frames=n, num_patches=256, feature_dim=values.shape[-1],
                                      compressor=compressor)
-                writer = create_store(path, build_provenance(info, tspec, layout), *info.frame_indices())
+                writer = create_store(path, wanted_provenance(info, tspec, layout), *info.frame_indices())
                 began = time.perf_counter()
                 for shard in range(layout.num_shards):
                     start, stop = layout.shard_range(shard)
                     writer.write_shard(CAMERA, shard, values[start:stop])
                 written[compressor].append(time.perf_counter() - began)
-                writer.publish(writer.store.provenance["dataset"])
+                writer.publish()
                 sizes[compressor] = sum(rec.nbytes for rec in writer.store.records(CAMERA).values())
                 store = open_store(path)
                 order = np.random.default_rng(r).integers(0, n, args.reads)

@@ -92,7 +92,7 @@ def _floor_worker(path: str, nbytes: int, batch: int, tasks, done) -> None:
 
 def make_store(root: Path, path: Path) -> None:
     """A complete, published store for ``root`` with VGGT-1B-shaped random float16 rows."""
-    from featcache.runner.run import build_provenance
+    from featcache.runner.run import wanted_provenance
     from featcache.sources import SourceSpec, open_source
     from featcache.store import StoreLayout, create_store
     from featcache.teachers.registry import resolve_teacher
@@ -101,12 +101,12 @@ def make_store(root: Path, path: Path) -> None:
     spec = resolve_teacher("vggt-1b", random_init=True, grid=(16, 16))
     layout = StoreLayout(cameras=(CAMERA,), num_frames=info.num_frames, num_patches=NP, feature_dim=D)
     shutil.rmtree(path, ignore_errors=True)
-    writer = create_store(path, build_provenance(info, spec, layout), *info.frame_indices())
+    writer = create_store(path, wanted_provenance(info, spec, layout), *info.frame_indices())
     rng = np.random.default_rng(0)
     for shard in range(layout.num_shards):
         start, stop = layout.shard_range(shard)
         writer.write_shard(CAMERA, shard, rng.standard_normal((stop - start, NP, D), dtype=np.float32))
-    writer.publish(writer.store.provenance["dataset"])
+    writer.publish()
 
 
 def main() -> None:

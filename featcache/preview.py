@@ -7,9 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from featcache.errors import StoreError
-from featcache.runner.plan import segments
+from featcache.errors import BadInputError, StoreError
 from featcache.sources import SourceSpec, open_source
+from featcache.sources.base import segments
 from featcache.store import FeatureStore
 
 __all__ = ["features_to_rgb", "render_preview"]
@@ -26,20 +26,34 @@ def features_to_rgb(features: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     return (scaled * 255).astype(np.uint8).reshape(features.shape[0], *grid, 3)
 
 
+def _recorded_frames(store: FeatureStore, camera: str, count: int) -> dict[int, np.ndarray]:
+    """Up to ``count`` finite rows spread over the camera's recorded shards, verified, published or not: a preview
+    is for looking at a store while it is being made too. Reads at most ``count`` shards."""
+    done = sorted(store.done_shards(camera, refresh=True))
+    chosen = sorted({done[i] for i in np.linspace(0, len(done) - 1, min(count, len(done))).round().astype(int)})
+    rows = {}
+    for shard in chosen if done else ():
+        record, values = store.recorded_rows(camera, shard)
+        finite = np.flatnonzero(np.isfinite(values).all(axis=(1, 2)))
+        for offset in finite[np.linspace(0, len(finite) - 1, min(len(finite), -(-count // len(chosen)))).astype(int)]:
+            rows[record.start + int(offset)] = values[offset]
+    return rows
+
+
 def render_preview(store: FeatureStore, out: str | Path, frames: int = 4, camera: str | None = None) -> Path:
     """Write a PNG: one row per frame, the decoded frame on the left, its features' PCA on the right."""
+    if frames < 1:
+        raise BadInputError(f"--frames must be >= 1, got {frames}")
     camera = camera or store.cameras[0]
-    done = sorted(store.done_shards(camera, refresh=True))
-    if not done:
+    written = _recorded_frames(store, store._camera(camera), frames)
+    if not written:
         raise StoreError(f"store {store.path} has no written shard for camera {camera}")
-    written = np.concatenate([np.arange(*store.layout.shard_range(s)) for s in done])
-    picks = written[np.linspace(0, len(written) - 1, min(frames, len(written))).round().astype(int)]
-    dataset = store.provenance["dataset"]
-    source = open_source(SourceSpec.from_provenance(dataset))
-    grid = tuple(store.provenance["teacher"]["grid"])
-    colours = features_to_rgb(store.targets(camera, picks), grid)
+    indices = sorted(written)
+    picks = [indices[i] for i in np.linspace(0, len(indices) - 1, min(frames, len(indices))).round().astype(int)]
+    source = open_source(SourceSpec.from_provenance(store.provenance.dataset))
+    colours = features_to_rgb(np.stack([written[i] for i in picks]), store.provenance.teacher.grid)
     rows = []
-    for frame_index, colour in zip(picks.tolist(), colours, strict=True):
+    for frame_index, colour in zip(picks, colours, strict=True):
         (segment,) = segments(source.info.episodes, frame_index, frame_index + 1)
         image = source.frames(camera, segment.episode, segment.first, segment.stop)[0]
         pca = cv2.resize(colour, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)

@@ -1,5 +1,5 @@
-"""``featcache verify``: every shard recorded, its bytes matching the record, its values finite; optionally
-a few random frames recomputed with the teacher and compared."""
+"""``featcache verify``: every shard recorded, its bytes matching the record, its values finite outside quarantined
+episodes; optionally a few random frames recomputed with the teacher and compared."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from featcache.errors import FeatcacheError, StoreError
-from featcache.store import open_store
+from featcache.errors import DatasetChangedError, StoreError
+from featcache.store import FeatureStore, ShardRecord, open_store
 
 __all__ = ["VerifyReport", "verify_store"]
 
@@ -26,13 +26,17 @@ class VerifyReport:
     problems: list[str] = field(default_factory=list)
     recomputed: int = 0
     recompute_max_error: float | None = None
+    # Shards whose bytes do not match their record, per camera: a run forgets and recomputes them.
+    damaged: dict[str, list[int]] = field(default_factory=dict)
+    # Records of the shards that passed every byte-level check.
+    passed: list[ShardRecord] = field(default_factory=list, repr=False)
 
     @property
     def ok(self) -> bool:
         return not self.problems
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self) | {"ok": self.ok}
+        return {k: v for k, v in asdict(self).items() if k != "passed"} | {"ok": self.ok}
 
 
 def verify_store(
@@ -41,12 +45,15 @@ def verify_store(
     seed: int = 0,
     device: str = "cpu",
     shards: Mapping[str, Iterable[int]] | None = None,
+    root: str | None = None,
 ) -> VerifyReport:
-    """Check a store; ``shards`` limits the byte-level checks to some shards (say, those a run just wrote)."""
+    """Check a store; ``shards`` limits the checks (and the recomputed frames) to some shards, say those not yet
+    verified. ``root``: the dataset's folder for ``recompute``, where it moved since the store was made."""
     store = open_store(path)
     report = VerifyReport(store=str(path))
     layout = store.layout
     episode_of_row = store.episode_index()
+    left_out = {(q.camera, q.episode) for q in store.quarantine}
     for camera in store.cameras:
         done = store.complete_records(camera)
         missing = [s for s in range(layout.num_shards) if s not in done]
@@ -56,49 +63,56 @@ def verify_store(
         for shard in chosen:
             report.shards_checked += 1
             try:
-                store.verify_shard(camera, shard)
+                record, rows = store.recorded_rows(camera, shard)
             except StoreError as err:
                 report.problems.append(str(err))
+                report.damaged.setdefault(camera, []).append(shard)
                 continue
-            start, stop = layout.shard_range(shard)
-            left_out = {q["episode"] for q in done[shard].quarantined}
-            expected = ~np.isin(episode_of_row[start:stop], list(left_out))
-            bad = ~np.isfinite(store.features(camera)[start:stop]).all(axis=(1, 2)) & expected
+            start, stop = record.start, record.stop
+            quarantined = {q["episode"] for q in record.quarantined} | {e for c, e in left_out if c == camera}
+            expected = ~np.isin(episode_of_row[start:stop], list(quarantined))
+            bad = ~np.isfinite(rows).all(axis=(1, 2)) & expected
             if bad.any():
                 report.problems.append(
                     f"camera {camera}: shard {shard} holds NaN/Inf at frames {(start + np.flatnonzero(bad)).tolist()[:8]}"
                 )
-    if recompute and not report.problems:
-        _recompute(store, report, recompute, seed, device)
+                continue
+            report.passed.append(record)
+    if recompute and not report.problems and report.passed:
+        _recompute(store, report, recompute, seed, device, root)
     return report
 
 
-def _recompute(store, report: VerifyReport, count: int, seed: int, device: str) -> None:
+def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int, device: str, root: str | None) -> None:
     # Imported here: verifying checksums needs neither torch nor the dataset.
-    from featcache.runner.task import frame_windows, teacher_targets
+    from featcache.compute import frame_windows, teacher_targets
     from featcache.sources import SourceSpec, open_source
     from featcache.teachers.registry import TeacherSpec, build_teacher
 
     provenance = store.provenance
-    teacher_spec = TeacherSpec.from_provenance(provenance["teacher"])
-    dataset = provenance["dataset"]
-    source = open_source(SourceSpec.from_provenance(dataset))
-    if source.info.fingerprint != dataset["fingerprint"]:
-        raise FeatcacheError(f"dataset {source.root} changed since the store was made; cannot recompute")
+    teacher_spec = TeacherSpec.from_provenance(provenance.teacher.to_dict())
+    dataset = provenance.dataset
+    source = open_source(SourceSpec.from_provenance(dataset, root))
+    if source.info.fingerprint_of(dataset.num_episodes) != dataset.fingerprint:
+        raise DatasetChangedError(
+            f"dataset {source.root} is not the one store {store.path} was made from (its fingerprint differs); "
+            "cannot recompute (give the dataset's folder with --root)"
+        )
     teacher = build_teacher(teacher_spec, device)
     rng = np.random.default_rng(seed)
-    quarantined = {(q["camera"], q["episode"]) for q in store.quarantine}
+    quarantined = {(q.camera, q.episode) for q in store.quarantine}
     episode_of_row = store.episode_index()
     worst = 0.0
     for _ in range(count):
-        camera = store.cameras[int(rng.integers(len(store.cameras)))]
-        frame = int(rng.integers(store.layout.num_frames))
+        record = report.passed[int(rng.integers(len(report.passed)))]
+        camera, frame = record.camera, int(rng.integers(record.start, record.stop))
         if (camera, int(episode_of_row[frame])) in quarantined:
             continue
         windows = frame_windows(source, camera, frame, frame + 1, teacher_spec.target.window)
         fresh = teacher_targets(teacher, windows, 1, frame, camera)[0].astype(np.float32)
-        # The raw array: the rows of a store not yet published are checked before readers may see them.
-        stored = store.features(camera)[frame].astype(np.float32)
+        # From the verified shard bytes: rows of a store not yet published are checked before readers may see them.
+        _, rows = store.recorded_rows(camera, record.shard)
+        stored = rows[frame - record.start].astype(np.float32)
         error = float(np.abs(fresh - stored).max() / max(np.abs(fresh).max(), 1e-6))
         worst = max(worst, error)
         if error > RECOMPUTE_TOLERANCE:

@@ -1,7 +1,6 @@
 """Scheduled jobs: a TOML spec per store, run under the store's lock (``featcache run``)."""
 
-from featcache.jobs.lock import StoreLock, lock_path
-from featcache.jobs.run import EXIT_CODES, JobFailed, JobResult, run_job
+from featcache.jobs.run import EXIT_CODES, JobFailed, JobResult, run_job, status_of
 from featcache.jobs.spec import JobSpec, load_job_spec
 
-__all__ = ["EXIT_CODES", "JobFailed", "JobResult", "JobSpec", "StoreLock", "load_job_spec", "lock_path", "run_job"]
+__all__ = ["EXIT_CODES", "JobFailed", "JobResult", "JobSpec", "load_job_spec", "run_job", "status_of"]

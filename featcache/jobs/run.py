@@ -1,28 +1,38 @@
-"""``featcache run SPEC``: extract → verify → publish, under the store's lock, for schedulers."""
+"""``featcache run SPEC``: extract → verify → publish, under the store's lock, for schedulers.
+
+"Verified" is recorded state: each shard's verification record names the bytes it vouches for. A run publishes only
+when every shard has a verification record at the spec's level, whichever run wrote the shard.
+"""
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from featcache.errors import FeatcacheError
-from featcache.jobs.lock import StoreLock
+from featcache.errors import BadInputError, FeatcacheError, LockHeldError, StoreMismatchError
 from featcache.jobs.spec import JobSpec
-from featcache.runner import ExtractFailed, ExtractOptions, ExtractSummary, extract
-from featcache.sources import open_source, resolve_source
-from featcache.store import StoreWriter, open_existing_store
-from featcache.teachers.registry import resolve_teacher
+from featcache.runner import ExtractFailed, extract
+from featcache.runner.run import store_layout, wanted_provenance
+from featcache.sources import open_source
+from featcache.store import StoreLock, StoreWriter, open_existing_store, swap_in, unverified_shards
 from featcache.verify import verify_store
 
-__all__ = ["JobResult", "JobFailed", "run_job", "EXIT_CODES"]
+__all__ = ["JobResult", "JobFailed", "run_job", "EXIT_CODES", "status_of"]
 
 log = logging.getLogger("featcache")
 
 # What a scheduler sees. Success and nothing-to-do both exit 0; the summary's "status" tells them apart.
 EXIT_CODES = {"updated": 0, "up-to-date": 0, "error": 1, "bad-input": 2, "partial-failure": 3, "lock-held": 75}
+
+
+def status_of(error: FeatcacheError) -> str:
+    """The status a failed run reports: the one whose exit code the error carries."""
+    if isinstance(error, LockHeldError):
+        return "lock-held"
+    return {2: "bad-input", 3: "partial-failure"}.get(error.exit_code, "error")
 
 
 @dataclass
@@ -33,6 +43,7 @@ class JobResult:
     seconds: float = 0.0
     extract: dict[str, Any] | None = None
     verify: dict[str, Any] | None = None
+    recomputed_damaged: dict[str, list[int]] = field(default_factory=dict)
     published: dict[str, Any] | None = None
     took_over_lock_of: dict[str, Any] | None = None
     problems: list[str] = field(default_factory=list)
@@ -55,29 +66,41 @@ class JobFailed(FeatcacheError):
         super().__init__(result.problems[0] if result.problems else "job failed")
 
 
-def _up_to_date(store_path: str, fingerprint: str) -> bool:
-    store = open_existing_store(store_path)
-    return store is not None and store.is_complete and (store.published or {}).get("fingerprint") == fingerprint
-
-
 def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) -> JobResult:
-    """Bring the store of ``spec`` up to date with its dataset. Raises ``LockHeldError`` where another job runs,
+    """Bring the store of ``spec`` up to date with its dataset. Raises ``LockHeldError`` where another process
+    writes it, ``StoreMismatchError`` where the spec's teacher or layout is not the store's (unless ``rebuild``),
     ``JobFailed`` (nothing new published; every finished shard kept) where shards or verification fail."""
     began = time.perf_counter()
-    result = JobResult(spec=spec.path, store=spec.store.path)
-    source = resolve_source(
-        spec.source.dataset, spec.source.root, spec.source.repo_id, spec.source.cameras, spec.source.revision
-    )
-    t = spec.teacher
-    teacher = resolve_teacher(t.name, t.config, t.weights, t.random_init, t.seed, t.layer, tuple(t.grid), t.window)
-    with StoreLock(spec.store.path) as lock:
+    result = JobResult(spec=spec.path, store=spec.store)
+    source, teacher = spec.source.resolve(), spec.teacher.resolve()
+    options = replace(spec.extract, overwrite=rebuild, progress=progress, publish=False)
+    with StoreLock(spec.store) as lock:
         result.took_over_lock_of = lock.took_over
-        fingerprint = open_source(source).info.fingerprint
-        if not rebuild and _up_to_date(spec.store.path, fingerprint):
+        dataset = open_source(source)
+        info = dataset.info
+        if info.num_frames == 0:
+            raise BadInputError(f"dataset {info.root} has no frames")
+        existing = open_existing_store(spec.store)
+        if existing is not None and not rebuild:
+            wanted = wanted_provenance(info, teacher, store_layout(info, teacher, options))
+            differences = existing.provenance.identity_differences(wanted)
+            if differences:
+                raise StoreMismatchError(
+                    f"store {spec.store} was made with other settings than {spec.path} asks for "
+                    f"({'; '.join(differences)}); run with --rebuild to recompute it"
+                )
+        if (
+            not rebuild
+            and existing is not None
+            and existing.is_complete
+            and existing.published.fingerprint == info.fingerprint
+            and not any(unverified_shards(existing, spec.verify.level).values())
+        ):
             result.status = "up-to-date"
-            log.info("run: store %s is up to date with its dataset; nothing to do", spec.store.path)
+            log.info("run: store %s is up to date with its dataset and verified; nothing to do", spec.store)
         else:
-            _update(spec, source, teacher, rebuild, progress, result)
+            dataset.fetch()
+            _update(spec, source, teacher, options, info, result)
     result.seconds = round(time.perf_counter() - began, 3)
     if result.problems:
         result.status = "partial-failure"
@@ -85,34 +108,56 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
     return result
 
 
-def _update(spec: JobSpec, source, teacher, rebuild: bool, progress: bool | None, result: JobResult) -> None:
-    options = ExtractOptions(
-        out=spec.store.path,
-        batch_size=spec.cluster.batch_size,
-        workers=spec.cluster.workers,
-        scheduler=spec.cluster.scheduler,
-        device=spec.cluster.device,
-        frames_per_shard=spec.store.frames_per_shard,
-        compressor=spec.store.compressor,
-        overwrite=rebuild,
-        on_error=spec.errors.on_error,
-        progress=progress,
-        publish=False,
-    )
+def _extract(source, teacher, options, info, result: JobResult) -> Path | None:
     try:
-        summary: ExtractSummary = extract(source, teacher, options)
+        summary = extract(source, teacher, options, dataset_info=info)
     except ExtractFailed as err:
         result.extract = err.summary.to_dict()
         result.problems = list(err.summary.failures)
-        return
+        return None
     result.extract = summary.to_dict()
-    if spec.verify.level != "none":
-        recompute = spec.verify.recompute if spec.verify.level == "recompute" else 0
-        report = verify_store(spec.store.path, recompute=recompute, device=spec.cluster.device, shards=summary.written)
-        result.verify = report.to_dict()
-        if not report.ok:
-            result.problems = list(report.problems)
+    return Path(summary.written_to)
+
+
+def _update(spec: JobSpec, source, teacher, options, info, result: JobResult) -> None:
+    target = _extract(source, teacher, options, info, result)
+    if target is None:
+        return
+    report = _verify(spec, target, result)
+    damaged = sum(len(shards) for shards in report.damaged.values()) if report else 0
+    if damaged and damaged == len(report.problems):
+        # Shards whose bytes no longer match their records: forget them, compute them again, verify again.
+        writer = StoreWriter(target)
+        for camera, shards in report.damaged.items():
+            for shard in shards:
+                writer.invalidate(camera, shard)
+        result.recomputed_damaged = report.damaged
+        log.warning("run: recomputing shards whose bytes fail their checksums: %s", report.damaged)
+        if _extract(source, teacher, replace(options, overwrite=target != Path(spec.store)), info, result) is None:
             return
-    writer = StoreWriter(spec.store.path)
-    result.published = writer.publish(writer.store.provenance["dataset"])
-    log.info("run: published %s: %d frames", Path(spec.store.path), result.published["num_frames"])
+        report = _verify(spec, target, result)
+    if report is not None and not report.ok:
+        result.problems = list(report.problems)
+        return
+    result.published = asdict(StoreWriter(target).publish())
+    if target != Path(spec.store):
+        swap_in(target, spec.store)
+    log.info("run: published %s: %d frames", Path(spec.store), result.published["num_frames"])
+
+
+def _verify(spec: JobSpec, target: Path, result: JobResult):
+    """Verify every shard of ``target`` without a verification record at the spec's level; record those that pass."""
+    level = spec.verify.level
+    if level == "none":
+        return None
+    store = open_existing_store(target)
+    todo = unverified_shards(store, level)
+    recompute = spec.verify.recompute if level == "recompute" else 0
+    report = verify_store(target, recompute=recompute, device=spec.extract.device, shards=todo)
+    result.verify = report.to_dict()
+    if report.ok:
+        writer = StoreWriter(target)
+        for record in report.passed:
+            writer.mark_verified(record, level)
+    return report
+

@@ -1,4 +1,5 @@
-"""Job specs: one TOML file per store, naming its source, teacher, store, cluster and verification."""
+"""Job specs: one TOML file per store. Its sections are the extraction options (``featcache.options``): the same
+names and defaults as ``featcache extract`` and the Python API."""
 
 from __future__ import annotations
 
@@ -10,81 +11,37 @@ from pathlib import Path
 from typing import Any
 
 from featcache.errors import BadInputError
+from featcache.options import ExtractOptions, SourceOptions, TeacherOptions, VerifyOptions
 
-__all__ = ["JobSpec", "load_job_spec", "VERIFY_LEVELS"]
+__all__ = ["JobSpec", "load_job_spec", "spec_keys"]
 
-VERIFY_LEVELS = ("none", "checksums", "recompute")
 _UNEXPANDED = re.compile(r"\$\{?(\w+)")
-
-
-@dataclass(frozen=True)
-class SourceSection:
-    dataset: str | None = None
-    root: str | None = None
-    repo_id: str | None = None
-    revision: str | None = None
-    cameras: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class TeacherSection:
-    name: str = "vggt-1b"
-    config: str | None = None
-    weights: str | None = None
-    random_init: bool = False
-    seed: int = 0
-    layer: int = -1
-    grid: tuple[int, int] = (16, 16)
-    window: int = 1
-
-
-@dataclass(frozen=True)
-class StoreSection:
-    path: str = ""
-    frames_per_shard: int = 64
-    compressor: str = "none"
-
-
-@dataclass(frozen=True)
-class ClusterSection:
-    workers: int = 0
-    scheduler: str | None = None
-    device: str = "cpu"
-    batch_size: int = 8
-
-
-@dataclass(frozen=True)
-class VerifySection:
-    level: str = "checksums"
-    recompute: int = 4
-
-
-@dataclass(frozen=True)
-class ErrorsSection:
-    on_error: str = "fail"
+_OPTION_CLASSES = {"source": SourceOptions, "teacher": TeacherOptions, "extract": ExtractOptions, "verify": VerifyOptions}
+SECTIONS = ("source", "teacher", "store", "cluster", "verify", "errors")
 
 
 @dataclass(frozen=True)
 class JobSpec:
     path: str
-    source: SourceSection
-    teacher: TeacherSection
-    store: StoreSection
-    cluster: ClusterSection
-    verify: VerifySection
-    errors: ErrorsSection
+    source: SourceOptions
+    teacher: TeacherOptions
+    extract: ExtractOptions
+    verify: VerifyOptions
+
+    @property
+    def store(self) -> str:
+        return self.extract.out
 
 
-_SECTIONS = {
-    "source": SourceSection,
-    "teacher": TeacherSection,
-    "store": StoreSection,
-    "cluster": ClusterSection,
-    "verify": VerifySection,
-    "errors": ErrorsSection,
-}
-# Relative to the spec's folder. teacher.weights is not here: it may be a hub id; give it as an absolute path.
-_PATH_KEYS = {("source", "root"), ("teacher", "config"), ("store", "path")}
+def spec_keys() -> dict[tuple[str, str], tuple[str, Any]]:
+    """``(section, key)`` → ``(option class name, field)`` for every option a job spec takes."""
+    keys = {}
+    for group, cls in _OPTION_CLASSES.items():
+        for f in fields(cls):
+            section = f.metadata.get("section")
+            if section:
+                keys[(section, f.metadata.get("key", f.name))] = (group, f)
+    return keys
 
 
 def _expand(value: Any, where: str, base: Path, is_path: bool) -> Any:
@@ -112,22 +69,24 @@ def load_job_spec(path: str | Path) -> JobSpec:
         raise BadInputError(f"job spec not found: {path}") from None
     except tomllib.TOMLDecodeError as err:
         raise BadInputError(f"job spec {path} is not valid TOML: {err}") from None
-    unknown = sorted(set(data) - set(_SECTIONS))
+    unknown = sorted(set(data) - set(SECTIONS))
     if unknown:
-        raise BadInputError(f"{path}: unknown section [{unknown[0]}]; sections are {', '.join(_SECTIONS)}")
-    sections = {}
-    for name, section in _SECTIONS.items():
-        values = data.get(name, {})
-        known = {f.name for f in fields(section)}
-        bad = sorted(set(values) - known)
-        if bad:
-            raise BadInputError(f"{path}: unknown key {name}.{bad[0]}; [{name}] takes {', '.join(sorted(known))}")
-        sections[name] = section(
-            **{k: _expand(v, f"{path}: {name}.{k}", path.parent, (name, k) in _PATH_KEYS) for k, v in values.items()}
-        )
-    spec = JobSpec(path=str(path), **sections)
-    if not spec.store.path:
+        raise BadInputError(f"{path}: unknown section [{unknown[0]}]; sections are {', '.join(SECTIONS)}")
+    keys = spec_keys()
+    values: dict[str, dict[str, Any]] = {group: {} for group in _OPTION_CLASSES}
+    for section in SECTIONS:
+        for key, value in data.get(section, {}).items():
+            if (section, key) not in keys:
+                known = sorted(k for s, k in keys if s == section)
+                raise BadInputError(f"{path}: unknown key {section}.{key}; [{section}] takes {', '.join(known)}")
+            group, f = keys[(section, key)]
+            values[group][f.name] = _expand(value, f"{path}: {section}.{key}", path.parent, f.metadata.get("path", False))
+    if not values["extract"].get("out"):
         raise BadInputError(f"{path}: [store] path is required")
-    if spec.verify.level not in VERIFY_LEVELS:
-        raise BadInputError(f"{path}: verify.level must be one of {', '.join(VERIFY_LEVELS)}, got {spec.verify.level!r}")
-    return spec
+    try:
+        built = {group: cls(**values[group]) for group, cls in _OPTION_CLASSES.items()}
+    except BadInputError as err:
+        raise BadInputError(f"{path}: {err}") from None
+    except TypeError as err:
+        raise BadInputError(f"{path}: {err}") from None
+    return JobSpec(path=str(path), **built)

@@ -1,15 +1,13 @@
-"""Planning: which shards are left, and which episode runs each shard covers. Pure: no I/O."""
+"""Planning: which shards are left to compute. Pure: no I/O."""
 
 from __future__ import annotations
 
-import bisect
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from featcache.sources.base import Episode
 from featcache.store.layout import StoreLayout
 
-__all__ = ["ShardUnit", "Segment", "plan_units", "segments"]
+__all__ = ["ShardUnit", "plan_units"]
 
 
 @dataclass(frozen=True)
@@ -37,15 +35,6 @@ class ShardUnit:
         return self.stop - self.first_new
 
 
-@dataclass(frozen=True)
-class Segment:
-    """Frames ``[first, stop)`` (positions within ``episode``) that fall in one shard."""
-
-    episode: Episode
-    first: int
-    stop: int
-
-
 def plan_units(layout: StoreLayout, written: Mapping[str, Mapping[int, tuple[int, int]]]) -> list[ShardUnit]:
     """Every shard of every camera not written whole, in store order.
 
@@ -63,16 +52,3 @@ def plan_units(layout: StoreLayout, written: Mapping[str, Mapping[int, tuple[int
             kept = covered[1] - start if covered and covered[0] == start and covered[1] < stop else 0
             units.append(ShardUnit(camera, shard, start, stop, kept))
     return units
-
-
-def segments(episodes: tuple[Episode, ...], start: int, stop: int) -> list[Segment]:
-    """The episode runs covering global frames ``[start, stop)``."""
-    starts = [e.start for e in episodes]
-    out = []
-    position = bisect.bisect_right(starts, start) - 1
-    while start < stop:
-        episode = episodes[position]
-        end = min(stop, episode.stop)
-        out.append(Segment(episode, start - episode.start, end - episode.start))
-        start, position = end, position + 1
-    return out

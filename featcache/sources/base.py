@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -9,7 +10,7 @@ import numpy as np
 
 from featcache.spec import fingerprint
 
-__all__ = ["Episode", "DatasetInfo", "FrameSource", "SourceSpec"]
+__all__ = ["Episode", "DatasetInfo", "FrameSource", "Segment", "SourceSpec", "segments"]
 
 
 @dataclass(frozen=True)
@@ -80,9 +81,9 @@ class SourceSpec:
     cameras: tuple[str, ...] = ()
 
     @classmethod
-    def from_provenance(cls, dataset: dict[str, Any]) -> SourceSpec:
-        """The dataset a store's ``dataset`` provenance names (all its cameras)."""
-        return cls(root=dataset["root"], repo_id=dataset["repo_id"], revision=dataset["revision"])
+    def from_provenance(cls, dataset: Any, root: str | None = None) -> SourceSpec:
+        """The dataset a store's provenance names (a ``DatasetState``: all its cameras); ``root`` where it moved."""
+        return cls(root=root or dataset.root, repo_id=dataset.repo_id, revision=dataset.revision)
 
 
 class FrameSource(Protocol):
@@ -91,3 +92,25 @@ class FrameSource(Protocol):
     def frames(self, camera: str, episode: Episode, first: int, stop: int) -> np.ndarray:
         """Frames ``[first, stop)`` of an episode (positions within it) as ``[n, H, W, 3]`` uint8 RGB."""
         ...
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Frames ``[first, stop)`` (positions within ``episode``) that fall in one shard."""
+
+    episode: Episode
+    first: int
+    stop: int
+
+
+def segments(episodes: tuple[Episode, ...], start: int, stop: int) -> list[Segment]:
+    """The episode runs covering global frames ``[start, stop)``."""
+    starts = [e.start for e in episodes]
+    out = []
+    position = bisect.bisect_right(starts, start) - 1
+    while start < stop:
+        episode = episodes[position]
+        end = min(stop, episode.stop)
+        out.append(Segment(episode, start - episode.start, end - episode.start))
+        start, position = end, position + 1
+    return out

@@ -1,4 +1,4 @@
-"""The on-disk layout of a feature store: names, shapes, sharding. Pure: no I/O.
+"""The on-disk layout of a feature store: names, shapes, sharding, where the bookkeeping lives. Pure: no I/O.
 
 Specified in docs/store-format.md; reader and writer both format the names here.
 """
@@ -6,9 +6,11 @@ Specified in docs/store-format.md; reader and writer both format the names here.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 from featcache.errors import StoreError
+from featcache.options import COMPRESSORS
 
 __all__ = [
     "FORMAT_NAME",
@@ -17,20 +19,24 @@ __all__ = [
     "FEATURES",
     "EPISODE_INDEX",
     "FRAME_INDEX",
-    "RECORDS_DIR",
     "StoreLayout",
+    "lock_path",
+    "rebuild_path",
 ]
 
 FORMAT_NAME = "glad-featcache"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 PROVENANCE_ATTR = "featcache"
 FEATURES = "features"
 EPISODE_INDEX = "episode_index"
 FRAME_INDEX = "frame_index"
-# Beside the Zarr hierarchy, not a Zarr node: one JSON completion record per written shard.
-RECORDS_DIR = "_featcache/shards"
+# Version 2 keeps each array's bookkeeping inside the array's own folder, where Zarr never lists, so zarr tools and
+# xarray see only cameras and arrays. Version 1 kept completion records in a root folder ``_featcache/shards``.
+RECORDS_DIR_V1 = "_featcache/shards"
+RECORDS = "_records"
+VERIFIED = "_verified"
 INDEX_CHUNK = 65536
-COMPRESSORS = ("none", "zstd", "blosc")
 
 
 @dataclass(frozen=True)
@@ -75,8 +81,20 @@ class StoreLayout:
         """The Zarr store key of a features shard (default chunk key encoding, '/' separator)."""
         return f"{camera}/{FEATURES}/c/{shard}/0/0"
 
-    def record_path(self, camera: str, shard: int) -> str:
-        return f"{RECORDS_DIR}/{camera}/{shard:08d}.json"
+    def records_dir(self, camera: str, version: int = FORMAT_VERSION) -> str:
+        """The folder of a camera's shard completion records."""
+        return f"{RECORDS_DIR_V1}/{camera}" if version == 1 else f"{camera}/{FEATURES}/{RECORDS}"
+
+    def record_path(self, camera: str, shard: int, version: int = FORMAT_VERSION) -> str:
+        return f"{self.records_dir(camera, version)}/{shard:08d}.json"
+
+    def pending_record_path(self, camera: str, shard: int) -> str:
+        """The record of a shard file about to replace the recorded one (a shard that grew or is recomputed)."""
+        return f"{self.records_dir(camera)}/{shard:08d}.next.json"
+
+    def verified_path(self, camera: str, shard: int) -> str:
+        """Proof that a shard's recorded bytes passed verification (``featcache run`` publishes only those)."""
+        return f"{camera}/{FEATURES}/{VERIFIED}/{shard:08d}.json"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self) | {"cameras": list(self.cameras)}
@@ -84,3 +102,22 @@ class StoreLayout:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> StoreLayout:
         return cls(**(data | {"cameras": tuple(data["cameras"])}))
+
+
+_REBUILD_SUFFIX = ".rebuild"
+
+
+def rebuild_path(store: str | Path) -> Path:
+    """Where a replacement store is built (and resumed) before it is swapped in."""
+    store = Path(store)
+    return store.with_name(f".{store.name}{_REBUILD_SUFFIX}")
+
+
+def lock_path(store: str | Path) -> Path:
+    """The writers' lock, beside the store so that it outlives a store being replaced; a replacement being built
+    beside a store shares that store's lock."""
+    store = Path(store)
+    name = store.name
+    if name.startswith(".") and name.endswith(_REBUILD_SUFFIX):
+        name = name[1 : -len(_REBUILD_SUFFIX)]
+    return store.with_name(name + ".lock")

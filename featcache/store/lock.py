@@ -1,4 +1,4 @@
-"""One job per store: an exclusive lock held by a live process, beside the store."""
+"""One writer per store: an exclusive lock held by a live process, beside the store."""
 
 from __future__ import annotations
 
@@ -13,29 +13,36 @@ from pathlib import Path
 from types import TracebackType
 
 from featcache.errors import LockHeldError, StoreError
+from featcache.store.layout import lock_path
 
 __all__ = ["StoreLock", "lock_path"]
 
+
 log = logging.getLogger("featcache")
-
-
-def lock_path(store: str | Path) -> Path:
-    store = Path(store)
-    return store.with_name(store.name + ".lock")
 
 
 class StoreLock:
     """``flock`` on ``STORE.lock``: the kernel releases it when its process dies, however it dies.
 
-    The file also names its holder (pid, host, start time), for the message a second job gets and for the log line
-    of a job that takes over a lock file left by a dead one. The file is never removed, so two processes can never
+    The file also names its holder (pid, host, start time), for the message a second writer gets and for the log
+    line of one that takes over a lock file left by a dead one. The file is never removed, so two processes can never
     lock two different files of the same name.
+
+    Re-entrant within a process (``featcache run`` holds it while it calls ``extract``, which takes it too): a second
+    ``flock`` on a new descriptor of the same file would otherwise refuse its own holder.
     """
 
+    _held: dict[Path, list] = {}  # lock file → [descriptor, depth, took_over], in this process
+
     def __init__(self, store: str | Path) -> None:
-        self.path = lock_path(store)
-        self._fd: int | None = None
+        self.path = lock_path(store).absolute()
         self.took_over: dict | None = None
+        self._entered = False
+
+    @classmethod
+    def held(cls, store: str | Path) -> bool:
+        """True where this process holds the lock of ``store``."""
+        return lock_path(store).absolute() in cls._held
 
     def _holder(self) -> dict:
         try:
@@ -44,11 +51,19 @@ class StoreLock:
             return {}
 
     def acquire(self) -> StoreLock:
+        if self._entered:
+            raise StoreError(f"lock {self.path} is already acquired by this StoreLock")
+        if self.path in self._held:
+            entry = self._held[self.path]
+            entry[1] += 1
+            self.took_over, self._entered = entry[2], True
+            return self
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as err:
-            raise StoreError(f"cannot create lock file {self.path}: {err.strerror}") from err
+            store = self.path.with_suffix("")
+            raise StoreError(f"store {store} is not writable: cannot open its lock {self.path}: {err.strerror}") from err
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
@@ -57,7 +72,7 @@ class StoreLock:
                 raise StoreError(f"cannot lock {self.path}: {err.strerror}") from err
             holder = self._holder()
             raise LockHeldError(
-                f"store {self.path.with_suffix('')} is being updated by another job: pid {holder.get('pid', '?')} "
+                f"store {self.path.with_suffix('')} is being written by another process: pid {holder.get('pid', '?')} "
                 f"on {holder.get('host', '?')} since {holder.get('since', '?')} (lock {self.path})"
             ) from None
         previous = self._holder()
@@ -71,16 +86,22 @@ class StoreLock:
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(me).encode(), 0)
         os.fsync(fd)
-        self._fd = fd
+        self._held[self.path] = [fd, 1, self.took_over]
+        self._entered = True
         return self
 
     def release(self) -> None:
-        if self._fd is None:
+        if not self._entered:
             return
-        os.ftruncate(self._fd, 0)
-        fcntl.flock(self._fd, fcntl.LOCK_UN)
-        os.close(self._fd)
-        self._fd = None
+        self._entered = False
+        entry = self._held[self.path]
+        entry[1] -= 1
+        if entry[1]:
+            return
+        del self._held[self.path]
+        os.ftruncate(entry[0], 0)
+        fcntl.flock(entry[0], fcntl.LOCK_UN)
+        os.close(entry[0])
 
     def __enter__(self) -> StoreLock:
         return self.acquire()

@@ -1,8 +1,8 @@
-"""Reading a store: provenance, completeness, and targets that are never fill values."""
+"""Reading a store: provenance, completeness, and targets that are never wrong, unverified or fill values."""
 
 from __future__ import annotations
 
-import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,23 +12,16 @@ import numpy as np
 import zarr
 
 from featcache.errors import MissingRowsError, StoreError
-from featcache.store.layout import (
-    EPISODE_INDEX,
-    FORMAT_NAME,
-    FORMAT_VERSION,
-    FRAME_INDEX,
-    PROVENANCE_ATTR,
-    RECORDS_DIR,
-    StoreLayout,
-)
-from featcache.store.records import ShardRecord, checksum_file, read_record
-from featcache.store.rows import ShardRowReader
+from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, PROVENANCE_ATTR, StoreLayout
+from featcache.store.provenance import Provenance, Published, QuarantineEntry
+from featcache.store.records import ShardRecord, VerifiedRecord, checksum_fd, read_record, read_verified
+from featcache.store.shards import ShardCodec, ShardFile, ShardFiles, direct_layout
 
 __all__ = ["Completeness", "FeatureStore", "open_store"]
 
 _MAX_LISTED = 8
-VERIFY_ATTEMPTS = 3
-VERIFY_RETRY_S = 0.05
+_OPEN_SHARDS = 256
+_DECODED_SHARDS = 2
 
 
 @dataclass(frozen=True)
@@ -48,52 +41,55 @@ def _listed(values: Sequence[int]) -> str:
     return ", ".join(str(v) for v in values[:_MAX_LISTED]) + more
 
 
-class FeatureStore:
-    """A read-only view of a feature store. ``targets`` serves only rows of shards recorded complete."""
+def read_provenance(path: Path) -> tuple[zarr.Group, Provenance]:
+    if not (path / "zarr.json").is_file():
+        raise StoreError(f"{path} is not a Zarr v3 store (no zarr.json)")
+    try:
+        root = zarr.open_group(zarr.storage.LocalStore(path, read_only=True), mode="r")
+    except Exception as err:  # zarr raises several kinds for a broken hierarchy
+        raise StoreError(f"cannot open store {path}: {err}") from err
+    return root, Provenance.from_dict(root.attrs.get(PROVENANCE_ATTR), where=str(path))
 
-    def __init__(self, path: str | Path, verify_checksums: bool = False) -> None:
+
+class FeatureStore:
+    """A read-only view of a feature store. ``targets`` serves only published rows of shards recorded complete,
+    outside quarantined episodes, from shard files checked against their records (unless told not to)."""
+
+    def __init__(self, path: str | Path, verify_checksums: bool = True) -> None:
         self.path = Path(path)
         self.verify_checksums = verify_checksums
-        if not (self.path / "zarr.json").is_file():
-            raise StoreError(f"{self.path} is not a Zarr v3 store (no zarr.json)")
-        try:
-            self._root = zarr.open_group(zarr.storage.LocalStore(self.path, read_only=True), mode="r")
-        except Exception as err:  # zarr raises several kinds for a broken hierarchy
-            raise StoreError(f"cannot open store {self.path}: {err}") from err
-        provenance = self._root.attrs.get(PROVENANCE_ATTR)
-        if not isinstance(provenance, dict) or provenance.get("format") != FORMAT_NAME:
-            raise StoreError(f"{self.path} is a Zarr store but not a featcache store")
-        if provenance.get("format_version") != FORMAT_VERSION:
-            raise StoreError(
-                f"store {self.path} has format version {provenance.get('format_version')}; "
-                f"this featcache reads version {FORMAT_VERSION}"
-            )
-        self.provenance: dict[str, Any] = provenance
-        self.layout = StoreLayout.from_dict(provenance["layout"])
+        self._root, self.provenance = read_provenance(self.path)
+        self.layout: StoreLayout = self.provenance.layout
         self._arrays: dict[str, zarr.Array] = {}
         self._done: dict[str, set[int]] = {}
-        self._verified: set[tuple[str, int]] = set()
         self._episode_of_row: dict[str, np.ndarray] = {}
-        self._direct: dict[str, ShardRowReader | None] = {}
+        self._open = ShardFiles(_OPEN_SHARDS)
+        self._decoded: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
+        self._direct: dict[str, bool] = {}
+        self._codecs: dict[str, ShardCodec] = {}
+        self._left_out: dict[str, dict[int, str]] = {
+            camera: {q.episode: q.error for q in self.provenance.quarantine if q.camera == camera}
+            for camera in self.cameras
+        }
 
     @property
     def cameras(self) -> tuple[str, ...]:
         return self.layout.cameras
 
     @property
-    def published(self) -> dict[str, Any] | None:
+    def published(self) -> Published | None:
         """The state readers are served: ``num_frames``, ``num_episodes``, dataset ``fingerprint``."""
-        return self.provenance.get("published")
+        return self.provenance.published
 
     @property
     def num_frames(self) -> int:
         """Frames served: those of the last published state (0 before the first publication)."""
-        return int(self.published["num_frames"]) if self.published else 0
+        return self.published.num_frames if self.published else 0
 
     @property
-    def quarantine(self) -> list[dict[str, Any]]:
-        """Episodes left out on purpose (``--on-error skip-episode``): ``{"episode", "camera", "error"}``."""
-        return list(self.provenance.get("quarantine") or [])
+    def quarantine(self) -> tuple[QuarantineEntry, ...]:
+        """Episodes left out on purpose (``--on-error skip-episode``)."""
+        return self.provenance.quarantine
 
     def _camera(self, camera: str) -> str:
         if camera not in self.layout.cameras:
@@ -108,7 +104,7 @@ class FeatureStore:
 
     def features(self, camera: str) -> zarr.Array:
         """The raw features array: rows of unfinished shards hold NaN. Prefer ``targets``."""
-        return self._array(camera, "features")
+        return self._array(camera, FEATURES)
 
     def episode_index(self, camera: str | None = None) -> np.ndarray:
         return self._array(camera or self.cameras[0], EPISODE_INDEX)[:]
@@ -116,16 +112,33 @@ class FeatureStore:
     def frame_index(self, camera: str | None = None) -> np.ndarray:
         return self._array(camera or self.cameras[0], FRAME_INDEX)[:]
 
+    def _file(self, relative: str) -> Path:
+        return self.path / relative
+
     def done_shards(self, camera: str, refresh: bool = False) -> frozenset[int]:
         """Shards of ``camera`` with a completion record."""
         if refresh or camera not in self._done:
-            folder = self.path / RECORDS_DIR / self._camera(camera)
-            names = [p.stem for p in folder.glob("*.json")] if folder.is_dir() else []
+            folder = self._file(self.layout.records_dir(self._camera(camera), self.provenance.format_version))
+            names = [p.name.removesuffix(".json") for p in folder.glob("*.json")] if folder.is_dir() else []
             self._done[camera] = {int(n) for n in names if n.isdigit()}
         return frozenset(self._done[camera])
 
     def record(self, camera: str, shard: int) -> ShardRecord | None:
-        return read_record(self.path / self.layout.record_path(camera, shard))
+        return read_record(self._file(self.layout.record_path(camera, shard, self.provenance.format_version)))
+
+    def pending_record(self, camera: str, shard: int) -> ShardRecord | None:
+        """The record of a file that is replacing the shard's recorded one, while the replacement is under way."""
+        if self.provenance.format_version == 1:
+            return None
+        return read_record(self._file(self.layout.pending_record_path(camera, shard)))
+
+    def verified(self, camera: str, shard: int) -> VerifiedRecord | None:
+        """The shard's verification record, if it is of the bytes recorded now."""
+        if self.provenance.format_version == 1:
+            return None
+        found = read_verified(self._file(self.layout.verified_path(camera, shard)))
+        record = self.record(camera, shard)
+        return found if found is not None and record is not None and found.checksum == record.checksum else None
 
     def records(self, camera: str) -> dict[int, ShardRecord]:
         """Every shard record of ``camera``, read from disk now."""
@@ -163,25 +176,95 @@ class FeatureStore:
         """Every shard written and the whole store published."""
         return self.num_frames == self.layout.num_frames and self.completeness().complete
 
-    def verify_shard(self, camera: str, shard: int) -> None:
-        """Raise ``StoreError`` unless the shard's bytes match its completion record."""
-        shard_file = self.path / self.layout.shard_key(camera, shard)
-        for _ in range(VERIFY_ATTEMPTS):
+    def _where(self, camera: str, shard: int) -> str:
+        return f"store {self.path}: shard {shard} of {camera}"
+
+    def open_shard_file(self, camera: str, shard: int, verify: bool) -> tuple[ShardFile, ShardRecord]:
+        """Open a shard file and, with ``verify``, check the open file's bytes against its records.
+
+        The file is hashed first, the records read after: a file is then accepted if it is the one a pending
+        replacement announces, the one recorded, or the one the recorded file replaced (see docs/store-format.md).
+        """
+        where = self._where(camera, shard)
+        try:
+            shard_file = ShardFile.open(self._file(self.layout.shard_key(camera, shard)))
+        except FileNotFoundError:
+            raise StoreError(f"{where} is recorded but its file is gone") from None
+        try:
+            found = checksum_fd(shard_file.fd) if verify else None
+            pending = self.pending_record(camera, shard)
             record = self.record(camera, shard)
             if record is None:
-                raise MissingRowsError(f"store {self.path}: shard {shard} of {camera} has no completion record")
-            try:
-                checksum, nbytes = checksum_file(shard_file)
-            except FileNotFoundError:
-                raise StoreError(f"store {self.path}: shard {shard} of {camera} is recorded but its file is gone") from None
-            if (checksum, nbytes) == (record.checksum, record.nbytes):
-                return
-            # A shard that grew is replaced before its new record: a mismatch may be that moment, so look again.
-            time.sleep(VERIFY_RETRY_S)
-        raise StoreError(
-            f"store {self.path}: shard {shard} of {camera} ({shard_file.name}) fails its checksum: "
-            f"recorded {record.checksum} ({record.nbytes} bytes), found {checksum} ({nbytes} bytes)"
-        )
+                raise MissingRowsError(f"{where} has no completion record")
+            if record.store_id != self.provenance.store_id:
+                raise StoreError(f"store {self.path} was replaced since it was opened; open it again")
+            if verify:
+                accepted = record.versions + (pending.versions[:1] if pending else ())
+                if found not in accepted:
+                    raise StoreError(
+                        f"{where} ({Path(self.layout.shard_key(camera, shard)).name}) fails its checksum: "
+                        f"recorded {record.checksum} ({record.nbytes} bytes), found {found[0]} ({found[1]} bytes)"
+                    )
+        except BaseException:
+            shard_file.close()
+            raise
+        return shard_file, record
+
+    def verify_shard(self, camera: str, shard: int) -> ShardRecord:
+        """The shard's record; raises ``StoreError`` unless the shard's bytes match it (or its pending successor)."""
+        shard_file, record = self.open_shard_file(camera, shard, verify=True)
+        shard_file.close()
+        return record
+
+    def recorded_rows(self, camera: str, shard: int) -> tuple[ShardRecord, np.ndarray]:
+        """A recorded shard's record and every row it records (published or not, quarantined rows as NaN), decoded
+        from the very bytes checked against that record."""
+        shard_file, record = self.open_shard_file(camera, shard, verify=True)
+        try:
+            rows = self.codec(camera).decode(shard, shard_file.read_all())
+        finally:
+            shard_file.close()
+        return record, rows[: record.stop - record.start]
+
+    def codec(self, camera: str) -> ShardCodec:
+        if camera not in self._codecs:
+            metadata = (self.path / self.layout.features_path(camera) / "zarr.json").read_bytes()
+            self._codecs[camera] = ShardCodec(metadata, self.layout)
+        return self._codecs[camera]
+
+    def _shard(self, camera: str, shard: int) -> ShardFile:
+        key = (camera, shard)
+        shard_file = self._open.get_open(key)
+        if shard_file is None:
+            shard_file, record = self.open_shard_file(camera, shard, verify=self.verify_checksums)
+            if self._direct_layout(camera):
+                try:
+                    shard_file.read_index(self.layout.frames_per_shard, self._where(camera, shard))
+                except BaseException:
+                    shard_file.close()
+                    raise
+            self._note_quarantined(camera, record)
+            self._open.put(key, shard_file)
+        return shard_file
+
+    def _direct_layout(self, camera: str) -> bool:
+        if camera not in self._direct:
+            self._direct[camera] = direct_layout(self.features(camera), self.layout)
+        return self._direct[camera]
+
+    def _decoded_rows(self, camera: str, shard: int) -> np.ndarray:
+        key = (camera, shard)
+        if key not in self._decoded:
+            self._decoded[key] = self.codec(camera).decode(shard, self._shard(camera, shard).read_all())
+            while len(self._decoded) > _DECODED_SHARDS:
+                self._decoded.popitem(last=False)
+        self._decoded.move_to_end(key)
+        return self._decoded[key]
+
+    def _note_quarantined(self, camera: str, record: ShardRecord) -> None:
+        # The store's merged list already holds these; a shard's own record is a second, independent source.
+        for entry in record.quarantined:
+            self._left_out[camera].setdefault(int(entry["episode"]), entry["error"])
 
     def targets(
         self, camera: str, indices: Sequence[int] | np.ndarray, out: np.ndarray | None = None
@@ -191,6 +274,7 @@ class FeatureStore:
         Served rows are those of the published state, in shards recorded complete, outside quarantined episodes.
         ``out``: a C-contiguous ``[k, Np, D]`` array of the store's dtype to fill (a reused or pinned buffer).
         """
+        self._camera(camera)
         rows = np.asarray(indices, dtype=np.int64).reshape(-1)
         if rows.size and (rows.min() < 0 or rows.max() >= self.num_frames):
             bad = rows[(rows < 0) | (rows >= self.num_frames)]
@@ -198,45 +282,37 @@ class FeatureStore:
             raise MissingRowsError(
                 f"store {self.path}: frame indices beyond the {self.num_frames} {state}: {_listed(bad.tolist())}"
             )
-        shards = np.unique(rows // self.layout.frames_per_shard)
+        per_shard = self.layout.frames_per_shard
+        shards = np.unique(rows // per_shard)
         done = self.done_shards(camera)
         if not set(shards.tolist()) <= done:
             done = self.done_shards(camera, refresh=True)
         missing = [int(s) for s in shards if s not in done]
         if missing:
-            missing_rows = rows[np.isin(rows // self.layout.frames_per_shard, missing)]
+            missing_rows = rows[np.isin(rows // per_shard, missing)]
             raise MissingRowsError(
                 f"store {self.path}: camera {camera}: rows not written: {_listed(missing_rows.tolist())} "
                 f"(shards {_listed(missing)})"
             )
+        for shard in shards.tolist():
+            self._shard(camera, shard)  # opened (and verified) first: its record may name quarantined episodes
         self._refuse_quarantined(camera, rows)
-        if self.verify_checksums:
-            for shard in shards.tolist():
-                if (camera, shard) not in self._verified:
-                    self.verify_shard(camera, shard)
-                    self._verified.add((camera, shard))
         shape = (len(rows), self.layout.num_patches, self.layout.feature_dim)
         if out is None:
             out = np.empty(shape, dtype=self.layout.dtype)
         elif out.shape != shape or out.dtype != np.dtype(self.layout.dtype) or not out.flags.c_contiguous:
             raise StoreError(f"out must be a C-contiguous {self.layout.dtype} array of shape {shape}")
-        direct = self._direct_reader(camera)
-        if direct is not None:
-            direct.read_into(rows, out)
-        else:
-            out[...] = self.features(camera).get_orthogonal_selection((rows, slice(None), slice(None)))
+        direct = self._direct_layout(camera)
+        for k, row in enumerate(rows.tolist()):
+            shard, within = divmod(row, per_shard)
+            if direct:
+                self._shard(camera, shard).read_row(within, out[k], self._where(camera, shard))
+            else:
+                out[k] = self._decoded_rows(camera, shard)[within]
         return out
 
-    def _direct_reader(self, camera: str) -> ShardRowReader | None:
-        if camera not in self._direct:
-            usable = ShardRowReader.applies(self.features(camera), self.layout)
-            self._direct[camera] = ShardRowReader(self.path, self.layout, camera) if usable else None
-        return self._direct[camera]
-
     def _refuse_quarantined(self, camera: str, rows: np.ndarray) -> None:
-        if not self.quarantine:
-            return
-        left_out = {q["episode"]: q["error"] for q in self.quarantine if q["camera"] == camera}
+        left_out = self._left_out[camera]
         if not left_out:
             return
         if camera not in self._episode_of_row:
@@ -261,20 +337,29 @@ class FeatureStore:
                 "shards_total": done.shards_total,
                 "bytes": sum(r.nbytes for r in records),
             }
+        provenance = self.provenance.to_dict()
         return {
             "path": str(self.path),
             "complete": self.is_complete,
-            "published": self.published,
-            "quarantine": self.quarantine,
+            "published": provenance["published"],
+            "quarantine": provenance["quarantine"],
             "cameras": cameras,
         }
+
+    def close(self) -> None:
+        self._open.close_all()
+        self._decoded.clear()
+
+    def __del__(self) -> None:
+        if hasattr(self, "_open"):
+            self.close()
 
     def __repr__(self) -> str:
         done = self.completeness()
         return f"FeatureStore({str(self.path)!r}, frames={self.num_frames}, shards {done.shards_done}/{done.shards_total})"
 
 
-def open_store(path: str | Path, verify_checksums: bool = False) -> FeatureStore:
-    """Open a feature store for reading. With ``verify_checksums`` each shard is checked once on first read."""
+def open_store(path: str | Path, verify_checksums: bool = True) -> FeatureStore:
+    """Open a feature store for reading. Each shard file is checked against its record's sha256 once, when first
+    read (``verify_checksums=False`` skips that, for trusted storage; docs/store-format.md gives its cost)."""
     return FeatureStore(path, verify_checksums=verify_checksums)
-

@@ -1,4 +1,5 @@
-"""Shard completion records: written last, after the shard's bytes are durable; the only proof a shard is done."""
+"""Shard records: a completion record is written last, after the shard's bytes are durable, and is the only proof a
+shard is done; a verification record says those same bytes passed verification."""
 
 from __future__ import annotations
 
@@ -10,7 +11,16 @@ from pathlib import Path
 
 from featcache.errors import StoreError
 
-__all__ = ["ShardRecord", "checksum_file", "write_json_atomic", "fsync_path", "read_record"]
+__all__ = [
+    "ShardRecord",
+    "VerifiedRecord",
+    "checksum_file",
+    "checksum_fd",
+    "fsync_path",
+    "read_record",
+    "read_verified",
+    "write_json_atomic",
+]
 
 CHECKSUM_ALGORITHM = "sha256"
 TEMP_SUFFIX = ".tmp"
@@ -27,6 +37,28 @@ class ShardRecord:
     written_at: str
     # Episodes whose rows were left unwritten on purpose (--on-error skip-episode): {"episode": N, "error": "…"}.
     quarantined: list[dict] = field(default_factory=list)
+    # The recorded file this one replaced ({"checksum", "nbytes"}): a reader that opened that file before the
+    # replacement may still verify and read it, since it holds the same published rows.
+    replaces: dict | None = None
+    store_id: str | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def versions(self) -> tuple[tuple[str, int], ...]:
+        """(checksum, size) of the files this record vouches for: its own, and the one it replaced."""
+        mine = ((self.checksum, self.nbytes),)
+        return mine + ((self.replaces["checksum"], self.replaces["nbytes"]),) if self.replaces else mine
+
+
+@dataclass(frozen=True)
+class VerifiedRecord:
+    camera: str
+    shard: int
+    checksum: str  # the completion record's checksum when the shard was verified
+    level: str  # "checksums" or "recompute"
+    verified_at: str
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -35,6 +67,15 @@ class ShardRecord:
 def checksum_file(path: Path) -> tuple[str, int]:
     """(``sha256:<hex>``, size in bytes) of a file."""
     with open(path, "rb") as f:
+        digest = hashlib.file_digest(f, CHECKSUM_ALGORITHM)
+        size = f.tell()
+    return f"{CHECKSUM_ALGORITHM}:{digest.hexdigest()}", size
+
+
+def checksum_fd(fd: int) -> tuple[str, int]:
+    """(``sha256:<hex>``, size) of the file open at ``fd``, read from its start; ``fd`` stays open."""
+    with open(os.dup(fd), "rb") as f:
+        f.seek(0)
         digest = hashlib.file_digest(f, CHECKSUM_ALGORITHM)
         size = f.tell()
     return f"{CHECKSUM_ALGORITHM}:{digest.hexdigest()}", size
@@ -65,9 +106,17 @@ def write_json_atomic(path: Path, data: dict) -> None:
     fsync_path(path.parent)
 
 
-def read_record(path: Path) -> ShardRecord | None:
-    """The record at ``path``, or ``None`` where there is none (or only an unreadable one)."""
+def _read(kind: type, path: Path):
     try:
-        return ShardRecord(**json.loads(path.read_text()))
+        return kind(**json.loads(path.read_text()))
     except (FileNotFoundError, json.JSONDecodeError, TypeError):
         return None
+
+
+def read_record(path: Path) -> ShardRecord | None:
+    """The record at ``path``, or ``None`` where there is none (or only an unreadable one)."""
+    return _read(ShardRecord, path)
+
+
+def read_verified(path: Path) -> VerifiedRecord | None:
+    return _read(VerifiedRecord, path)

@@ -1,36 +1,42 @@
-"""Creating a store, growing it, writing whole shards (each followed by its completion record), publishing."""
+"""Writing to a store: whole shards, each made durable before the record that announces it.
+
+A shard that already has a record (it grew, or it is recomputed) is replaced in three durable steps: a pending
+record naming the new file's checksum, the file renamed into place, then the record (which names the file it
+replaced). A reader hashing its open file between any two steps finds it accepted by one of them
+(``FeatureStore.open_shard_file``); ``recover`` finishes or undoes a replacement cut short by a crash.
+"""
 
 from __future__ import annotations
 
 import os
-import shutil
 import uuid
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import zarr
 import zarr.codecs
 
-from featcache.errors import StoreError, StoreMismatchError
-from featcache.spec import identity_differences
+from featcache.errors import StoreError
 from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, INDEX_CHUNK, PROVENANCE_ATTR, StoreLayout
-from featcache.store.reader import FeatureStore, open_store
+from featcache.store.provenance import DatasetState, Provenance, Published, QuarantineEntry, merge_quarantine
+from featcache.store.reader import FeatureStore
 from featcache.store.records import (
     TEMP_SUFFIX,
     ShardRecord,
+    VerifiedRecord,
     checksum_file,
     fsync_path,
     write_json_atomic,
 )
 
-__all__ = ["StoreWriter", "check_identity", "clean_leftovers", "create_store", "open_existing_store", "remove_store"]
+__all__ = ["StoreWriter", "PARTIAL_SUFFIX", "build_store", "now"]
 
-STAGING_SUFFIX = ".creating"
+PARTIAL_SUFFIX = ".partial"
 
 
-def _compressors(name: str) -> Any:
+def _compressors(name: str):
     return {
         "none": None,
         "zstd": zarr.codecs.ZstdCodec(level=3),
@@ -38,20 +44,24 @@ def _compressors(name: str) -> Any:
     }[name]
 
 
-def _storage_error(action: str, path: Path, err: OSError) -> StoreError:
+def storage_error(action: str, path: Path, err: OSError) -> StoreError:
     return StoreError(f"cannot {action} {path}: {err.strerror or err}")
 
 
-def _now() -> str:
+def now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
 
-def _local(path: Path, read_only: bool = False) -> zarr.storage.LocalStore:
-    return zarr.storage.LocalStore(path, read_only=read_only)
+def _local(path: Path) -> zarr.storage.LocalStore:
+    return zarr.storage.LocalStore(path)
 
 
-def _build(path: Path, provenance: dict[str, Any], episode_index: np.ndarray, frame_index: np.ndarray) -> None:
-    layout = StoreLayout.from_dict(provenance["layout"])
+def build_store(path: Path, provenance: Provenance, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
+    """Lay out a new store's arrays at ``path`` (a fresh folder), its provenance last: a folder without it is not a
+    store. ``featcache.store.lifecycle.create_store`` builds beside the final name and renames."""
+    layout = provenance.layout
+    if len(episode_index) != layout.num_frames or len(frame_index) != len(episode_index):
+        raise StoreError("episode_index and frame_index must have one entry per frame")
     root = zarr.open_group(_local(path), mode="w", zarr_format=3)
     for camera in layout.cameras:
         group = root.create_group(camera)
@@ -71,73 +81,38 @@ def _build(path: Path, provenance: dict[str, Any], episode_index: np.ndarray, fr
                 dimension_names=("frame",),
             )  # fmt: skip
             array[:] = values
-    # Provenance last: a folder without it is not a store.
-    root.attrs[PROVENANCE_ATTR] = provenance
+    root.attrs[PROVENANCE_ATTR] = replace(provenance, store_id=uuid.uuid4().hex).to_dict()
 
 
-def check_identity(store: FeatureStore, provenance: dict[str, Any], fix: str) -> None:
-    """Refuse to add to a store made with other settings, naming each field that differs."""
-    differences = identity_differences(store.provenance, provenance)
-    if differences:
-        raise StoreMismatchError(f"store {store.path} was made with other settings ({'; '.join(differences)}); {fix}")
-
-
-def open_existing_store(path: str | Path) -> FeatureStore | None:
-    """The store at ``path``; ``None`` where nothing is there; an error where something else is."""
-    path = Path(path)
-    if not path.exists():
-        return None
-    try:
-        return open_store(path)
-    except StoreError as err:
-        raise StoreError(f"{path} exists and is not a featcache store ({err}); choose another --out") from None
-
-
-def remove_store(path: str | Path) -> None:
-    """Delete a store, refusing anything that is not one."""
-    if open_existing_store(path) is not None:
-        shutil.rmtree(path)
-
-
-def clean_leftovers(path: str | Path) -> int:
-    """Remove what a killed writer left behind: temporary files in the store, half-built stores beside it."""
-    path = Path(path)
-    leftovers = [*path.rglob(f"*{TEMP_SUFFIX}"), *path.rglob("*.partial")] if path.is_dir() else []
-    for leftover in leftovers:
-        leftover.unlink(missing_ok=True)
-    stagings = list(path.parent.glob(f".{path.name}.*{STAGING_SUFFIX}"))
-    for staging in stagings:
-        shutil.rmtree(staging, ignore_errors=True)
-    return len(leftovers) + len(stagings)
-
-
-def create_store(path: str | Path, provenance: dict[str, Any], episode_index: np.ndarray, frame_index: np.ndarray):
-    """Create a store atomically: built beside ``path``, then renamed into place."""
-    path = Path(path)
-    clean_leftovers(path)
-    if len(episode_index) != provenance["layout"]["num_frames"] or len(frame_index) != len(episode_index):
-        raise StoreError("episode_index and frame_index must have one entry per frame")
-    staging = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{STAGING_SUFFIX}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        _build(staging, provenance, episode_index, frame_index)
-        os.rename(staging, path)
-        fsync_path(path.parent)
-    except OSError as err:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise _storage_error("create store", path, err) from err
-    return StoreWriter(path)
+def _replace_into_place(temp: Path, path: Path) -> None:
+    os.replace(temp, path)
+    fsync_path(path.parent)
 
 
 class StoreWriter:
-    """Writes to an existing store. Every change is durable before the record or attribute that announces it."""
+    """Writes to an existing store. Every change is durable before the record or attribute that announces it.
+
+    Workers write their own shards with it; everything else (growth, quarantine, publication) runs in the process
+    holding the store's lock (``featcache.store.lifecycle``).
+    """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.store = open_store(self.path)
+        self.store = FeatureStore(self.path, verify_checksums=True)
+        if self.store.provenance.format_version != Provenance.__dataclass_fields__["format_version"].default:
+            raise StoreError(
+                f"store {self.path} has format version {self.store.provenance.format_version}: readable, but this "
+                "featcache writes only the current version; rebuild it (--overwrite, or featcache run --rebuild)"
+            )
         self._probe_writable()
-        self.layout = self.store.layout
-        self._arrays: dict[str, zarr.Array] = {}
+
+    @property
+    def layout(self) -> StoreLayout:
+        return self.store.layout
+
+    @property
+    def provenance(self) -> Provenance:
+        return self.store.provenance
 
     def _probe_writable(self) -> None:
         # os.access says yes to root on a read-only filesystem; only a write tells.
@@ -148,30 +123,24 @@ class StoreWriter:
         except OSError as err:
             raise StoreError(f"store {self.path} is not writable: {err.strerror or err}") from err
 
-    def _array(self, camera: str, name: str = FEATURES) -> zarr.Array:
-        key = f"{camera}/{name}"
-        if key not in self._arrays:
-            # A shard of quarantined rows only is all fill value; it must still exist to be checksummed and served.
-            self._arrays[key] = zarr.open_array(
-                _local(self.path), path=key, mode="r+", config={"write_empty_chunks": True}
-            )
-        return self._arrays[key]
-
-    def _set_provenance(self, provenance: dict[str, Any]) -> None:
+    def _set_provenance(self, provenance: Provenance) -> None:
         try:
-            zarr.open_group(_local(self.path), mode="r+").attrs[PROVENANCE_ATTR] = provenance
+            zarr.open_group(_local(self.path), mode="r+").attrs[PROVENANCE_ATTR] = provenance.to_dict()
             fsync_path(self.path / "zarr.json")
         except OSError as err:
-            raise _storage_error("update the provenance of", self.path, err) from err
-        self.store = open_store(self.path)
-        self.layout = self.store.layout
+            raise storage_error("update the provenance of", self.path, err) from err
+        self.store = FeatureStore(self.path, verify_checksums=True)
 
-    def existing_rows(self, camera: str, start: int, stop: int) -> np.ndarray:
-        """Rows ``[start, stop)`` already written, to carry into a shard that grew."""
-        return self._array(camera)[start:stop]
+    def recorded_rows(self, camera: str, shard: int, stop: int) -> np.ndarray:
+        """Rows of a recorded shard up to global frame ``stop``, from its file checked against its record: what a
+        grown shard carries over is never bytes that nobody verified."""
+        record, rows = self.store.recorded_rows(camera, shard)
+        if record.stop < stop:
+            raise StoreError(f"store {self.path}: shard {shard} of {camera} has no record covering rows up to {stop}")
+        return rows[: stop - record.start]
 
     def write_shard(
-        self, camera: str, shard: int, features: np.ndarray, quarantined: list[dict[str, Any]] = ()
+        self, camera: str, shard: int, features: np.ndarray, quarantined: list[dict] = ()
     ) -> ShardRecord:
         """Write a shard's ``[frames, Np, D]`` features, make them durable, then record the shard complete.
 
@@ -184,47 +153,103 @@ class StoreWriter:
         if features.shape != expected:
             raise StoreError(f"shard {shard} of {camera}: features shape {features.shape}, expected {expected}")
         shard_file = self.path / self.layout.shard_key(camera, shard)
+        temp = shard_file.with_name(f"{shard_file.name}.{os.getpid()}{PARTIAL_SUFFIX}")
+        data = self.store.codec(camera).encode(shard, features)
+        previous = self.store.record(camera, shard)
         try:
-            self._array(camera)[start:stop] = features.astype(self.layout.dtype, copy=False)
-            fsync_path(shard_file)
-            fsync_path(shard_file.parent)
-            checksum, nbytes = checksum_file(shard_file)
+            shard_file.parent.mkdir(parents=True, exist_ok=True)
+            with open(temp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            checksum, nbytes = checksum_file(temp)  # read back: the record vouches for what is on disk
+            record = ShardRecord(
+                camera, shard, start, stop, nbytes, checksum, now(), list(quarantined),
+                replaces={"checksum": previous.checksum, "nbytes": previous.nbytes} if previous else None,
+                store_id=self.provenance.store_id,
+            )  # fmt: skip
+            pending = self.path / self.layout.pending_record_path(camera, shard)
+            if previous is not None:
+                write_json_atomic(pending, record.to_dict())
+            _replace_into_place(temp, shard_file)
         except OSError as err:
-            raise _storage_error(f"write shard {shard} of {camera} in", self.path, err) from err
-        record = ShardRecord(camera, shard, start, stop, nbytes, checksum, _now(), list(quarantined))
+            temp.unlink(missing_ok=True)
+            raise storage_error(f"write shard {shard} of {camera} in", self.path, err) from err
         write_json_atomic(self.path / self.layout.record_path(camera, shard), record.to_dict())
+        pending.unlink(missing_ok=True)
         return record
 
-    def grow(self, provenance: dict[str, Any], episode_index: np.ndarray, frame_index: np.ndarray) -> None:
-        """Extend every array to ``provenance``'s frame count; rows already there stay as they are."""
-        old, new = self.layout.num_frames, provenance["layout"]["num_frames"]
+    def recover(self) -> None:
+        """Finish each replacement a crash cut short (its file in place: write its record), or undo it (the old file
+        still in place: drop the pending record). Run under the store's lock, before anything else writes."""
+        for camera in self.layout.cameras:
+            folder = self.path / self.layout.records_dir(camera)
+            for pending_path in folder.glob("*.next.json") if folder.is_dir() else ():
+                shard = int(pending_path.name.split(".")[0])
+                pending = self.store.pending_record(camera, shard)
+                shard_file = self.path / self.layout.shard_key(camera, shard)
+                if pending is not None and shard_file.exists() and checksum_file(shard_file) == (
+                    pending.checksum, pending.nbytes
+                ):
+                    write_json_atomic(self.path / self.layout.record_path(camera, shard), pending.to_dict())
+                pending_path.unlink()
+
+    def invalidate(self, camera: str, shard: int) -> None:
+        """Forget a shard whose bytes failed verification: readers stop serving it, the next run recomputes it."""
+        for relative in (self.layout.record_path(camera, shard), self.layout.verified_path(camera, shard)):
+            (self.path / relative).unlink(missing_ok=True)
+        fsync_path(self.path / self.layout.records_dir(camera))
+
+    def mark_verified(self, record: ShardRecord, level: str) -> None:
+        verified = VerifiedRecord(record.camera, record.shard, record.checksum, level, now())
+        write_json_atomic(self.path / self.layout.verified_path(record.camera, record.shard), verified.to_dict())
+
+    def grow(self, provenance: Provenance, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
+        """Extend every array to ``provenance``'s frame count; rows already there stay as they are. What readers
+        are served (``published``) and the quarantine are carried over."""
+        old, new = self.layout.num_frames, provenance.layout.num_frames
         if new < old:
             raise StoreError(f"store {self.path} cannot shrink from {old} to {new} frames")
         try:
             for camera in self.layout.cameras:
-                features = self._array(camera)
+                group = zarr.open_group(_local(self.path), path=camera, mode="r+")
+                features = group[FEATURES]
                 features.resize((new, *features.shape[1:]))
                 for name, values in ((EPISODE_INDEX, episode_index), (FRAME_INDEX, frame_index)):
-                    array = self._array(camera, name)
+                    array = group[name]
                     array.resize((new,))
                     array[old:new] = values[old:new]
         except OSError as err:
-            raise _storage_error("grow", self.path, err) from err
+            raise storage_error("grow", self.path, err) from err
         # The layout is announced last: a run killed before this line simply grows the store again.
-        self._set_provenance(provenance | {"published": self.store.provenance.get("published")})
+        current = self.provenance
+        self._set_provenance(
+            replace(
+                provenance,
+                store_id=current.store_id,
+                created_at=current.created_at,
+                published=current.published,
+                quarantine=current.quarantine,
+                dataset=current.dataset.grown_to(provenance.dataset),
+            )
+        )
 
-    def record_quarantine(self, quarantine: list[dict[str, Any]]) -> None:
-        self._set_provenance(self.store.provenance | {"quarantine": quarantine})
+    def set_dataset(self, dataset: DatasetState) -> None:
+        """Record where the same dataset is now (a renamed folder, another repo id): its content is unchanged."""
+        self._set_provenance(replace(self.provenance, dataset=replace(dataset, history=self.provenance.dataset.history)))
 
-    def publish(self, dataset: dict[str, Any]) -> dict[str, Any]:
+    def add_quarantine(self, entries: list[QuarantineEntry] | tuple[QuarantineEntry, ...]) -> tuple[QuarantineEntry, ...]:
+        """Merge newly quarantined episodes into the store's list; entries already there are kept."""
+        merged = merge_quarantine(self.provenance.quarantine, entries)
+        if merged != self.provenance.quarantine:
+            self._set_provenance(replace(self.provenance, quarantine=merged))
+        return merged
+
+    def publish(self) -> Published:
         """Let readers see the store as it is now. Callers publish only a complete, verified store."""
         if not self.store.layout_complete():
             raise StoreError(f"store {self.path} is not complete; it cannot be published")
-        published = {
-            "num_frames": self.layout.num_frames,
-            "num_episodes": dataset["num_episodes"],
-            "fingerprint": dataset["fingerprint"],
-            "published_at": _now(),
-        }
-        self._set_provenance(self.store.provenance | {"published": published})
+        dataset = self.provenance.dataset
+        published = Published(self.layout.num_frames, dataset.num_episodes, dataset.fingerprint, now())
+        self._set_provenance(replace(self.provenance, published=published))
         return published

@@ -34,7 +34,7 @@ class PairedSpec:
     camera: str
     view: StudentView
     action_column: str = "action"
-    verify_checksums: bool = False
+    verify_checksums: bool = True
 
 
 def _local_repo_id(root: str) -> str:

@@ -38,18 +38,18 @@ class PairedData:
 
     @property
     def preprocessing(self) -> str:
-        return str(self.store.provenance["teacher"].get("preprocessing", ""))
+        return self.store.provenance.teacher.preprocessing
 
 
 def open_paired(cache: str, root: str | None = None, camera: str | None = None,
-                verify_checksums: bool = False) -> PairedData:
+                verify_checksums: bool = True) -> PairedData:
     """Open the store at ``cache`` and its dataset (``root``, default: the one named in its provenance).
 
     Raises ``DataMismatchError`` naming what differs when the store was made from another dataset or lacks the
     camera, and ``MissingRowsError`` when the store is not complete for that camera.
     """
     store = open_store(cache, verify_checksums=verify_checksums)
-    recorded = store.provenance["dataset"]
+    recorded = store.provenance.dataset
     published = store.published
     if published is None:
         raise MissingRowsError(
@@ -57,7 +57,7 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
             "(it resumes)"
         )
     if root is None:
-        root = recorded.get("root")
+        root = recorded.root
         if not root:
             raise ConfigError(f"store {cache} names no dataset root; give --root")
         if not Path(root).is_dir():
@@ -70,19 +70,19 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
         raise DataMismatchError(f"store {cache} has no camera {camera!r}; it has {', '.join(store.cameras)}")
     source = open_source(SourceSpec(root=str(root)))
     # A dataset that grew since the store was published: train on the episodes the store covers.
-    covered = min(int(published["num_episodes"]), len(source.info.episodes))
+    covered = min(published.num_episodes, len(source.info.episodes))
     info = replace(
         source.info,
         episodes=source.info.episodes[:covered],
         episode_fingerprints=source.info.episode_fingerprints[:covered],
     )
     differences = []
-    if published.get("fingerprint") != info.fingerprint:
-        differences.append(f"fingerprint: store {published.get('fingerprint')}, dataset {info.fingerprint}")
+    if published.fingerprint != info.fingerprint:
+        differences.append(f"fingerprint: store {published.fingerprint}, dataset {info.fingerprint}")
     if store.num_frames != info.num_frames:
         differences.append(f"frames: store {store.num_frames}, dataset {info.num_frames}")
-    if int(published["num_episodes"]) != len(info.episodes):
-        differences.append(f"episodes: store {published['num_episodes']}, dataset {len(info.episodes)}")
+    if published.num_episodes != len(info.episodes):
+        differences.append(f"episodes: store {published.num_episodes}, dataset {len(info.episodes)}")
     if camera not in info.cameras:
         differences.append(f"camera {camera!r}: in the store, not in the dataset (it has {', '.join(info.cameras)})")
     if differences:
@@ -90,7 +90,7 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
             f"store {cache} was not made from the dataset at {root} ({'; '.join(differences)}); "
             "extract a store from this dataset, or give the --root it was made from"
         )
-    grid = tuple(int(g) for g in store.provenance["teacher"]["grid"])
+    grid = store.provenance.teacher.grid
     if grid[0] * grid[1] != store.layout.num_patches:
         raise DataMismatchError(
             f"store {cache}: teacher grid {grid[0]}x{grid[1]} does not match its {store.layout.num_patches} patches"
@@ -108,7 +108,7 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
         grid=(grid[0], grid[1]),
         feature_dim=store.layout.feature_dim,
         frame_shape=source.frame_shape(camera),
-        quarantined=frozenset(q["episode"] for q in store.quarantine if q["camera"] == camera),
+        quarantined=frozenset(q.episode for q in store.quarantine if q.camera == camera),
     )
 
 

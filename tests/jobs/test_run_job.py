@@ -15,8 +15,9 @@ from click.testing import CliRunner
 
 from featcache.cli import main
 from featcache.errors import BadInputError, LockHeldError
-from featcache.jobs import StoreLock, load_job_spec, lock_path, run_job
-from featcache.sources.sample import append_sample_episodes, write_sample_dataset
+from featcache.jobs import load_job_spec, run_job
+from featcache.store import StoreLock, lock_path, unverified_shards
+from featcache.sample import append_sample_episodes, write_sample_dataset
 from featcache.store import open_store
 
 REPO = Path(__file__).resolve().parents[2]
@@ -49,7 +50,7 @@ def test_the_shipped_specs_parse(monkeypatch):
     for name in ("FEATCACHE_SAMPLE_DIR", "FEATCACHE_DATA", "VGGT_WEIGHTS", "DASK_SCHEDULER"):
         monkeypatch.setenv(name, "/data")
     for spec in ("sample", "bridge", "libero"):
-        assert load_job_spec(REPO / "pipelines" / f"{spec}.toml").store.path.startswith("/data")
+        assert load_job_spec(REPO / "pipelines" / f"{spec}.toml").store.startswith("/data")
 
 
 def test_a_spec_with_an_unset_variable_or_unknown_key_is_named(tmp_path, monkeypatch):
@@ -75,7 +76,7 @@ def test_a_second_run_is_a_no_op(sample_dir):
 def test_added_episodes_are_appended_and_old_rows_stay_byte_identical(sample_dir):
     spec = load_job_spec(spec_file(sample_dir))
     run_job(spec)
-    store_path = Path(spec.store.path)
+    store_path = Path(spec.store)
     old = {c: open_store(store_path).targets(c, range(14)).tobytes() for c in CAMERAS}
     untouched_shard = (store_path / "observation.images.top/features/c/1/0/0").read_bytes()
     append_sample_episodes(sample_dir / "dataset", [4, 3], seed=5)
@@ -87,8 +88,7 @@ def test_added_episodes_are_appended_and_old_rows_stay_byte_identical(sample_dir
     assert store.num_frames == 21 and store.is_complete
     assert {c: store.targets(c, range(14)).tobytes() for c in CAMERAS} == old
     assert (store_path / "observation.images.top/features/c/1/0/0").read_bytes() == untouched_shard
-    history = store.provenance["dataset"]["history"]
-    assert [h["num_episodes"] for h in history] == [3]
+    assert [h.num_episodes for h in store.provenance.dataset.history] == [3]
     assert store.episode_index().tolist()[14:] == [3, 3, 3, 3, 4, 4, 4]
 
 
@@ -104,27 +104,37 @@ def test_changed_old_episodes_are_refused_unless_rebuild(sample_dir):
     assert rebuilt.exit_code == 0, rebuilt.output
 
 
+def hold_lock(store: str) -> subprocess.Popen:
+    """Another process that holds the store's lock until killed."""
+    holder = subprocess.Popen(
+        [sys.executable, "-c", f"import sys, time; from featcache.store import StoreLock; StoreLock({store!r}).acquire(); "
+         "print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
 def test_a_concurrent_run_is_refused_with_the_lock_code(sample_dir):
     path = spec_file(sample_dir)
-    store = load_job_spec(path).store.path
+    store = load_job_spec(path).store
     summary = sample_dir / "summary.json"
-    with StoreLock(store):
+    holder = hold_lock(store)
+    try:
         result = invoke("run", str(path), "--summary", str(summary))
+    finally:
+        holder.kill()
+        holder.wait()
     assert result.exit_code == 75
-    assert f"being updated by another job: pid {os.getpid()}" in result.output
-    assert json.loads(summary.read_text())["status"] == "error"
+    assert f"being written by another process: pid {holder.pid}" in result.output
+    assert json.loads(summary.read_text())["status"] == "lock-held"
     assert not Path(store).exists()
 
 
 def test_a_lock_held_by_another_live_process_is_refused(sample_dir):
     store = str(sample_dir / "store.zarr")
-    holder = subprocess.Popen(
-        [sys.executable, "-c", f"import sys, time; from featcache.jobs import StoreLock; StoreLock({store!r}).acquire(); "
-         "print('held', flush=True); time.sleep(60)"],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    holder = hold_lock(store)
     try:
-        assert holder.stdout.readline().strip() == "held"
         with pytest.raises(LockHeldError, match=f"pid {holder.pid}"):
             StoreLock(store).acquire()
     finally:
@@ -136,7 +146,7 @@ def test_a_lock_held_by_another_live_process_is_refused(sample_dir):
 
 def test_a_stale_lock_file_is_taken_over(sample_dir):
     path = spec_file(sample_dir)
-    store = load_job_spec(path).store.path
+    store = load_job_spec(path).store
     lock_path(store).write_text(json.dumps({"pid": 999999, "host": "gone", "since": "2026-01-01T00:00:00+00:00"}))
     result = run_job(load_job_spec(path))
     assert result.status == "updated" and result.took_over_lock_of["pid"] == 999999
@@ -144,11 +154,11 @@ def test_a_stale_lock_file_is_taken_over(sample_dir):
 
 
 def test_a_reader_during_an_update_sees_the_old_published_state(sample_dir, monkeypatch):
-    import featcache.runner.run as run_module
+    import featcache.runner.executors as run_module
 
     spec = load_job_spec(spec_file(sample_dir))
     run_job(spec)
-    before = open_store(spec.store.path)
+    before = open_store(spec.store)
     old_rows = before.targets("observation.images.top", range(14))
     append_sample_episodes(sample_dir / "dataset", [4], seed=6)
     seen = []
@@ -156,7 +166,7 @@ def test_a_reader_during_an_update_sees_the_old_published_state(sample_dir, monk
 
     def run_unit_and_look(job, unit):
         receipt = real_run_unit(job, unit)
-        during = open_store(spec.store.path)
+        during = open_store(spec.store)
         seen.append(during.num_frames)
         np.testing.assert_array_equal(during.targets("observation.images.top", range(14)), old_rows)
         with pytest.raises(KeyError, match="beyond the 14 published"):
@@ -167,7 +177,7 @@ def test_a_reader_during_an_update_sees_the_old_published_state(sample_dir, monk
     run_job(spec)
     assert seen and set(seen) == {14}
     assert before.num_frames == 14  # a reader opened before keeps its snapshot
-    assert open_store(spec.store.path).num_frames == 18
+    assert open_store(spec.store).num_frames == 18
 
 
 def test_training_pairs_the_published_part_of_a_dataset_that_grew_since(sample_dir):
@@ -176,5 +186,70 @@ def test_training_pairs_the_published_part_of_a_dataset_that_grew_since(sample_d
     spec = load_job_spec(spec_file(sample_dir))
     run_job(spec)
     append_sample_episodes(sample_dir / "dataset", [4], seed=5)
-    paired = open_paired(spec.store.path, root=str(sample_dir / "dataset"))
+    paired = open_paired(spec.store, root=str(sample_dir / "dataset"))
     assert len(paired.info.episodes) == 3 and paired.info.num_frames == 14
+
+
+def test_shards_written_by_a_killed_run_are_verified_before_publishing(sample_dir):
+    """A run killed after its extract and before verification; a shard then damaged on disk: the next run, which
+    computes nothing new, verifies every unverified shard, recomputes the damaged one, and publishes only then."""
+    from dataclasses import replace
+
+    from featcache.runner import extract
+
+    spec = load_job_spec(spec_file(sample_dir))
+    extract(spec.source.resolve(), spec.teacher.resolve(), replace(spec.extract, publish=False))  # then killed
+    store = open_store(spec.store)
+    assert store.published is None and store.layout_complete()
+    shard_file = Path(spec.store) / store.layout.shard_key("observation.images.wrist", 1)
+    data = bytearray(shard_file.read_bytes())
+    data[100] ^= 0x01
+    shard_file.write_bytes(bytes(data))
+    result = run_job(spec)
+    assert result.status == "updated" and result.recomputed_damaged == {"observation.images.wrist": [1]}
+    assert result.extract["shards_done"] == 1 and result.published["num_frames"] == 14
+    published = open_store(spec.store)
+    assert unverified_shards(published, "recompute") == {c: [] for c in CAMERAS}
+    assert published.targets("observation.images.wrist", range(14)).shape == (14, 16, 128)
+    assert run_job(spec).status == "up-to-date"
+
+
+@pytest.mark.parametrize(("old", "new", "field"), [
+    ("grid = [4, 4]", "grid = [2, 2]", "teacher.grid"),
+    ("frames_per_shard = 4", "frames_per_shard = 5", "layout.frames_per_shard"),
+    ('name = "vggt-tiny"\nrandom_init = true', 'name = "vggt-tiny"\nrandom_init = true\nseed = 3', "teacher.random_init_seed"),
+])  # fmt: skip
+def test_a_changed_teacher_or_layout_is_refused_naming_the_field_unless_rebuild(sample_dir, old, new, field):
+    assert invoke("run", str(spec_file(sample_dir))).exit_code == 0
+    changed = spec_file(sample_dir, **{old: new})
+    refused = invoke("run", str(changed))
+    assert refused.exit_code == 2 and field in refused.output and "--rebuild" in refused.output, refused.output
+    assert '"status": "bad-input"' in refused.output
+    rebuilt = invoke("run", str(changed), "--rebuild")
+    assert rebuilt.exit_code == 0, rebuilt.output
+    assert invoke("run", str(changed)).exit_code == 0
+
+
+def test_a_rebuild_keeps_the_published_store_until_the_new_one_is_verified(sample_dir, monkeypatch):
+    import featcache.runner.executors as executors
+
+    spec = load_job_spec(spec_file(sample_dir))
+    run_job(spec)
+    old_rows = open_store(spec.store).targets("observation.images.top", range(14))
+    real, calls = executors.run_unit, []
+
+    def look_then_fail(job, unit):
+        calls.append(unit)
+        np.testing.assert_array_equal(open_store(spec.store).targets("observation.images.top", range(14)), old_rows)
+        if len(calls) == 3:
+            raise RuntimeError("the node went away")
+        return real(job, unit)
+
+    monkeypatch.setattr(executors, "run_unit", look_then_fail)
+    with pytest.raises(Exception, match="the node went away"):
+        run_job(spec, rebuild=True)
+    monkeypatch.undo()
+    np.testing.assert_array_equal(open_store(spec.store).targets("observation.images.top", range(14)), old_rows)
+    result = run_job(spec, rebuild=True)  # resumes the replacement, verifies it, swaps it in
+    assert result.status == "updated" and result.extract["shards_skipped"] == 2
+    assert open_store(spec.store).is_complete

@@ -30,7 +30,7 @@ def run_extract(dataset: Path, teacher, out: Path, **options):
 
 def stop_after(monkeypatch, shards: int) -> None:
     """Make in-process runs stop (as if interrupted) after ``shards`` shards."""
-    import featcache.runner.run as run_module
+    import featcache.runner.executors as run_module
 
     real, done = run_module.run_unit, []
 
@@ -73,4 +73,6 @@ def assert_records_match_bytes(store_path: Path) -> None:
 
 def leftovers(store_path: Path) -> list[Path]:
     inside = [*store_path.rglob("*.partial"), *store_path.rglob("*.tmp")] if store_path.exists() else []
-    return inside + list(store_path.parent.glob(f".{store_path.name}.*.creating"))
+    return inside + list(store_path.parent.glob(f".{store_path.name}.*.creating")) + list(
+        store_path.rglob("*.next.json") if store_path.exists() else []
+    )

@@ -187,7 +187,7 @@ def test_skip_episode_quarantines_and_publishes_the_rest(dataset, tmp_path):
     summary = json.loads(summary_path.read_text())
     assert [(q["camera"], q["episode"]) for q in summary["quarantined"]] == [(WRIST, 2)]
     store = open_store(out)
-    assert store.is_complete and [q["episode"] for q in store.quarantine] == [2]
+    assert store.is_complete and [q.episode for q in store.quarantine] == [2]
     with pytest.raises(KeyError, match="episode 2 is quarantined"):
         store.targets(WRIST, [9])  # episode 2 holds frames 8..14
     assert store.targets(WRIST, [7, 15]).shape == (2, 16, 128)

@@ -35,7 +35,7 @@ def extract_command(dataset: Path, out: Path) -> list[str]:
 
 
 def records(out: Path) -> int:
-    return len(list(out.glob("_featcache/shards/*/*.json"))) if out.exists() else 0
+    return len([p for p in out.glob("*/features/_records/*.json") if ".next." not in p.name]) if out.exists() else 0
 
 
 def wait_for(condition, process: subprocess.Popen, timeout: float = 60.0) -> bool:

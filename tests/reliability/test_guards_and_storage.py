@@ -38,15 +38,17 @@ def test_non_finite_teacher_output_is_never_stored(monkeypatch, dataset, tiny_te
 
 
 def test_injected_enospc_is_a_clear_error_and_records_nothing(monkeypatch, dataset, tiny_teacher, tmp_path):
-    import zarr.storage._local as zarr_local
+    import featcache.store.writer as writer
 
     out = partial_store(monkeypatch, dataset, tiny_teacher, tmp_path / "s.zarr", shards=2)
     before = written_state(out)
 
-    def disk_full(path, value, exclusive=False):
-        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+    def disk_full(path, mode="r", *args, **kwargs):
+        if "w" in mode:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return open(path, mode, *args, **kwargs)
 
-    monkeypatch.setattr(zarr_local, "_put", disk_full)
+    monkeypatch.setattr(writer, "open", disk_full, raising=False)  # the shard writer's files only
     with pytest.raises(ExtractFailed, match="cannot write shard 2 of observation.images.top in .*: No space left on device"):
         run_extract(dataset, tiny_teacher, out)
     monkeypatch.undo()
@@ -89,9 +91,9 @@ def test_a_read_only_store_is_a_clear_error(dataset, tiny_teacher, tmp_path):
     try:
         out = where / "s.zarr"
         run_extract(dataset, tiny_teacher, out)
-        shutil.rmtree(out / "_featcache" / "shards" / "observation.images.top")  # as if unfinished
+        shutil.rmtree(out / "observation.images.top" / "features" / "_records")  # as if unfinished
         subprocess.run(["mount", "-o", "remount,ro", str(where)], check=True)
-        with pytest.raises(StoreError, match=f"store {out} is not writable: Read-only file system"):
+        with pytest.raises(StoreError, match=f"store {out} is not writable: .*Read-only file system"):
             run_extract(dataset, tiny_teacher, out)
     finally:
         subprocess.run(["umount", "-l", str(where)], check=False)

@@ -55,15 +55,15 @@ def test_every_row_is_the_teacher_on_that_frame_decoded_independently(sample_dat
 
 def test_provenance_records_teacher_dataset_and_layout(reference_store, tiny_teacher):
     provenance = open_store(reference_store).provenance
-    assert provenance["format_version"] == 1
-    assert provenance["teacher"]["name"] == "vggt-tiny"
-    assert provenance["teacher"]["real_teacher"] is False and provenance["teacher"]["random_init_seed"] == 1
-    assert provenance["teacher"]["grid"] == [4, 4] and provenance["teacher"]["layer"] == -1
-    assert provenance["dataset"]["fingerprint"].startswith("sha256:")
-    assert provenance["dataset"]["num_frames"] == 19
-    assert provenance["cameras"] == list(CAMERAS)
-    assert {"featcache", "torch", "zarr", "lerobot"} <= set(provenance["software"])
-    assert "created_at" in provenance and provenance["dtype"] == "float16"
+    assert provenance.format_version == 2 and len(provenance.store_id) == 32
+    assert provenance.teacher.name == "vggt-tiny"
+    assert provenance.teacher.real_teacher is False and provenance.teacher.random_init_seed == 1
+    assert provenance.teacher.grid == (4, 4) and provenance.teacher.layer == -1
+    assert provenance.dataset.fingerprint.startswith("sha256:")
+    assert provenance.dataset.num_frames == 19
+    assert provenance.cameras == CAMERAS
+    assert {"featcache", "torch", "zarr", "lerobot"} <= set(provenance.software)
+    assert provenance.created_at and provenance.layout.dtype == "float16"
 
 
 def test_a_rerun_computes_nothing(reference_store, sample_dataset, tiny_teacher):
@@ -74,7 +74,7 @@ def test_a_rerun_computes_nothing(reference_store, sample_dataset, tiny_teacher)
 
 
 def test_a_stopped_run_resumes_to_the_same_arrays(reference_store, sample_dataset, tiny_teacher, tmp_path, monkeypatch):
-    import featcache.runner.run as run_module
+    import featcache.runner.executors as run_module
 
     real_run_unit, calls = run_module.run_unit, []
 
@@ -109,7 +109,7 @@ def test_another_teacher_setting_is_refused_naming_the_field(reference_store, sa
 
 
 def test_another_dataset_is_refused_naming_the_field(reference_store, tmp_path, tiny_teacher):
-    from featcache.sources.sample import write_sample_dataset
+    from featcache.sample import write_sample_dataset
 
     other = write_sample_dataset(tmp_path / "sample", lengths=[5, 3, 7, 4], image_size=(64, 80), seed=9,
                                  cameras={"observation.images.top": "video", "observation.images.wrist": "image"})
@@ -125,3 +125,89 @@ def test_summary_file_is_written(sample_dataset, tiny_teacher, tmp_path):
     written = json.loads(summary_path.read_text())
     assert written["frames"] == 38 and written["shards_done"] == 10 and written["shards_failed"] == 0
     assert written["frames_per_second"] > 0 and written["complete"] is True
+
+
+def stop_after(monkeypatch, shards: int, error: BaseException = KeyboardInterrupt()) -> None:
+    import featcache.runner.executors as executors
+
+    real, done = executors.run_unit, []
+
+    def run_unit(job, unit):
+        if len(done) == shards:
+            raise error
+        done.append(unit)
+        return real(job, unit)
+
+    monkeypatch.setattr(executors, "run_unit", run_unit)
+
+
+def test_overwrite_builds_beside_the_store_and_swaps_it_in(reference_store, sample_dataset, tmp_path, monkeypatch):
+    import shutil
+
+    from featcache.store import rebuild_path
+
+    out = Path(shutil.copytree(reference_store, tmp_path / "s.zarr"))
+    before = shard_bytes(out)
+    other = resolve_teacher("vggt-tiny", random_init=True, seed=1, grid=(4, 4), layer=0)
+    stop_after(monkeypatch, 4)
+    with pytest.raises(KeyboardInterrupt):
+        run(sample_dataset, other, out, overwrite=True)
+    monkeypatch.undo()
+    # Cut short: readers still have the old store, whole and published; the replacement waits beside it.
+    assert shard_bytes(out) == before and open_store(out).is_complete
+    assert open_store(rebuild_path(out)).completeness().shards_done == 4
+    summary = run(sample_dataset, other, out, overwrite=True)
+    assert (summary.shards_done, summary.shards_skipped) == (6, 4) and summary.published
+    assert open_store(out).provenance.teacher.layer == 0 and not rebuild_path(out).exists()
+    assert open_store(out).targets(CAMERAS[0], [3]).shape == (1, 16, 128)
+
+
+def test_any_error_in_process_is_a_failed_shard_with_a_summary(sample_dataset, tiny_teacher, tmp_path, monkeypatch):
+    import json
+
+    from featcache.runner import ExtractFailed
+
+    stop_after(monkeypatch, 2, RuntimeError("CUDA out of memory. Tried to allocate 2.00 GiB"))
+    summary_path = tmp_path / "summary.json"
+    with pytest.raises(ExtractFailed, match="RuntimeError: CUDA out of memory") as failed:
+        run(sample_dataset, tiny_teacher, tmp_path / "s.zarr", summary_path=str(summary_path))
+    assert failed.value.exit_code == 3
+    written = json.loads(summary_path.read_text())
+    assert written["shards_done"] == 2 and written["shards_failed"] == 1 and not written["published"]
+
+
+def test_a_renamed_dataset_folder_is_the_same_dataset(reference_store, sample_dataset, tiny_teacher, tmp_path):
+    import shutil
+
+    out = Path(shutil.copytree(reference_store, tmp_path / "s.zarr"))
+    moved = Path(shutil.copytree(sample_dataset, tmp_path / "renamed-folder"))
+    summary = run(moved, tiny_teacher, out)
+    assert summary.shards_done == 0
+    dataset = open_store(out).provenance.dataset
+    assert dataset.root == str(moved) and dataset.repo_id == "local/renamed-folder"
+
+
+def test_a_second_writer_is_refused_and_touches_nothing(reference_store, sample_dataset, tiny_teacher, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    from featcache.errors import LockHeldError
+
+    out = Path(shutil.copytree(reference_store, tmp_path / "s.zarr"))
+    busy = out / "observation.images.top" / "features" / "c" / "0" / "0" / "0.4242.partial"
+    busy.write_bytes(b"another writer's shard, half written")
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from featcache.store import StoreLock; "
+         f"lock = StoreLock({str(out)!r}).acquire(); print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(LockHeldError, match=f"pid {holder.pid} on ") as refused:
+            run(sample_dataset, tiny_teacher, out, overwrite=True)
+        assert refused.value.exit_code == 75
+    finally:
+        holder.kill()
+        holder.wait()
+    assert busy.exists() and shard_bytes(out) != {}

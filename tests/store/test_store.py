@@ -1,35 +1,44 @@
-"""The store's contract: whole shards with completion records, and a reader that never serves unwritten rows."""
+"""The store's contract: whole shards with completion records, and a reader that never serves a wrong, unverified
+or unwritten row."""
 
 from __future__ import annotations
 
 import json
+import shutil
+import warnings
 
 import numpy as np
 import pytest
+import zarr
 
+import featcache.store.writer as writer_module
 from featcache.errors import MissingRowsError, StoreError, StoreMismatchError
-from featcache.store import StoreLayout, check_identity, create_store, open_store, remove_store
-from featcache.store.layout import FORMAT_NAME, FORMAT_VERSION
+from featcache.store import (
+    DatasetState,
+    Provenance,
+    StoreLayout,
+    StoreLock,
+    TeacherIdentity,
+    create_store,
+    open_existing_store,
+    open_store,
+    prepare_store,
+    swap_in,
+)
+from featcache.store.layout import PROVENANCE_ATTR, rebuild_path
 
 LAYOUT = StoreLayout(cameras=("cam.top", "cam.wrist"), num_frames=10, num_patches=4, feature_dim=6, frames_per_shard=4)
 
 
-def provenance(**teacher) -> dict:
-    return {
-        "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
-        "teacher": {"name": "t", "layer": -1} | teacher,
-        "dataset": {"repo_id": "r", "fingerprint": "f"},
-        "layout": LAYOUT.to_dict(),
-    }
+def provenance(layout: StoreLayout = LAYOUT, episodes: int = 1, **teacher) -> Provenance:
+    identity = {"name": "t", "config": {}, "layer": -1, "grid": (2, 2), "window": 1, "preprocessing": "p"} | teacher
+    dataset = DatasetState("r", "/data/r", None, "v3.0", 10.0, episodes, layout.num_frames, f"f{episodes}")
+    return Provenance(TeacherIdentity(**identity), dataset, layout, {}, "now")
 
 
 def rows(start: int, stop: int) -> np.ndarray:
     """Rows that encode their own frame index."""
     return np.broadcast_to(np.arange(start, stop, dtype=np.float16)[:, None, None], (stop - start, 4, 6)).copy()
-
-
-DATASET = {"num_episodes": 1, "fingerprint": "f"}
 
 
 @pytest.fixture
@@ -40,6 +49,19 @@ def writer(tmp_path):
 def write_all(writer, camera: str) -> None:
     for shard in range(LAYOUT.num_shards):
         writer.write_shard(camera, shard, rows(*LAYOUT.shard_range(shard)))
+
+
+def published(writer):
+    write_all(writer, "cam.top")
+    write_all(writer, "cam.wrist")
+    writer.publish()
+    return writer
+
+
+def flip(path, position: int) -> None:
+    data = bytearray(path.read_bytes())
+    data[position] ^= 0x01
+    path.write_bytes(bytes(data))
 
 
 def test_layout_shards_cover_every_frame_once():
@@ -57,18 +79,27 @@ def test_arrays_are_typed_named_and_filled_with_nan(writer):
     assert store.frame_index().tolist() == list(range(10))
 
 
+def test_zarr_tools_see_only_cameras_and_arrays(writer):
+    published(writer)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # zarr warns "Object at … is not recognized" for foreign folders
+        members = dict(zarr.open_group(writer.path, mode="r").members(max_depth=None))
+    assert sorted(members) == sorted(
+        f"{c}{a}" for c in LAYOUT.cameras for a in ("", "/features", "/episode_index", "/frame_index")
+    )
+    np.testing.assert_array_equal(members["cam.top/features"][5], rows(5, 6)[0])
+
+
 def test_nothing_is_served_before_the_store_is_published(writer):
     write_all(writer, "cam.top")
     with pytest.raises(MissingRowsError, match="beyond the 0 published yet"):
         open_store(writer.path).targets("cam.top", [0])
     with pytest.raises(StoreError, match="not complete; it cannot be published"):
-        writer.publish(DATASET)
+        writer.publish()
 
 
 def test_published_rows_are_served_and_unwritten_rows_raise(writer):
-    write_all(writer, "cam.top")
-    write_all(writer, "cam.wrist")
-    writer.publish(DATASET)
+    published(writer)
     (writer.path / LAYOUT.record_path("cam.wrist", 1)).unlink()  # as if that shard were never written
     store = open_store(writer.path)
     got = store.targets("cam.top", [9, 0, 3, 3])
@@ -92,19 +123,25 @@ def test_record_holds_the_checksum_of_the_shard_bytes(writer):
     on_disk = json.loads((writer.path / LAYOUT.record_path("cam.top", 1)).read_text())
     assert on_disk["checksum"] == record.checksum and record.checksum.startswith("sha256:")
     assert on_disk["nbytes"] == (writer.path / LAYOUT.shard_key("cam.top", 1)).stat().st_size
+    assert on_disk["store_id"] == open_store(writer.path).provenance.store_id
 
 
-def test_a_reader_that_checks_finds_a_corrupted_shard(writer):
-    write_all(writer, "cam.top")
-    write_all(writer, "cam.wrist")
-    writer.publish(DATASET)
-    shard_file = writer.path / LAYOUT.shard_key("cam.top", 0)
-    data = bytearray(shard_file.read_bytes())
-    data[10] ^= 0xFF
-    shard_file.write_bytes(bytes(data))
-    assert open_store(writer.path).targets("cam.top", [1]).shape == (1, 4, 6)  # not asked to check
+def test_a_reader_checks_checksums_by_default(writer):
+    published(writer)
+    flip(writer.path / LAYOUT.shard_key("cam.top", 0), 10)
     with pytest.raises(StoreError, match="shard 0 of cam.top .* fails its checksum"):
-        open_store(writer.path, verify_checksums=True).targets("cam.top", [1])
+        open_store(writer.path).targets("cam.top", [1])
+    assert open_store(writer.path, verify_checksums=False).targets("cam.top", [1]).shape == (1, 4, 6)
+    assert open_store(writer.path).targets("cam.top", [5])[0, 0, 0] == 5  # other shards are served
+
+
+def test_one_flipped_bit_in_a_shard_index_is_refused_even_without_checksums(writer):
+    published(writer)
+    shard_file = writer.path / LAYOUT.shard_key("cam.top", 1)
+    size = shard_file.stat().st_size
+    flip(shard_file, size - 4 - 16 * 3)  # inside the (offset, nbytes) entry of row 1 of the shard
+    with pytest.raises(StoreError, match="chunk index fails its CRC32C"):
+        open_store(writer.path, verify_checksums=False).targets("cam.top", [4])
 
 
 def test_wrong_shape_is_refused(writer):
@@ -112,57 +149,132 @@ def test_wrong_shape_is_refused(writer):
         writer.write_shard("cam.top", 0, rows(0, 3))
 
 
-def test_other_settings_are_refused_naming_the_field(writer):
-    with pytest.raises(StoreMismatchError, match=r"teacher\.layer: store has -1, asked for 0\); use another"):
-        check_identity(open_store(writer.path), provenance(layer=0), "use another")
-    check_identity(open_store(writer.path), provenance(), "never raised")
+def test_identity_differences_name_the_field():
+    assert provenance().identity_differences(provenance(layer=0)) == ["teacher.layer: store has -1, asked for 0"]
+    renamed = provenance()
+    renamed = Provenance(renamed.teacher, DatasetState("other", "/moved", None, "v3.0", 10.0, 1, 10, "f1"),
+                         LAYOUT, {}, "later")  # fmt: skip
+    assert provenance().identity_differences(renamed) == []  # the folder's name is not the content
 
 
-def test_a_folder_that_is_not_a_store_is_never_removed(tmp_path):
+def test_writers_must_hold_the_lock(writer, tmp_path):
+    with pytest.raises(StoreError, match="writers must hold its lock"):
+        prepare_store(writer.path, provenance(), (np.zeros(10, np.int64), np.arange(10)), lambda n: f"f{n}")
+
+
+def test_a_folder_that_is_not_a_store_is_never_replaced(tmp_path):
     folder = tmp_path / "precious"
     folder.mkdir()
     (folder / "data.txt").write_text("keep me")
-    with pytest.raises(StoreError, match="is not a featcache store"):
-        remove_store(folder)
+    with StoreLock(folder), pytest.raises(StoreMismatchError, match="is not a featcache store"):
+        prepare_store(folder, provenance(), (np.zeros(10, np.int64), np.arange(10)), lambda n: f"f{n}", rebuild=True)
     assert (folder / "data.txt").read_text() == "keep me"
 
 
-def test_growing_keeps_rows_and_leaves_the_last_shard_to_finish(writer):
-    write_all(writer, "cam.top")
-    write_all(writer, "cam.wrist")
-    writer.publish(DATASET)
+def test_growing_keeps_rows_quarantine_and_published_state(writer):
+    from featcache.store import QuarantineEntry
+
+    published(writer)
+    writer.add_quarantine([QuarantineEntry("cam.top", 0, "bad video")])
     before = (writer.path / LAYOUT.shard_key("cam.top", 1)).read_bytes()
-    grown = provenance() | {"layout": LAYOUT.to_dict() | {"num_frames": 13}}
+    grown = provenance(StoreLayout(**(LAYOUT.to_dict() | {"cameras": LAYOUT.cameras, "num_frames": 13})), episodes=2)
     writer.grow(grown, np.zeros(13, np.int64), np.arange(13))
-    store = open_store(writer.path)
+    store = open_store(writer.path, verify_checksums=False)
     assert store.num_frames == 10 and store.layout.num_frames == 13  # readers still see the published 10
     assert store.frame_index().tolist()[10:] == [10, 11, 12]
     assert sorted(store.complete_records("cam.top")) == [0, 1]  # shard 2 now spans [8, 12)
-    assert store.targets("cam.top", [9])[0, 0, 0] == 9
+    assert store.quarantine == (QuarantineEntry("cam.top", 0, "bad video"),)
+    assert [h.num_episodes for h in store.provenance.dataset.history] == [1]
+    assert store.targets("cam.wrist", [9])[0, 0, 0] == 9
     assert (writer.path / LAYOUT.shard_key("cam.top", 1)).read_bytes() == before
+
+
+def test_a_replaced_shard_stays_readable_through_every_step(writer, monkeypatch):
+    """A grown shard's new file replaces the old under a pending record; a crash between the rename and the record
+    leaves a file a checking reader accepts, and ``recover`` finishes the replacement."""
+    published(writer)
+    old_reader = open_store(writer.path)
+    assert old_reader.targets("cam.top", [8])[0, 0, 0] == 8  # its file is open from here on
+    real = writer_module.write_json_atomic
+
+    def crash_on_the_record(path, data):
+        if path.name == "00000002.json":
+            raise KeyboardInterrupt  # the process dies here
+        return real(path, data)
+
+    monkeypatch.setattr(writer_module, "write_json_atomic", crash_on_the_record)
+    with pytest.raises(KeyboardInterrupt):
+        writer.write_shard("cam.top", 2, rows(8, 10) + 0)  # same published rows, a new file
+    monkeypatch.undo()
+    assert (writer.path / LAYOUT.pending_record_path("cam.top", 2)).exists()
+    assert open_store(writer.path).targets("cam.top", [9])[0, 0, 0] == 9  # new file, accepted by the pending record
+    assert old_reader.targets("cam.top", [9])[0, 0, 0] == 9  # the file it verified, still open
+    writer.recover()
+    assert not (writer.path / LAYOUT.pending_record_path("cam.top", 2)).exists()
+    open_store(writer.path).verify_shard("cam.top", 2)
+
+
+def test_a_store_replaced_under_a_reader_is_refused_not_mixed(writer, tmp_path):
+    published(writer)
+    reader = open_store(writer.path)
+    reader.targets("cam.top", [0])
+    other = published(create_store(tmp_path / "other.zarr", provenance(), np.zeros(10, np.int64), np.arange(10)))
+    with StoreLock(writer.path):
+        swap_in(other.path, writer.path)
+    assert reader.targets("cam.top", [1])[0, 0, 0] == 1  # a shard it had open: the old store's bytes
+    with pytest.raises(StoreError, match="was replaced since it was opened; open it again"):
+        reader.targets("cam.top", [5])
+    assert open_store(writer.path).provenance.store_id == other.provenance.store_id
+
+
+def test_format_version_1_stores_are_read_but_not_written(writer):
+    published(writer)
+    root = zarr.open_group(writer.path, mode="r+")
+    v1 = dict(root.attrs[PROVENANCE_ATTR]) | {"format_version": 1}
+    del v1["store_id"]
+    for camera in LAYOUT.cameras:
+        for record in (writer.path / LAYOUT.records_dir(camera)).glob("*.json"):
+            data = json.loads(record.read_text())
+            del data["store_id"], data["replaces"]
+            target = writer.path / LAYOUT.record_path(camera, data["shard"], version=1)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text(json.dumps(data))
+        shutil.rmtree(writer.path / LAYOUT.records_dir(camera))
+    root.attrs[PROVENANCE_ATTR] = v1
+    store = open_store(writer.path)
+    assert store.provenance.format_version == 1 and store.targets("cam.wrist", [7])[0, 0, 0] == 7
+    with pytest.raises(StoreError, match="format version 1: readable, but this featcache writes only"):
+        writer_module.StoreWriter(writer.path)
 
 
 def test_open_store_refuses_other_folders(tmp_path):
     with pytest.raises(StoreError, match="not a Zarr v3 store"):
         open_store(tmp_path)
+    assert open_existing_store(tmp_path / "nothing") is None
 
 
 @pytest.mark.parametrize("compressor", ["none", "zstd", "blosc"])
 def test_direct_and_zarr_reads_agree_for_every_codec(tmp_path, compressor):
     layout = StoreLayout(cameras=("cam.top",), num_frames=10, num_patches=4, feature_dim=6, frames_per_shard=4,
-                         compressor=compressor)
-    prov = provenance() | {"layout": layout.to_dict()}
-    writer = create_store(tmp_path / "s.zarr", prov, np.zeros(10, np.int64), np.arange(10))
+                         compressor=compressor)  # fmt: skip
+    writer = create_store(tmp_path / "s.zarr", provenance(layout), np.zeros(10, np.int64), np.arange(10))
     values = np.random.default_rng(0).standard_normal((10, 4, 6)).astype(np.float16)
     for shard in range(layout.num_shards):
         writer.write_shard("cam.top", shard, values[slice(*layout.shard_range(shard))])
-    writer.publish(DATASET)
+    writer.publish()
     store = open_store(writer.path)
-    rows = [9, 0, 5, 5, 3]
+    picked = [9, 0, 5, 5, 3]
     buffer = np.empty((5, 4, 6), np.float16)
-    assert store.targets("cam.top", rows, out=buffer) is buffer
-    np.testing.assert_array_equal(buffer, values[rows])
-    np.testing.assert_array_equal(store.features("cam.top").get_orthogonal_selection((rows, slice(None), slice(None))), values[rows])
-    assert (store._direct_reader("cam.top") is not None) == (compressor == "none")
+    assert store.targets("cam.top", picked, out=buffer) is buffer
+    np.testing.assert_array_equal(buffer, values[picked])
+    zarr_read = store.features("cam.top").get_orthogonal_selection((picked, slice(None), slice(None)))
+    np.testing.assert_array_equal(zarr_read, values[picked])
+    assert store._direct_layout("cam.top") == (compressor == "none")
     with pytest.raises(StoreError, match="out must be a C-contiguous float16 array of shape"):
-        store.targets("cam.top", rows, out=np.empty((5, 4, 6), np.float32))
+        store.targets("cam.top", picked, out=np.empty((5, 4, 6), np.float32))
+
+
+def test_rebuild_path_shares_the_store_lock(tmp_path):
+    from featcache.store import lock_path
+
+    assert lock_path(rebuild_path(tmp_path / "s.zarr")) == lock_path(tmp_path / "s.zarr") == tmp_path / "s.zarr.lock"

@@ -26,14 +26,14 @@ def train_store(sample_dataset, tiny_teacher, tmp_path_factory) -> Path:
 def write_index_store(path: Path, dataset: Path, teacher, publish: bool = True, skip_shard: int | None = None,
                       feature_dim: int = 8) -> Path:
     """A store whose row i holds the value i (+1000 for the wrist camera) everywhere: targets name their frame."""
-    from featcache.runner.run import build_provenance
+    from featcache.runner.run import wanted_provenance
     from featcache.sources import SourceSpec, open_source
     from featcache.store import StoreLayout, create_store
 
     info = open_source(SourceSpec(root=str(dataset))).info
     layout = StoreLayout(cameras=(TOP, WRIST), num_frames=info.num_frames, num_patches=teacher.num_patches,
                          feature_dim=feature_dim, frames_per_shard=4)
-    provenance = build_provenance(info, teacher, layout)
+    provenance = wanted_provenance(info, teacher, layout)
     episode_index, frame_index = info.frame_indices()
     writer = create_store(path, provenance, episode_index, frame_index)
     for camera in layout.cameras:
@@ -44,7 +44,7 @@ def write_index_store(path: Path, dataset: Path, teacher, publish: bool = True, 
             rows = np.arange(start, stop, dtype=np.float32)[:, None, None] + CAMERA_OFFSET[camera]
             writer.write_shard(camera, shard, np.broadcast_to(rows, (stop - start, layout.num_patches, feature_dim)))
     if publish:
-        writer.publish(info.provenance())
+        writer.publish()
     return path
 
 
@@ -56,7 +56,7 @@ def index_store(sample_dataset, tiny_teacher, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def other_dataset(tmp_path_factory) -> Path:
     """Same cameras and frame size as the sample dataset, other episodes."""
-    from featcache.sources.sample import write_sample_dataset
+    from featcache.sample import write_sample_dataset
 
     return write_sample_dataset(tmp_path_factory.mktemp("datasets") / "other", lengths=[5, 3, 7, 5],
                                 cameras={TOP: "video", WRIST: "image"}, image_size=(64, 80))

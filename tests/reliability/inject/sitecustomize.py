@@ -25,22 +25,20 @@ def _paused(phase, call):
 
 
 if _PAUSE and _MARKERS:
-    import zarr.storage._local as zarr_local
-
     import featcache.store.writer as writer
 
-    original_move = zarr_local._move_with_retry
+    original_move = writer._replace_into_place
     original_record = writer.write_json_atomic
 
-    def move_slowly(tmp_path, path, move):
-        if "/features/c/" in str(path):
-            return _paused("partial", lambda: original_move(tmp_path, path, move))
-        return original_move(tmp_path, path, move)
+    def move_slowly(temp, path):
+        return _paused("partial", lambda: original_move(temp, path))
 
     def record_slowly(path, data):
+        if path.name.endswith(".next.json"):  # a pending record: the bytes are still in their .partial file
+            return original_record(path, data)
         return _paused("unrecorded", lambda: original_record(path, data))
 
-    zarr_local._move_with_retry = move_slowly
+    writer._replace_into_place = move_slowly
     writer.write_json_atomic = record_slowly
 
 if _KILL_ONCE:

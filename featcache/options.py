@@ -1,0 +1,198 @@
+"""The extraction options, defined once: ``ExtractOptions`` and its companions are the Python API, and the
+``featcache extract`` options and the job spec's sections are built from their fields (name, default, help).
+
+A field's metadata says where else it appears: ``flag`` (its command-line option), ``section`` and ``key`` (its
+place in a job spec, docs/operations.md), ``path`` (a spec value relative to the spec's folder).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import MISSING, Field, dataclass, field, fields
+from typing import Any
+
+import click
+
+from featcache.errors import BadInputError
+
+__all__ = [
+    "ExtractOptions",
+    "SourceOptions",
+    "TeacherOptions",
+    "VerifyOptions",
+    "ON_ERROR",
+    "COMPRESSORS",
+    "VERIFY_LEVELS",
+    "click_options",
+    "parse_grid",
+]
+
+ON_ERROR = ("fail", "skip-episode")
+COMPRESSORS = ("none", "zstd", "blosc")
+VERIFY_LEVELS = ("none", "checksums", "recompute")
+
+
+def parse_grid(value: str | tuple[int, int] | list[int]) -> tuple[int, int]:
+    """``"16x16"``, ``"16"`` or ``[16, 16]`` → ``(16, 16)``."""
+    try:
+        parts = [int(p) for p in value.lower().split("x")] if isinstance(value, str) else [int(v) for v in value]
+    except (ValueError, TypeError):
+        parts = []
+    if len(parts) == 1:
+        parts *= 2
+    if len(parts) != 2 or min(parts) < 1:
+        raise BadInputError(f"--grid {value!r}: expected ROWSxCOLS or N, e.g. 16x16")
+    return parts[0], parts[1]
+
+
+class _Grid(click.ParamType):
+    name = "ROWSxCOLS"
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> tuple[int, int]:
+        try:
+            return parse_grid(value)
+        except BadInputError as err:
+            self.fail(str(err), param, ctx)
+
+
+def _option(default: Any, help: str, flag: str | None = None, section: str | None = None, **extra: Any) -> Any:
+    """A dataclass field with where it appears on the command line and in a job spec."""
+    metadata = {"help": help, "flag": flag, "section": section} | extra
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+class _Options:
+    @classmethod
+    def from_params(cls, params: dict[str, Any]):
+        """Build from command-line parameters (or any mapping with these fields' names)."""
+        return cls(**{f.name: params[f.name] for f in fields(cls) if f.name in params})
+
+
+@dataclass(frozen=True)
+class SourceOptions(_Options):
+    dataset: str | None = _option(None, "A preset from `featcache datasets` (bridge, libero).", "--dataset", "source")
+    root: str | None = _option(None, "A local LeRobot v3.0 dataset folder.", "--root", "source", path=True)
+    repo_id: str | None = _option(None, "A LeRobot v3.0 dataset on the Hugging Face hub.", "--repo-id", "source")
+    revision: str | None = _option(None, "Hub revision (branch, tag or commit).", "--revision", "source")
+    cameras: tuple[str, ...] = _option((), "Camera feature key; repeat for several.", "--camera", "source", multiple=True)
+
+    def resolve(self):
+        from featcache.sources.registry import resolve_source
+
+        return resolve_source(self.dataset, self.root, self.repo_id, tuple(self.cameras), self.revision)
+
+
+@dataclass(frozen=True)
+class TeacherOptions(_Options):
+    name: str = _option("vggt-1b", "Teacher preset.", "--teacher", "teacher")
+    config: str | None = _option(None, "A VGGT config JSON (any size).", "--teacher-config", "teacher", path=True)
+    weights: str | None = _option(
+        None, "Checkpoint: local .safetensors/.pt, or a hub id (facebook/VGGT-1B).", "--teacher-weights", "teacher"
+    )
+    random_init: bool = _option(False, "Random weights (demos only; recorded as not a real teacher).", "--random-init",
+                                "teacher", is_flag=True)  # fmt: skip
+    seed: int = _option(0, "Seed of --random-init.", "--seed", "teacher")
+    grid: tuple[int, int] = _option((16, 16), "Student patch grid the features are pooled to.", "--grid", "teacher",
+                                    type=_Grid())  # fmt: skip
+    layer: int = _option(-1, "Aggregator layer (-1 = last).", "--layer", "teacher")
+    window: int = _option(1, "Frames per window, ending at the target frame.", "--window", "teacher")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "grid", parse_grid(self.grid))
+
+    def resolve(self):
+        from featcache.teachers.registry import resolve_teacher
+
+        return resolve_teacher(
+            self.name, self.config, self.weights, self.random_init, self.seed, self.layer, self.grid, self.window
+        )
+
+
+@dataclass(frozen=True)
+class ExtractOptions(_Options):
+    out: str = _option("", "The store to create or resume (a .zarr folder).", "--out", "store", key="path", path=True,
+                       required=True)  # fmt: skip
+    frames_per_shard: int = _option(64, "Frames per shard (the write unit).", "--frames-per-shard", "store")
+    compressor: str = _option("none", "Codec of the features array.", "--compressor", "store", choices=COMPRESSORS)
+    batch_size: int = _option(8, "Windows per teacher forward pass.", "--batch-size", "cluster")
+    workers: int | None = _option(
+        None,
+        "Worker processes of a local dask cluster; 0 runs in-process. Default: one per GPU with --device cuda, "
+        "in-process on the CPU.",
+        "--workers", "cluster",
+    )  # fmt: skip
+    scheduler: str | None = _option(None, "Join an existing dask cluster: tcp://HOST:PORT.", "--scheduler", "cluster")
+    device: str = _option("cpu", "cpu, cuda or cuda:N.", "--device", "cluster")
+    max_in_flight: int | None = _option(None, "Tasks in flight at once (default: two per worker).", None, "cluster")
+    worker_failures: int = _option(3, "Times a task may lose its worker before the run gives up on it.", None, "cluster")
+    on_error: str = _option(
+        "fail", "fail: stop at the first bad episode; skip-episode: quarantine it (recorded in the store) and go on.",
+        "--on-error", "errors", choices=ON_ERROR,
+    )  # fmt: skip
+    overwrite: bool = _option(False, "Replace a store made with other settings (built beside it, then swapped in).",
+                              "--overwrite", is_flag=True)  # fmt: skip
+    summary_path: str | None = _option(None, "Also write the JSON summary here.", "--summary")
+    progress: bool | None = _option(None, "A progress bar (default: on a terminal; log lines otherwise).")
+    publish: bool = _option(True, "Publish the store for readers once it is complete.")
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.batch_size >= 1, f"--batch-size must be >= 1, got {self.batch_size}"),
+            (self.frames_per_shard >= 1, f"--frames-per-shard must be >= 1, got {self.frames_per_shard}"),
+            (self.workers is None or self.workers >= 0, f"--workers must be >= 0, got {self.workers}"),
+            (self.device in ("cpu", "cuda") or self.device.startswith("cuda:"),
+             f"--device must be cpu, cuda or cuda:N, got {self.device!r}"),
+            (self.on_error in ON_ERROR, f"--on-error must be one of {', '.join(ON_ERROR)}, got {self.on_error!r}"),
+            (self.compressor in COMPRESSORS,
+             f"--compressor must be one of {', '.join(COMPRESSORS)}, got {self.compressor!r}"),
+            (bool(self.out), "--out is required: the store to create or resume"),
+        ]  # fmt: skip
+        for ok, message in checks:
+            if not ok:
+                raise BadInputError(message)
+
+
+@dataclass(frozen=True)
+class VerifyOptions(_Options):
+    level: str = _option(
+        "checksums",
+        "none; checksums (every shard not yet verified: bytes against its record, no NaN/Inf); recompute (also "
+        "`recompute` random frames of those shards recomputed with the teacher)",
+        None, "verify", choices=VERIFY_LEVELS,
+    )  # fmt: skip
+    recompute: int = _option(4, "Frames recomputed at level recompute.", None, "verify")
+
+    def __post_init__(self) -> None:
+        if self.level not in VERIFY_LEVELS:
+            raise BadInputError(f"verify.level must be one of {', '.join(VERIFY_LEVELS)}, got {self.level!r}")
+
+
+def _click_option(f: Field) -> Callable:
+    md = f.metadata
+    default = None if f.default is MISSING else f.default
+    if md.get("is_flag"):
+        return click.option(md["flag"], f.name, is_flag=True, default=default, help=md["help"])
+    if md.get("multiple"):
+        return click.option(md["flag"], f.name, multiple=True, default=default, help=md["help"])
+    kind = click.Choice(md["choices"]) if "choices" in md else md.get("type")
+    if md.get("required"):
+        return click.option(md["flag"], f.name, required=True, type=kind, help=md["help"])
+    if isinstance(default, tuple) and isinstance(kind, _Grid):
+        default = "x".join(str(d) for d in default)
+    if kind is None and default is None:
+        kind = int if f.type in ("int | None", "int") else str
+    return click.option(md["flag"], f.name, default=default, type=kind, show_default=default is not None, help=md["help"])
+
+
+def click_options(*option_classes: type) -> Callable[[Callable], Callable]:
+    """Add a command-line option for every field of ``option_classes`` that has a ``flag``."""
+
+    def decorate(command: Callable) -> Callable:
+        flagged = [f for cls in option_classes for f in fields(cls) if f.metadata.get("flag")]
+        for f in reversed(flagged):
+            command = _click_option(f)(command)
+        return command
+
+    return decorate

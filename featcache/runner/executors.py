@@ -1,0 +1,90 @@
+"""Where shard tasks run: in this process, or on a dask.distributed cluster. One interface, one error policy:
+whatever a task raises (a featcache error, CUDA out of memory, a bug, a lost worker) is that task's outcome, and
+the run goes on to summarise; only an interrupt (Ctrl-C) stops it at once."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Iterator
+from typing import Any, Protocol
+
+from featcache.runner.plan import ShardUnit
+from featcache.runner.task import ExtractJob, ShardReceipt, run_unit
+
+__all__ = ["Executor", "InProcess", "DaskExecutor", "Outcome"]
+
+Outcome = tuple[ShardUnit, ShardReceipt | Exception]
+
+
+class Executor(Protocol):
+    def run(self, job: ExtractJob, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
+        """Each unit's receipt or error, in the order they finish; nothing new starts once ``stop_early()``."""
+        ...
+
+
+class InProcess:
+    def run(self, job: ExtractJob, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
+        for unit in units:
+            if stop_early():
+                return
+            try:
+                yield unit, run_unit(job, unit)
+            except Exception as err:  # the same policy as on dask: the task failed, the run summarises
+                yield unit, err
+
+
+class DaskExecutor:
+    """A LocalCluster of ``workers`` processes, or an existing cluster at ``scheduler``; bounded tasks in flight."""
+
+    def __init__(self, workers: int, scheduler: str | None, max_in_flight: int | None, worker_failures: int) -> None:
+        self.workers, self.scheduler = workers, scheduler
+        self.max_in_flight, self.worker_failures = max_in_flight, worker_failures
+
+    def torch_threads(self) -> int | None:
+        """Local worker processes share the cores; a remote cluster's workers keep their own settings."""
+        return None if self.scheduler else max(1, (os.cpu_count() or 1) // self.workers)
+
+    def run(self, job: ExtractJob, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
+        import dask
+        from distributed import Client, LocalCluster, as_completed
+
+        # Importing distributed configures its loggers at INFO; its start-up chatter is not the user's business.
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+        with dask.config.set({"distributed.scheduler.allowed-failures": self.worker_failures}):
+            if self.scheduler:
+                cluster, client = None, Client(self.scheduler, timeout="30s")
+                workers = max(len(client.scheduler_info().get("workers", {})), 1)
+            else:
+                cluster = LocalCluster(
+                    n_workers=self.workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                    silence_logs=logging.ERROR,
+                )  # fmt: skip
+                client, workers = Client(cluster), self.workers
+        try:
+            pending = iter(units)
+            by_key: dict[str, ShardUnit] = {}
+
+            def submit_next() -> Any:
+                unit = next(pending, None)
+                if unit is None or stop_early():
+                    return None
+                by_key[unit.key] = unit
+                return client.submit(run_unit, job, unit, key=unit.key)
+
+            initial = [f for f in (submit_next() for _ in range(self.max_in_flight or 2 * workers)) if f is not None]
+            flow = as_completed(initial)
+            for future in flow:
+                unit = by_key.pop(future.key)
+                try:
+                    yield unit, future.result()
+                except Exception as err:  # a task's own error, or KilledWorker after repeated worker deaths
+                    yield unit, err
+                future.release()
+                following = submit_next()
+                if following is not None:
+                    flow.add(following)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()

@@ -1,0 +1,197 @@
+"""A store's provenance, typed: parsed once when a store is opened, compared by one ``identity()``.
+
+The root attribute ``featcache`` holds ``Provenance.to_dict()`` (docs/store-format.md). Version 1 stores are read
+as they are; what version 1 lacked (``store_id``) is ``None``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+from featcache.errors import StoreError
+from featcache.store.layout import FORMAT_NAME, FORMAT_VERSION, READABLE_VERSIONS, StoreLayout
+
+__all__ = [
+    "DatasetState",
+    "DatasetVersion",
+    "Provenance",
+    "Published",
+    "QuarantineEntry",
+    "TeacherIdentity",
+    "merge_quarantine",
+]
+
+# Fields of ``TeacherIdentity`` and ``StoreLayout`` that decide what every row holds. Where a weights file moved,
+# the dataset folder was renamed or the software is newer, the rows are still the same; the dataset's own content
+# is compared apart, by fingerprint, since a grown dataset extends its store.
+_TEACHER_IDENTITY = ("name", "config", "weights_sha256", "random_init_seed", "preprocessing", "layer", "grid", "window")
+_LAYOUT_IDENTITY = ("cameras", "num_patches", "feature_dim", "dtype", "frames_per_shard", "compressor")
+
+
+def _plain(value: Any) -> Any:
+    # JSON round trips turn tuples into lists; compare what a store would hold.
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+@dataclass(frozen=True)
+class TeacherIdentity:
+    name: str
+    config: dict[str, Any]
+    layer: int
+    grid: tuple[int, int]
+    window: int
+    preprocessing: str
+    weights: str | None = None  # where the weights were loaded from: informative only
+    weights_sha256: str | None = None
+    random_init_seed: int | None = None
+
+    @property
+    def real_teacher(self) -> bool:
+        """False for random weights: never train a real student on them."""
+        return self.random_init_seed is None
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TeacherIdentity:
+        known = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
+        return cls(**(known | {"grid": tuple(data["grid"])}))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self) | {"grid": list(self.grid), "real_teacher": self.real_teacher}
+
+
+@dataclass(frozen=True)
+class DatasetVersion:
+    """The dataset as it was at one moment: its first ``num_episodes`` episodes."""
+
+    num_episodes: int
+    num_frames: int
+    fingerprint: str
+
+
+@dataclass(frozen=True)
+class DatasetState:
+    repo_id: str
+    root: str
+    revision: str | None
+    codebase_version: str
+    fps: float
+    num_episodes: int
+    num_frames: int
+    fingerprint: str
+    camera_storage: dict[str, str] = field(default_factory=dict)
+    history: tuple[DatasetVersion, ...] = ()  # earlier states the store grew from, oldest first
+
+    @property
+    def version(self) -> DatasetVersion:
+        return DatasetVersion(self.num_episodes, self.num_frames, self.fingerprint)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DatasetState:
+        known = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
+        history = tuple(DatasetVersion(**h) for h in data.get("history", ()))
+        return cls(**(known | {"history": history}))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self) | {"history": [asdict(h) for h in self.history]}
+
+    def grown_to(self, newer: DatasetState) -> DatasetState:
+        """``newer`` (the same dataset with episodes appended), remembering this state in its history."""
+        return replace(newer, history=(*self.history, self.version))
+
+
+@dataclass(frozen=True)
+class Published:
+    """What readers are served."""
+
+    num_frames: int
+    num_episodes: int
+    fingerprint: str
+    published_at: str
+
+
+@dataclass(frozen=True)
+class QuarantineEntry:
+    """An episode of one camera left out on purpose (``--on-error skip-episode``); its rows are never served."""
+
+    camera: str
+    episode: int
+    error: str
+
+
+def merge_quarantine(*lists: tuple[QuarantineEntry, ...] | list[QuarantineEntry]) -> tuple[QuarantineEntry, ...]:
+    """Every entry of every list, one per (camera, episode), the first one's error kept: quarantine is only added to."""
+    merged: dict[tuple[str, int], QuarantineEntry] = {}
+    for entries in lists:
+        for entry in entries:
+            merged.setdefault((entry.camera, entry.episode), entry)
+    return tuple(sorted(merged.values(), key=lambda q: (q.camera, q.episode)))
+
+
+@dataclass(frozen=True)
+class Provenance:
+    teacher: TeacherIdentity
+    dataset: DatasetState
+    layout: StoreLayout
+    software: dict[str, str]
+    created_at: str
+    store_id: str | None = None  # a new id for every store created (None in version 1 stores)
+    format_version: int = FORMAT_VERSION
+    published: Published | None = None
+    quarantine: tuple[QuarantineEntry, ...] = ()
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.layout.cameras
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str = "store") -> Provenance:
+        """Parse a stored provenance, refusing what is not one or what this featcache cannot read."""
+        if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
+            raise StoreError(f"{where} is a Zarr store but not a featcache store")
+        version = data.get("format_version")
+        if version not in READABLE_VERSIONS:
+            readable = " and ".join(str(v) for v in READABLE_VERSIONS)
+            raise StoreError(f"{where} has format version {version}; this featcache reads versions {readable}")
+        try:
+            published = data.get("published")
+            return cls(
+                teacher=TeacherIdentity.from_dict(data["teacher"]),
+                dataset=DatasetState.from_dict(data["dataset"]),
+                layout=StoreLayout.from_dict(data["layout"]),
+                software=dict(data.get("software", {})),
+                created_at=data.get("created_at", ""),
+                store_id=data.get("store_id"),
+                format_version=version,
+                published=Published(**published) if published else None,
+                quarantine=tuple(QuarantineEntry(**q) for q in data.get("quarantine") or ()),
+            )
+        except (KeyError, TypeError) as err:
+            raise StoreError(f"{where}: its provenance is damaged ({type(err).__name__}: {err})") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT_NAME,
+            "format_version": self.format_version,
+            "store_id": self.store_id,
+            "teacher": self.teacher.to_dict(),
+            "dataset": self.dataset.to_dict(),
+            "layout": self.layout.to_dict(),
+            "software": dict(self.software),
+            "created_at": self.created_at,
+            "published": asdict(self.published) if self.published else None,
+            "quarantine": [asdict(q) for q in self.quarantine],
+        }
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that decide what every row holds, by dotted name (``teacher.grid``, ``layout.compressor``)."""
+        teacher, layout = self.teacher.to_dict(), self.layout.to_dict()
+        return {f"teacher.{k}": _plain(teacher[k]) for k in _TEACHER_IDENTITY} | {
+            f"layout.{k}": _plain(layout[k]) for k in _LAYOUT_IDENTITY
+        }
+
+    def identity_differences(self, wanted: Provenance) -> list[str]:
+        """``"field: store has X, asked for Y"`` for each identity field that differs."""
+        mine, theirs = self.identity(), wanted.identity()
+        return [f"{name}: store has {mine[name]!r}, asked for {theirs[name]!r}" for name in mine if mine[name] != theirs[name]]
