@@ -31,14 +31,15 @@ def frame_windows(source: FrameSource, camera: str, start: int, stop: int, windo
     return np.concatenate(windows)
 
 
-def teacher_targets(teacher: Teacher, windows: np.ndarray, batch_size: int, first_frame: int, camera: str) -> np.ndarray:
-    """Targets ``[N, Np, D]`` in float16, computed ``batch_size`` windows at a time and checked finite."""
+def teacher_targets(teacher: Teacher, windows: np.ndarray, batch_size: int, frames: np.ndarray, camera: str) -> np.ndarray:
+    """Targets ``[N, Np, D]`` in float16, computed ``batch_size`` windows at a time and checked finite. ``frames``:
+    the global frame index of each window, for the error that names the frames at fault."""
     computed = [teacher.targets(windows[i : i + batch_size]).numpy() for i in range(0, len(windows), batch_size)]
     with np.errstate(over="ignore"):  # overflow becomes inf, caught just below
         features = np.concatenate(computed).astype(np.float16)
     bad = ~np.isfinite(features).all(axis=(1, 2))
     if bad.any():
-        rows = (first_frame + np.flatnonzero(bad)).tolist()
+        rows = np.asarray(frames)[bad].tolist()
         raise NonFiniteTargetsError(
             f"teacher output for camera {camera} is not finite (NaN/Inf, or beyond float16's range) "
             f"at frames {rows[:8]}{' …' if len(rows) > 8 else ''}; nothing of it was stored"

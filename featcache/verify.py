@@ -109,7 +109,7 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
         if (camera, int(episode_of_row[frame])) in quarantined:
             continue
         windows = frame_windows(source, camera, frame, frame + 1, teacher_spec.target.window)
-        fresh = teacher_targets(teacher, windows, 1, frame, camera)[0].astype(np.float32)
+        fresh = teacher_targets(teacher, windows, 1, np.array([frame]), camera)[0].astype(np.float32)
         # From the verified shard bytes: rows of a store not yet published are checked before readers may see them.
         _, rows = store.recorded_rows(camera, record.shard)
         stored = rows[frame - record.start].astype(np.float32)

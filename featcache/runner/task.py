@@ -19,7 +19,7 @@ from featcache.sources.lerobot import LeRobotSource, open_source
 from featcache.store.writer import StoreWriter
 from featcache.teachers.registry import TeacherSpec, load_teacher
 
-__all__ = ["ExtractJob", "ShardReceipt", "compute_shard", "run_unit"]
+__all__ = ["ExtractJob", "ShardReceipt", "compute_shard", "gpu_of_worker", "run_unit"]
 
 
 @dataclass(frozen=True)
@@ -54,8 +54,14 @@ def _source(spec: SourceSpec, dataset_fingerprint: str) -> LeRobotSource:
     return source
 
 
+def gpu_of_worker(name: str, gpus: int) -> int:
+    """Worker k of a LocalCluster takes GPU k (mod the count); any other name a GPU by a digest of it, the same in
+    every process (Python's ``hash`` of a string is not)."""
+    index = int(name) if name.isdigit() else zlib.crc32(name.encode())
+    return index % gpus
+
+
 def _device(requested: str) -> str:
-    """With several GPUs, worker k of a LocalCluster takes GPU k (mod the count): the same in every process."""
     if requested != "cuda" or torch.cuda.device_count() <= 1:
         return requested
     try:
@@ -64,8 +70,7 @@ def _device(requested: str) -> str:
         name = str(get_worker().name)
     except ValueError:  # not in a dask worker
         return "cuda:0"
-    index = int(name) if name.isdigit() else zlib.crc32(name.encode())  # hash() differs between processes
-    return f"cuda:{index % torch.cuda.device_count()}"
+    return f"cuda:{gpu_of_worker(name, torch.cuda.device_count())}"
 
 
 def _decode_segments(
@@ -103,9 +108,8 @@ def compute_shard(job: ExtractJob, unit: ShardUnit, writer: StoreWriter) -> tupl
     decoded, newly_quarantined = _decode_segments(job, source, unit)
     quarantined += newly_quarantined
     if decoded:
-        targets = teacher_targets(
-            teacher, np.concatenate([w for _, w in decoded]), job.batch_size, unit.first_new, unit.camera
-        )
+        frames = np.concatenate([np.arange(len(w)) + unit.start + offset for offset, w in decoded])
+        targets = teacher_targets(teacher, np.concatenate([w for _, w in decoded]), job.batch_size, frames, unit.camera)
         position = 0
         for offset, windows in decoded:
             rows[offset : offset + len(windows)] = targets[position : position + len(windows)]

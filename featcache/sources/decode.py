@@ -13,11 +13,14 @@ from featcache.errors import SourceError
 __all__ = ["decode_video_run", "decode_png"]
 
 
-def decode_video_run(path: Path, first_timestamp: float, fps: float, count: int, what: str) -> np.ndarray:
+def decode_video_run(
+    path: Path, first_timestamp: float, fps: float, count: int, what: str, first: int = 0, total: int | None = None
+) -> np.ndarray:
     """``count`` consecutive frames starting at ``first_timestamp`` (seconds) as ``[count, H, W, 3]`` uint8.
 
     Seeks once to the keyframe before the first frame, then decodes forward: each frame is decoded once, which
-    is what makes this several times faster than random access per item.
+    is what makes this several times faster than random access per item. ``first`` (the first frame's position
+    in its episode) and ``total`` (the episode's length) make errors speak of the episode's frames.
     """
     frames: list[np.ndarray] = []
     try:
@@ -33,7 +36,8 @@ def decode_video_run(path: Path, first_timestamp: float, fps: float, count: int,
                     continue
                 if position != len(frames):
                     raise SourceError(
-                        f"{path}: {what}: frame {len(frames)} missing from the video (found frame {position} next)"
+                        f"{path}: {what}: frame {first + len(frames)} missing from the video "
+                        f"(found frame {first + position} next)"
                     )
                 frames.append(frame.to_ndarray(format="rgb24"))
                 if len(frames) == count:
@@ -43,8 +47,9 @@ def decode_video_run(path: Path, first_timestamp: float, fps: float, count: int,
     except av.FFmpegError as err:
         raise SourceError(f"cannot decode {path} ({what}): {err}") from None
     if len(frames) < count:
+        promised = first + count if total is None else total
         raise SourceError(
-            f"{path}: {what}: the video has {len(frames)} of the {count} frames the metadata promises"
+            f"{path}: {what}: the video has only {first + len(frames)} of the {promised} frames the metadata promises"
         )
     return np.stack(frames)
 

@@ -127,7 +127,7 @@ def test_video_with_fewer_frames_than_the_metadata(monkeypatch, dataset, tiny_te
     out, before = damage_after_partial_run(
         monkeypatch, dataset, tiny_teacher, tmp_path, lambda ds: reencode(video_file(ds), keep=17)
     )
-    one_line_error(extract_cli(dataset, out), "episode 3, camera", "the video has 1 of the 3 frames the metadata promises")
+    one_line_error(extract_cli(dataset, out), "episode 3, camera", "the video has only 2 of the 4 frames the metadata promises")
     assert_untouched(out, before)
 
 

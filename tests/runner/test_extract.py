@@ -211,3 +211,33 @@ def test_a_second_writer_is_refused_and_touches_nothing(reference_store, sample_
         holder.kill()
         holder.wait()
     assert busy.exists() and shard_bytes(out) != {}
+
+
+def test_a_worker_takes_the_same_gpu_in_every_process():
+    import subprocess
+    import sys
+
+    from featcache.runner.task import gpu_of_worker
+
+    assert [gpu_of_worker(str(k), 4) for k in range(6)] == [0, 1, 2, 3, 0, 1]
+    code = "from featcache.runner.task import gpu_of_worker; print(gpu_of_worker('tcp://gpu-node-7:4711', 8))"
+    seen = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+            for _ in range(2)}  # fmt: skip
+    assert seen == {f"{gpu_of_worker('tcp://gpu-node-7:4711', 8)}\n"}
+
+
+def test_non_finite_rows_are_named_by_their_frame_when_an_episode_was_skipped(sample_dataset, tmp_path):
+    import torch
+
+    from featcache.compute import teacher_targets
+    from featcache.errors import NonFiniteTargetsError
+
+    class Overflowing:
+        def targets(self, windows):
+            values = torch.ones(len(windows), 16, 128)
+            values[1] = 1e6
+            return values
+
+    frames = np.array([4, 5, 9, 10])  # frames 6..8 (a quarantined episode) are not among them
+    with pytest.raises(NonFiniteTargetsError, match=r"at frames \[5\]"):
+        teacher_targets(Overflowing(), np.zeros((4, 1, 2, 2, 3), np.uint8), 8, frames, "cam")
