@@ -1,17 +1,32 @@
-"""What a pretraining run is made of: one frozen, typed record, checked once and saved inside every checkpoint."""
+"""What a pretraining run is made of: one frozen, typed record, checked once and saved inside every checkpoint.
+
+``PretrainConfig``'s fields are the options, defined once: ``glad-train pretrain``'s command-line options are built
+from them (``click_options``). A field's metadata holds its ``flag`` (``--name``, or ``--name/--no-name`` for a
+switch), its ``help`` and any further ``click.option`` keywords; its type and choices come from its annotation
+(``X | None`` as ``X``, a ``Literal`` as a choice) and its default is the field's. featcache's ``ExtractOptions``
+(``featcache/options.py``) follows the same pattern.
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any, Literal
+import functools
+import types
+from collections.abc import Callable
+from dataclasses import MISSING, Field, asdict, dataclass, field, fields, replace
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+
+import click
 
 from glad_train.errors import ConfigError
 
-__all__ = ["OptimPreset", "OPTIM_PRESETS", "PretrainConfig", "RESUME_SAFE_FIELDS", "optim_preset"]
+__all__ = ["OPTIM_PRESETS", "RESUME_SAFE_FIELDS", "OptimPreset", "PretrainConfig", "click_options", "optim_preset"]
 
+Preset = Literal["tiny", "univla-7b"]
+OptimName = Literal["default", "paper"]
 DistillLoss = Literal["mse", "cosine"]
 Schedule = Literal["cosine", "constant"]
-MODEL_PRESETS = ("tiny", "univla-7b")
+ActionMode = Literal["latent", "bins"]
+Precision = Literal["auto", "bf16", "fp32"]
 
 
 @dataclass(frozen=True)
@@ -45,56 +60,85 @@ def optim_preset(name: str, model_preset: str) -> OptimPreset:
         raise ConfigError(f"unknown --optim-preset {name!r}; choose from {', '.join(names)}") from None
 
 
+def _option(default: Any, help: str, flag: str, **click_kwargs: Any) -> Any:
+    """A field with its command-line option; ``default=MISSING`` makes the option required."""
+    metadata = {"flag": flag, "help": help, "click": click_kwargs}
+    return field(metadata=metadata) if default is MISSING else field(default=default, metadata=metadata)
+
+
 @dataclass(frozen=True)
 class PretrainConfig:
     """A GLaD pretraining run. ``None`` fields take their value from the store, the model or the optimiser preset."""
 
-    cache: str
-    out: str = "glad-output"
-    root: str | None = None  # the LeRobot dataset; default: the store's provenance dataset root
-    camera: str | None = None  # default: the store's first camera
-    preset: str = "tiny"
-    tokenizer: str | None = None  # a local LLaMA-2 tokenizer folder (univla-7b); tiny has its own byte tokenizer
-    # GLaD objective
-    distill_weight: float = 1.0
-    distill_loss: DistillLoss = "mse"
-    align_layer: int | None = None  # 1-based LLaMA block; default: the last
-    action_column: str | None = None  # precomputed latent-action codes; default: bin the continuous "action"
-    action_bins: int = 256
+    cache: str = _option(MISSING, "The feature store (featcache extract --out).", "--cache", metavar="STORE")
+    root: str | None = _option(None, "The LeRobot dataset. Default: the root in the store's provenance.", "--root",
+                               metavar="DIR")
+    camera: str | None = _option(None, "Camera to train on. Default: the store's first camera.", "--camera")
+    # the student
+    preset: Preset = _option("tiny", "Student: tiny (UniVLA's layout at toy sizes, CPU) or univla-7b (UniVLA's "
+                             "release, from --init-from).", "--preset")
+    init_from: str | None = _option(None, "Start from this UniVLA checkpoint folder (Hugging Face layout: the "
+                                    "released qwbu/univla-7b, or a glad-train checkpoint). Needed by univla-7b.",
+                                    "--init-from", metavar="DIR")
+    tokenizer: str | None = _option(None, "Local LLaMA-2 tokenizer folder, extended with <PAD> and <ACT_0>..<ACT_15> "
+                                    "as UniVLA does. Needed by univla-7b; tiny's default: a byte tokenizer.",
+                                    "--tokenizer", metavar="PATH")
+    freeze_vision: bool = _option(False, "Keep the vision towers fixed.", "--freeze-vision")
+    # the GLaD objective
+    distill_weight: float = _option(1.0, "λ in CE + λ·distill.", "--distill-weight")
+    distill_loss: DistillLoss = _option("mse", "Distance between the aligned states and the teacher's features.",
+                                        "--distill-loss")
+    align_layer: int | None = _option(None, "Align hidden_states[K] at the image tokens: the output of LLaMA block K "
+                                      "(the last block's is after the final norm). Default: the last.",
+                                      "--align-layer", metavar="K")
+    actions: ActionMode | None = _option(None, "latent: UniVLA's four <ACT_k> tokens per frame, codes from "
+                                         "--action-column; bins: OpenVLA's 256 bins of a continuous column. "
+                                         "Default: latent with --action-column, bins without.", "--actions")
+    action_column: str | None = _option(None, "Dataset column of the actions: four codes 0..15 per frame (latent), "
+                                        "or a continuous vector (bins; default 'action').", "--action-column",
+                                        metavar="COLUMN")
     # data
-    val_episodes: float = 0.0  # >= 1: that many episodes (the last ones); in (0, 1): that fraction of them
-    num_workers: int = 0
-    verify_checksums: bool = False
+    val_episodes: float = _option(0.0, "Validation split: the last N episodes, or a fraction (< 1) of them.",
+                                  "--val-episodes", metavar="N|FRACTION")
+    num_workers: int = _option(0, "DataLoader workers (spawned).", "--num-workers")
+    verify_checksums: bool = _option(True, "Check each store shard's sha256 against its record on first read.",
+                                     "--verify-checksums/--no-verify-checksums")
     # optimisation
-    optim_preset: str = "default"
-    steps: int = 100
-    batch_size: int = 8
-    grad_accum: int = 1
-    lr: float | None = None
-    weight_decay: float | None = None
-    warmup_steps: int | None = None
-    schedule: Schedule | None = None
-    clip_grad: float | None = None
-    freeze_vision: bool = False
+    optim_preset: OptimName = _option("default", "paper: GLaD's pretraining learning rate 5e-7, constant.",
+                                      "--optim-preset")
+    steps: int = _option(100, "Optimizer steps in all.", "--steps")
+    batch_size: int = _option(8, "Samples per micro-batch, per process.", "--batch-size")
+    grad_accum: int = _option(1, "Micro-batches per optimizer step.", "--grad-accum")
+    lr: float | None = _option(None, "Peak learning rate (default: the optimiser preset's).", "--lr")
+    weight_decay: float | None = _option(None, "AdamW weight decay (default: the preset's).", "--weight-decay")
+    warmup_steps: int | None = _option(None, "Linear warm-up steps (default: the preset's).", "--warmup-steps")
+    schedule: Schedule | None = _option(None, "After warm-up (default: the preset's).", "--schedule")
+    clip_grad: float | None = _option(None, "Gradient-norm clip (default: the preset's, 1.0).", "--clip-grad")
     # bookkeeping
-    checkpoint_every: int = 0  # 0: only at the end
-    eval_every: int = 0  # 0: only at the end (when there is a validation split)
-    log_every: int = 1
-    resume: str | None = None  # a checkpoint folder, or "latest" (the newest under out/checkpoints)
-    stop_after: int | None = None  # end this invocation after that many steps, as a time-limited job would
-    seed: int = 0
-    device: str = "auto"  # auto | cpu | cuda | cuda:N
-    precision: Literal["auto", "bf16", "fp32"] = "auto"  # auto: bf16 autocast on CUDA, fp32 on CPU
-    progress: bool | None = None  # None: a tqdm bar on a terminal
-    plot: bool = True
+    out: str = _option("glad-output", "Checkpoints, metrics.jsonl and loss_curve.png.", "--out", metavar="DIR")
+    checkpoint_every: int = _option(0, "Steps between checkpoints (0: only at the end).", "--checkpoint-every")
+    eval_every: int = _option(0, "Steps between validations (0: only at the end).", "--eval-every")
+    log_every: int = _option(1, "Steps between metrics records.", "--log-every")
+    resume: str | None = _option(None, "Continue from a checkpoint folder; alone: the newest under --out.",
+                                 "--resume", is_flag=False, flag_value="latest", metavar="[CHECKPOINT]")
+    stop_after: int | None = _option(None, "End this invocation after that many steps (resume later), as a "
+                                     "time-limited job would.", "--stop-after")
+    seed: int = _option(0, "Seed of the initialisation and of the data order.", "--seed")
+    device: str = _option("auto", "auto, cpu, cuda or cuda:N.", "--device")
+    precision: Precision = _option("auto", "auto: bf16 autocast on CUDA, fp32 on CPU.", "--precision")
+    progress: bool | None = _option(None, "A progress bar (default: on a terminal).", "--progress/--no-progress")
+    plot: bool = _option(True, "Draw loss_curve.png at the end.", "--plot/--no-plot")
     extra: dict[str, Any] = field(default_factory=dict, compare=False)  # free-form notes, saved with the run
 
     def __post_init__(self) -> None:
-        if self.preset not in MODEL_PRESETS:
-            raise ConfigError(f"unknown --preset {self.preset!r}; choose from {', '.join(MODEL_PRESETS)}")
-        optim_preset(self.optim_preset, self.preset)
+        hints = _hints(type(self))
+        for f in fields(self):
+            choices = _choices(hints[f.name])
+            value = getattr(self, f.name)
+            if choices and value is not None and value not in choices:
+                raise ConfigError(f"{f.metadata['flag']} must be one of {', '.join(choices)}, got {value!r}")
         positive = {"steps": self.steps, "batch-size": self.batch_size, "grad-accum": self.grad_accum,
-                    "log-every": self.log_every, "action-bins": self.action_bins}
+                    "log-every": self.log_every}
         for name, value in positive.items():
             if value < 1:
                 raise ConfigError(f"--{name} must be >= 1, got {value}")
@@ -104,18 +148,27 @@ class PretrainConfig:
         for name, value in non_negative.items():
             if value < 0:
                 raise ConfigError(f"--{name} must be >= 0, got {value}")
-        if self.distill_loss not in ("mse", "cosine"):
-            raise ConfigError(f"--distill-loss must be mse or cosine, got {self.distill_loss!r}")
         if self.val_episodes >= 1 and self.val_episodes != int(self.val_episodes):
             raise ConfigError(f"--val-episodes is a count (>= 1) or a fraction (< 1), got {self.val_episodes}")
         if self.lr is not None and self.lr <= 0:
             raise ConfigError(f"--lr must be > 0, got {self.lr}")
-        if self.schedule not in (None, "cosine", "constant"):
-            raise ConfigError(f"--schedule must be cosine or constant, got {self.schedule!r}")
-        if self.action_bins > 256:
-            raise ConfigError(f"--action-bins must be <= 256 (the action tokens of the vocabulary), got {self.action_bins}")
+        if self.align_layer is not None and self.align_layer < 1:
+            raise ConfigError(f"--align-layer is a LLaMA block, 1 or more, got {self.align_layer}")
         if self.device != "auto" and self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ConfigError(f"--device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
+        if self.preset == "univla-7b" and (self.init_from is None or self.tokenizer is None):
+            # A random 7B student is never what GLaD trains, and building one costs minutes: refuse it up front.
+            raise ConfigError("--preset univla-7b starts from UniVLA's checkpoint: give --init-from DIR (the released "
+                              "qwbu/univla-7b folder) and --tokenizer PATH (LLaMA-2's tokenizer folder)")
+        if self.action_mode == "latent" and self.action_column is None:
+            raise ConfigError("--actions latent reads each frame's four codes from --action-column COLUMN")
+
+    @property
+    def action_mode(self) -> ActionMode:
+        """``--actions``, its default resolved: latent with an ``--action-column``, bins without."""
+        if self.actions is not None:
+            return self.actions
+        return "latent" if self.action_column is not None else "bins"
 
     @property
     def optim(self) -> OptimPreset:
@@ -139,8 +192,56 @@ class PretrainConfig:
         return cls(**{k: v for k, v in data.items() if k in known})
 
 
-# Fields a resumed run may change: how long, where and how it reports, not what it computes.
+# Fields a resumed run may change: how long, where and how it reports, where its inputs now are; not what it
+# computes (a resumed run takes its weights from the checkpoint, so --init-from may move too).
 RESUME_SAFE_FIELDS = frozenset(
     {"steps", "resume", "out", "num_workers", "checkpoint_every", "eval_every", "log_every", "progress", "plot",
-     "device", "verify_checksums", "stop_after", "root", "tokenizer", "extra"}
+     "device", "verify_checksums", "stop_after", "root", "tokenizer", "init_from", "extra"}
 )
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return get_type_hints(cls)
+
+
+def _optional_of(hint: Any) -> Any:
+    """``X`` for ``X | None``; ``hint`` itself otherwise."""
+    if get_origin(hint) in (Union, types.UnionType):
+        rest = [arg for arg in get_args(hint) if arg is not type(None)]
+        if len(rest) == 1:
+            return rest[0]
+    return hint
+
+
+def _choices(hint: Any) -> tuple[Any, ...]:
+    inner = _optional_of(hint)
+    return get_args(inner) if get_origin(inner) is Literal else ()
+
+
+def _click_option(f: Field, hint: Any) -> Callable[[Callable], Callable]:
+    md = f.metadata
+    kind = _optional_of(hint)
+    kwargs: dict[str, Any] = {"help": md["help"]}
+    if f.default is MISSING:
+        kwargs["required"] = True
+    else:
+        kwargs |= {"default": f.default, "show_default": f.default is not None and f.default is not False}
+    if kind is bool:
+        if "/" not in md["flag"]:  # a "--x/--no-x" pair is a boolean switch of its own accord
+            kwargs["is_flag"] = True
+    else:
+        kwargs["type"] = click.Choice(_choices(hint)) if _choices(hint) else kind
+    return click.option(md["flag"], f.name, **(kwargs | md["click"]))
+
+
+def click_options(cls: type) -> Callable[[Callable], Callable]:
+    """Add a command-line option for every field of dataclass ``cls`` that has a ``flag``, in field order."""
+
+    def decorate(command: Callable) -> Callable:
+        hints = _hints(cls)
+        for f in reversed([f for f in fields(cls) if f.metadata.get("flag")]):
+            command = _click_option(f, hints[f.name])(command)
+        return command
+
+    return decorate

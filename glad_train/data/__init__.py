@@ -1,30 +1,54 @@
 """Frames paired with their cached targets, tokenised for the student."""
 
+from glad_train.data.actions import (
+    CODES_PER_FRAME,
+    ActionTokens,
+    BinnedActions,
+    CodeSource,
+    ColumnCodes,
+    LatentActions,
+)
 from glad_train.data.augment import Box, Jitter, UniVLAAugment, crop_targets, eval_crop_box, photometric, resized_crop
 from glad_train.data.dataset import GladDataset, PairedSpec, action_bounds
 from glad_train.data.loader import Collate, EpochBatchSampler, make_loader
 from glad_train.data.pairing import PairedData, check_rows_written, frames_of, open_paired, split_episodes
 from glad_train.data.targets import TargetReader
-from glad_train.data.tokens import PROMPT, ActionTokenizer, ByteTokenizer, HFTokenizer, load_tokenizer, prompt_for
+from glad_train.data.tokens import (
+    ACT_TOKENS,
+    PAD_TOKEN,
+    PROMPT,
+    UniVLATokenizer,
+    byte_tokenizer,
+    load_tokenizer,
+    prompt_for,
+    sample_ids,
+)
 from glad_train.data.transforms import Crop, StudentView, teacher_crop
 
 __all__ = [
+    "ACT_TOKENS",
+    "CODES_PER_FRAME",
+    "PAD_TOKEN",
     "PROMPT",
-    "ActionTokenizer",
+    "ActionTokens",
+    "BinnedActions",
     "Box",
-    "ByteTokenizer",
+    "CodeSource",
     "Collate",
+    "ColumnCodes",
     "Crop",
     "EpochBatchSampler",
     "GladDataset",
-    "HFTokenizer",
     "Jitter",
+    "LatentActions",
     "PairedData",
     "PairedSpec",
     "StudentView",
     "TargetReader",
     "UniVLAAugment",
+    "UniVLATokenizer",
     "action_bounds",
+    "byte_tokenizer",
     "check_rows_written",
     "crop_targets",
     "eval_crop_box",
@@ -35,6 +59,7 @@ __all__ = [
     "photometric",
     "prompt_for",
     "resized_crop",
+    "sample_ids",
     "split_episodes",
     "teacher_crop",
 ]

@@ -1,4 +1,5 @@
-"""Items for the student: a frame, its instruction, its action tokens, and its own frame's cached target.
+"""Items for the student: a frame, its prompt and action tokens as UniVLA lays them out, and its own frame's
+cached target.
 
 The dataset is a small picklable description; each process (the main one, every DataLoader worker) opens the
 LeRobot dataset and the feature store itself on first use.
@@ -15,7 +16,8 @@ import torch
 from torch.utils.data import Dataset
 
 from featcache.store import FeatureStore, open_store
-from glad_train.data.tokens import ActionTokenizer, Tokenizer, prompt_for
+from glad_train.data.actions import ActionTokens
+from glad_train.data.tokens import UniVLATokenizer, sample_ids
 from glad_train.data.transforms import StudentView
 from glad_train.errors import ConfigError, DataMismatchError
 
@@ -33,7 +35,6 @@ class PairedSpec:
     cache: str
     camera: str
     view: StudentView
-    action_column: str = "action"
     verify_checksums: bool = True
 
 
@@ -69,12 +70,13 @@ def _uint8_hwc(image: torch.Tensor) -> np.ndarray:
 class GladDataset(Dataset):
     """Item ``i``: frame ``frames[i]`` (a global frame index) of ``spec.camera`` with everything the objective needs.
 
-    ``pixels`` [3, h, w] uint8, ``prompt_ids`` and ``action_ids`` (int64), ``target`` [Np, D] float16 (the store's
-    row of the same global frame index and camera), ``index`` and ``episode``. With ``with_targets=False`` items
-    carry no ``target``: the training loop reads a batch's targets itself (``TargetReader``), by ``index``.
+    ``pixels`` [3, 224, 224] uint8; ``input_ids`` (``[BOS] + prompt + action tokens + [</s>]``) and ``labels``
+    (``IGNORE_INDEX`` but on the action tokens and ``</s>``), int64; ``target`` [Np, D] float16 (the store's row of
+    the same global frame index and camera); ``index`` and ``episode``. With ``with_targets=False`` items carry no
+    ``target``: the training loop reads a batch's targets itself (``TargetReader``), by ``index``.
     """
 
-    def __init__(self, spec: PairedSpec, frames: np.ndarray, tokenizer: Tokenizer, actions: ActionTokenizer,
+    def __init__(self, spec: PairedSpec, frames: np.ndarray, tokenizer: UniVLATokenizer, actions: ActionTokens,
                  with_targets: bool = True) -> None:
         self.spec = spec
         self.with_targets = with_targets
@@ -83,7 +85,7 @@ class GladDataset(Dataset):
         self.actions = actions
         self._lerobot: Any = None
         self._store: FeatureStore | None = None
-        self._prompts: dict[str, torch.Tensor] = {}
+        self._prompts: dict[str, list[int]] = {}
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -104,9 +106,9 @@ class GladDataset(Dataset):
             self._store = open_store(self.spec.cache, verify_checksums=self.spec.verify_checksums)
         return self._store
 
-    def _prompt_ids(self, task: str) -> torch.Tensor:
+    def _prompt_ids(self, task: str) -> list[int]:
         if task not in self._prompts:
-            self._prompts[task] = torch.tensor(self.tokenizer.encode(prompt_for(task)), dtype=torch.int64)
+            self._prompts[task] = self.tokenizer.prompt_ids(task)
         return self._prompts[task]
 
     def __getitem__(self, i: int) -> dict[str, Any]:
@@ -114,12 +116,12 @@ class GladDataset(Dataset):
         row = self.lerobot[index]
         if int(row["index"]) != index:
             raise DataMismatchError(f"{self.spec.root}: row {index} of the dataset holds frame {int(row['index'])}")
-        if self.spec.action_column not in row:
-            raise ConfigError(f"the dataset at {self.spec.root} has no column {self.spec.action_column!r}")
+        input_ids, labels = sample_ids(self._prompt_ids(str(row["task"])),
+                                       self.actions.token_ids(index, row).tolist(), self.tokenizer.eos_id)
         item = {
             "pixels": self.spec.view(_uint8_hwc(row[self.spec.camera])),
-            "prompt_ids": self._prompt_ids(str(row["task"])),
-            "action_ids": torch.from_numpy(self.actions.encode(row[self.spec.action_column].numpy())),
+            "input_ids": torch.tensor(input_ids, dtype=torch.int64),
+            "labels": torch.tensor(labels, dtype=torch.int64),
             "index": index,
             "episode": int(row["episode_index"]),
         }

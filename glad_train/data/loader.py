@@ -11,6 +11,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from glad_train.errors import ConfigError
+from glad_train.model.univla import IGNORE_INDEX
 
 __all__ = ["EpochBatchSampler", "Collate", "make_loader"]
 
@@ -54,32 +55,27 @@ class EpochBatchSampler(Sampler[list[int]]):
 
 @dataclass(frozen=True)
 class Collate:
-    """Items → a batch. ``input_ids`` is ``[BOS] + prompt + action tokens``, right-padded; the student splices its
-    image tokens in after BOS. ``action_positions`` are the action tokens' places in ``input_ids``."""
+    """Items → a batch, as UniVLA's ``PaddedCollatorForActionPrediction`` pads: ``input_ids`` right-padded with
+    ``<PAD>``, ``labels`` with ``IGNORE_INDEX``, ``attention_mask`` 0 on the padding. The student splices its image
+    tokens in after BOS."""
 
-    bos_id: int
     pad_id: int
 
     def __call__(self, items: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
-        lengths = [1 + len(it["prompt_ids"]) + len(it["action_ids"]) for it in items]
-        num_actions = {len(it["action_ids"]) for it in items}
-        if len(num_actions) != 1:
-            raise ConfigError(f"items of one batch have different numbers of action tokens: {sorted(num_actions)}")
-        width = max(lengths)
+        width = max(len(it["input_ids"]) for it in items)
         input_ids = torch.full((len(items), width), self.pad_id, dtype=torch.int64)
+        labels = torch.full((len(items), width), IGNORE_INDEX, dtype=torch.int64)
         attention_mask = torch.zeros((len(items), width), dtype=torch.int64)
-        action_positions = []
-        for row, (item, length) in enumerate(zip(items, lengths, strict=True)):
-            prompt, actions = item["prompt_ids"], item["action_ids"]
-            input_ids[row, :length] = torch.cat([torch.tensor([self.bos_id]), prompt, actions])
+        for row, item in enumerate(items):
+            length = len(item["input_ids"])
+            input_ids[row, :length] = item["input_ids"]
+            labels[row, :length] = item["labels"]
             attention_mask[row, :length] = 1
-            first = 1 + len(prompt)
-            action_positions.append(torch.arange(first, first + len(actions)))
         batch = {
             "pixels": torch.stack([it["pixels"] for it in items]),
             "input_ids": input_ids,
             "attention_mask": attention_mask,
-            "action_positions": torch.stack(action_positions),
+            "labels": labels,
             "index": torch.tensor([it["index"] for it in items], dtype=torch.int64),
             "episode": torch.tensor([it["episode"] for it in items], dtype=torch.int64),
         }

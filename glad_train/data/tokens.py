@@ -1,126 +1,105 @@
-"""Text and action tokens: a self-contained byte tokenizer (tiny), a local LLaMA-2 tokenizer (univla-7b), and the
-OpenVLA-style discretisation of continuous actions into the last 256 token ids of the vocabulary."""
+"""Text tokens as UniVLA lays them out: its prompt, and LLaMA-2's tokenizer extended as UniVLA extends it.
+
+A sample is ``[BOS] + "In: What action should the robot take to {instruction}?\\nOut: " + action tokens + [</s>]``
+with labels on the action tokens and ``</s>`` only: UniVLA's ``RLDSBatchTransformLatentAction`` (OpenVLA's
+``RLDSBatchTransform`` with binned actions is the same layout). UniVLA builds the string with Prismatic's
+``PurePromptBuilder`` and tokenizes it whole (``add_special_tokens=True``); the action tokens and ``</s>`` are
+special tokens, which a tokenizer splits out before tokenizing the text between them, so the prompt's ids followed
+by the action ids and ``</s>``'s id are the same ids (a test checks it) and the prompt is tokenized once per task.
+
+The tokenizer: Prismatic adds ``<PAD>`` as the pad token (32000 on LLaMA-2's 32000 ids), UniVLA then adds
+``<ACT_0>`` … ``<ACT_15>`` as additional special tokens (32001–32016); the model's vocabulary is padded to 32064.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol
-
-import numpy as np
+from typing import Any
 
 from glad_train.errors import ConfigError
+from glad_train.model.univla import IGNORE_INDEX
 
-__all__ = ["PROMPT", "Tokenizer", "ByteTokenizer", "HFTokenizer", "ActionTokenizer", "load_tokenizer", "prompt_for"]
+__all__ = ["ACT_TOKENS", "NUM_BINS", "NUM_CODES", "PAD_TOKEN", "PROMPT", "UniVLATokenizer", "byte_tokenizer",
+           "load_tokenizer", "prompt_for", "sample_ids"]
 
-PROMPT = "What action should the robot take to {instruction}?"
-NUM_ACTION_TOKENS = 256
+PROMPT = "In: What action should the robot take to {instruction}?\nOut: "
+PAD_TOKEN = "<PAD>"
+NUM_CODES = 16  # UniVLA's latent-action codebook
+ACT_TOKENS = tuple(f"<ACT_{code}>" for code in range(NUM_CODES))
+NUM_BINS = 256  # OpenVLA's action bins: they take over the 256 ids before <PAD>, the least used ones
 
 
 def prompt_for(instruction: str) -> str:
-    return PROMPT.format(instruction=instruction.strip().rstrip(".").lower())
+    """UniVLA's prompt: the instruction lower-cased and otherwise as it is (a final period stays), as its RLDS
+    transform makes it, so a checkpoint trained by UniVLA sees the text it was trained on."""
+    return PROMPT.format(instruction=instruction.lower())
 
 
-class Tokenizer(Protocol):
-    vocab_size: int
-    bos_id: int
-    eos_id: int
-    pad_id: int
-
-    def encode(self, text: str) -> list[int]:
-        """Token ids of ``text``, without BOS or EOS."""
-        ...
-
-    @property
-    def action_start(self) -> int:
-        """Id of action token 0; action tokens are ``action_start .. action_start + 255``."""
-        ...
+def sample_ids(prompt_ids: list[int], action_ids: list[int], eos_id: int) -> tuple[list[int], list[int]]:
+    """``input_ids`` and ``labels`` of one sample: labels only on the action tokens and the closing ``</s>``."""
+    targets = [*action_ids, eos_id]
+    return [*prompt_ids, *targets], [IGNORE_INDEX] * len(prompt_ids) + targets
 
 
-class ByteTokenizer:
-    """Bytes 0-255, then PAD, BOS, EOS, then 256 action tokens at the end of the vocabulary. Needs no files."""
+class UniVLATokenizer:
+    """A Hugging Face tokenizer extended with ``<PAD>`` and the ``<ACT_k>`` tokens, as UniVLA extends LLaMA-2's.
 
-    pad_id = 256
-    bos_id = 257
-    eos_id = 258
-    vocab_size = 259 + NUM_ACTION_TOKENS
+    Extending is idempotent (a tokenizer saved with UniVLA's processor already has them). The ``<ACT_k>`` ids must
+    follow ``<PAD>`` directly, as they do in UniVLA's release: a tokenizer with other added tokens would map the
+    codes onto embedding rows the checkpoint trained for something else, so it is refused.
+    """
 
-    def encode(self, text: str) -> list[int]:
-        return list(text.encode("utf-8"))
-
-    def decode(self, ids: list[int]) -> str:
-        return bytes(i for i in ids if i < 256).decode("utf-8", errors="replace")
-
-    @property
-    def action_start(self) -> int:
-        return self.vocab_size - NUM_ACTION_TOKENS
-
-
-class HFTokenizer:
-    """A Hugging Face tokenizer from a local folder (LLaMA-2's); as in OpenVLA, the action tokens overwrite the
-    last 256 ids of its vocabulary, the least used ones."""
-
-    def __init__(self, path: str) -> None:
-        from transformers import AutoTokenizer
-
-        try:
-            self._tok = AutoTokenizer.from_pretrained(path, local_files_only=True)
-        except Exception as err:  # transformers raises OSError, ValueError… depending on what is missing
-            raise ConfigError(f"cannot load a tokenizer from {path}: {' '.join(str(err).split())}") from err
-        self.vocab_size = len(self._tok)
-        self.bos_id = int(self._tok.bos_token_id)
-        self.eos_id = int(self._tok.eos_token_id)
-        pad = self._tok.pad_token_id
-        self.pad_id = int(pad if pad is not None else self._tok.eos_token_id)
-
-    def encode(self, text: str) -> list[int]:
-        return list(self._tok.encode(text, add_special_tokens=False))
+    def __init__(self, tokenizer: Any, name: str) -> None:
+        tokenizer.add_special_tokens({"pad_token": PAD_TOKEN})
+        tokenizer.add_special_tokens({"additional_special_tokens": list(ACT_TOKENS)})
+        self._tokenizer = tokenizer
+        self.name = name
+        if tokenizer.bos_token_id is None or tokenizer.eos_token_id is None:
+            raise ConfigError(f"tokenizer {name} has no BOS or no EOS token; UniVLA's sequences need both")
+        self.bos_id = int(tokenizer.bos_token_id)
+        self.eos_id = int(tokenizer.eos_token_id)
+        self.pad_id = int(tokenizer.pad_token_id)
+        self.act_ids = tuple(int(i) for i in tokenizer.convert_tokens_to_ids(list(ACT_TOKENS)))
+        expected = tuple(range(self.pad_id + 1, self.pad_id + 1 + NUM_CODES))
+        if self.act_ids != expected:
+            raise ConfigError(
+                f"tokenizer {name}: <ACT_0>..<ACT_15> are ids {self.act_ids[0]}..{self.act_ids[-1]}, UniVLA's follow "
+                f"<PAD> ({self.pad_id}) at {expected[0]}..{expected[-1]}; use LLaMA-2's tokenizer without added tokens"
+            )
+        self.size = len(tokenizer)
 
     @property
-    def action_start(self) -> int:
-        return self.vocab_size - NUM_ACTION_TOKENS
+    def bins_start(self) -> int:
+        """Id of action bin 0: the bins are the ``NUM_BINS`` ids just before ``<PAD>`` (OpenVLA's last 256)."""
+        return self.pad_id - NUM_BINS
+
+    def prompt_ids(self, instruction: str) -> list[int]:
+        """``[BOS]`` and the prompt's ids: what LLaMA-2's tokenizer gives for the prompt with special tokens."""
+        return [self.bos_id, *self._tokenizer.encode(prompt_for(instruction), add_special_tokens=False)]
 
 
-def load_tokenizer(preset: str, path: str | None) -> Tokenizer:
-    if preset == "tiny":
-        return ByteTokenizer()
+def byte_tokenizer() -> Any:
+    """The tiny preset's tokenizer, which needs no files: LLaMA-2's first ids (``<unk>`` 0, ``<s>`` 1, ``</s>`` 2,
+    its byte-fallback tokens ``<0x00>`` … ``<0xFF>`` 3–258) and no merges, so text is its UTF-8 bytes; then 256 ids
+    that no text produces (259–514), the rarely used tail that OpenVLA's bins take over. Extended: ``<PAD>`` 515,
+    ``<ACT_k>`` 516–531."""
+    from tokenizers import Tokenizer, decoders, models
+    from transformers import PreTrainedTokenizerFast
+
+    vocab = {"<unk>": 0, "<s>": 1, "</s>": 2} | {f"<0x{byte:02X}>": 3 + byte for byte in range(256)}
+    vocab |= {f"<unused_{k}>": 259 + k for k in range(NUM_BINS)}
+    backend = Tokenizer(models.BPE(vocab=vocab, merges=[], unk_token="<unk>", byte_fallback=True))
+    backend.decoder = decoders.Sequence([decoders.ByteFallback(), decoders.Fuse()])
+    return PreTrainedTokenizerFast(tokenizer_object=backend, bos_token="<s>", eos_token="</s>", unk_token="<unk>")
+
+
+def load_tokenizer(path: str | None) -> UniVLATokenizer:
+    """The tokenizer at ``path`` (a local folder), or the byte tokenizer without one; extended as UniVLA's."""
     if path is None:
-        raise ConfigError(f"--preset {preset} needs --tokenizer PATH: a local folder with the LLaMA-2 tokenizer")
-    return HFTokenizer(path)
+        return UniVLATokenizer(byte_tokenizer(), "bytes (built in)")
+    from transformers import AutoTokenizer
 
-
-@dataclass(frozen=True)
-class ActionTokenizer:
-    """Actions → token ids: continuous values in ``bins`` uniform bins per dimension between ``low`` and ``high``
-    (values outside are clipped), or integer latent-action codes used as bin indices directly."""
-
-    action_start: int
-    bins: int = NUM_ACTION_TOKENS
-    low: tuple[float, ...] | None = None  # None: the actions are already integer codes
-    high: tuple[float, ...] | None = None
-
-    @property
-    def is_continuous(self) -> bool:
-        return self.low is not None
-
-    def encode(self, action: np.ndarray) -> np.ndarray:
-        action = np.asarray(action).reshape(-1)
-        if self.is_continuous:
-            low, high = np.asarray(self.low), np.asarray(self.high)
-            if action.shape != low.shape:
-                raise ConfigError(f"action has {action.size} dimensions, the bin bounds {low.size}")
-            span = np.where(high > low, high - low, 1.0)
-            unit = np.clip((action.astype(np.float64) - low) / span, 0.0, 1.0)
-            codes = np.minimum((unit * self.bins).astype(np.int64), self.bins - 1)
-        else:
-            codes = action.astype(np.int64)
-            if not np.array_equal(codes, action) or codes.min(initial=0) < 0 or codes.max(initial=0) >= self.bins:
-                raise ConfigError(f"latent-action codes must be integers in [0, {self.bins}), got {action.tolist()}")
-        return codes + self.action_start
-
-    def decode(self, token_ids: np.ndarray) -> np.ndarray:
-        """Bin centres (continuous) or codes, from token ids."""
-        codes = np.clip(np.asarray(token_ids, dtype=np.int64) - self.action_start, 0, self.bins - 1)
-        if not self.is_continuous:
-            return codes
-        low, high = np.asarray(self.low), np.asarray(self.high)
-        return low + (codes + 0.5) / self.bins * (high - low)
+    try:
+        tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
+    except Exception as err:  # transformers raises OSError, ValueError… depending on what is missing
+        raise ConfigError(f"cannot load a tokenizer from {path}: {' '.join(str(err).split())}") from err
+    return UniVLATokenizer(tokenizer, path)

@@ -1,23 +1,39 @@
-"""The student VLA and the GLaD objective."""
+"""The student VLA (UniVLA) and the GLaD objective."""
 
 from glad_train.model.losses import AlignmentHead, GladModel, GladOutput, distill_loss
-from glad_train.model.projector import make_projector
-from glad_train.model.vision import VisionBackbone, VisionTower, VisionTowerConfig
-from glad_train.model.vla import IMAGE_START, LLMConfig, StudentOutput, StudentVLA, VLAConfig, vla_preset
+from glad_train.model.student import TINY_TEXT, TINY_TOWERS, make_student, tiny_config
+from glad_train.model.univla import (
+    IGNORE_INDEX,
+    IMAGE_SIZE,
+    IMAGE_START,
+    PATCH_GRID,
+    UniVLA,
+    UniVLAOutput,
+    build_univla,
+    load_univla,
+    pixel_values,
+    resize_frame,
+    save_univla,
+)
 
 __all__ = [
+    "IGNORE_INDEX",
+    "IMAGE_SIZE",
     "IMAGE_START",
+    "PATCH_GRID",
+    "TINY_TEXT",
+    "TINY_TOWERS",
     "AlignmentHead",
     "GladModel",
     "GladOutput",
-    "LLMConfig",
-    "StudentOutput",
-    "StudentVLA",
-    "VLAConfig",
-    "VisionBackbone",
-    "VisionTower",
-    "VisionTowerConfig",
+    "UniVLA",
+    "UniVLAOutput",
+    "build_univla",
     "distill_loss",
-    "make_projector",
-    "vla_preset",
+    "load_univla",
+    "make_student",
+    "pixel_values",
+    "resize_frame",
+    "save_univla",
+    "tiny_config",
 ]

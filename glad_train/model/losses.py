@@ -1,7 +1,11 @@
-"""The GLaD objective: L = CE(action tokens) + λ · D(MLP(h_l[image tokens]), teacher features).
+"""The GLaD objective: L = CE(action tokens, </s>) + λ · D(MLP(hidden_states[k] at the image tokens), teacher).
 
-``h_l`` is the student LM's hidden state after block ``l`` at the Np image-token positions; the alignment MLP
-(2 layers) maps it to the teacher's width; D is the mean squared error or 1 - cosine similarity, per patch.
+``CE`` is UniVLA's own loss: its forward with ``labels`` (``IGNORE_INDEX`` but on the action tokens and ``</s>``).
+``hidden_states[k]`` follows transformers' convention: entry 0 is the LLM's input embeddings, entry ``k`` the output
+of LLaMA block ``k``, the last entry taken after the final RMSNorm. The default ``k`` is the last, the states
+UniVLA's own action decoder reads (``hidden_states[-1]``); the paper's ablation aligns block 24 of 32. Those states
+are read at the Np image positions (1..Np, right after BOS); the alignment MLP (2 layers) maps them to the teacher's
+width; ``D`` is the mean squared error or 1 - cosine similarity, per patch.
 """
 
 from __future__ import annotations
@@ -12,9 +16,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from glad_train.model.vla import StudentVLA
+from glad_train.errors import ConfigError
+from glad_train.model.univla import IGNORE_INDEX, UniVLA, pixel_values
 
-__all__ = ["AlignmentHead", "distill_loss", "GladOutput", "GladModel"]
+__all__ = ["AlignmentHead", "GladModel", "GladOutput", "distill_loss"]
 
 
 class AlignmentHead(nn.Module):
@@ -43,32 +48,43 @@ class GladOutput:
     loss: torch.Tensor
     action_ce: torch.Tensor
     distill: torch.Tensor
-    action_accuracy: torch.Tensor
+    action_accuracy: torch.Tensor  # of the labelled tokens (the action tokens and </s>), greedy
 
 
 class GladModel(nn.Module):
-    """Student and alignment head as one module: what DDP wraps and checkpoints hold."""
+    """The UniVLA student and the alignment head as one module: what DDP wraps.
 
-    def __init__(self, student: StudentVLA, teacher_dim: int, align_layer: int | None = None,
+    ``align_layer``: ``k`` of ``hidden_states[k]``, in 1..(LLaMA blocks); ``None``: the last, after the final norm.
+    """
+
+    def __init__(self, student: UniVLA, teacher_dim: int, align_layer: int | None = None,
                  distill_weight: float = 1.0, distill_kind: str = "mse") -> None:
         super().__init__()
+        blocks = student.language_model.config.num_hidden_layers
+        self.align_layer = blocks if align_layer is None else align_layer
+        if not 1 <= self.align_layer <= blocks:
+            raise ConfigError(f"--align-layer must be in 1..{blocks} (the student's LLaMA blocks), got {align_layer}")
         self.student = student
-        self.align = AlignmentHead(student.cfg.llm.hidden_size, student.cfg.align_hidden, teacher_dim)
-        self.align_layer = align_layer or student.num_layers
+        width = student.language_model.config.hidden_size
+        self.align = AlignmentHead(width, width, teacher_dim)
         self.distill_weight = distill_weight
         self.distill_kind = distill_kind
 
     def forward(self, pixels: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor,
-                action_positions: torch.Tensor, targets: torch.Tensor) -> GladOutput:
-        out = self.student(pixels, input_ids, attention_mask, action_positions, self.align_layer)
-        labels = input_ids.gather(1, action_positions)
-        logits = out.action_logits.float()
-        action_ce = F.cross_entropy(logits.flatten(0, 1), labels.flatten())
-        distill = distill_loss(self.align(out.image_states), targets, self.distill_kind)
-        accuracy = (logits.argmax(-1) == labels).float().mean()
+                labels: torch.Tensor, targets: torch.Tensor) -> GladOutput:
+        """``pixels``: uint8 ``[B, 3, 224, 224]``; the rest as ``Collate`` makes them; ``targets`` ``[B, Np, D]``."""
+        out = self.student(input_ids=input_ids, attention_mask=attention_mask, pixel_values=pixel_values(pixels),
+                           labels=labels, output_hidden_states=True)
+        states = out.hidden_states[self.align_layer][:, self.student.image_positions]
+        distill = distill_loss(self.align(states), targets, self.distill_kind)
+        # The image tokens sit between BOS and input token 1, so input token p >= 1 is predicted at Np + p - 1.
+        predicted = out.logits[:, self.student.num_patches : -1].argmax(-1)
+        shifted = labels[:, 1:]
+        labelled = shifted != IGNORE_INDEX
+        accuracy = (predicted == shifted)[labelled].float().mean()
         return GladOutput(
-            loss=action_ce + self.distill_weight * distill,
-            action_ce=action_ce,
+            loss=out.loss + self.distill_weight * distill,
+            action_ce=out.loss,
             distill=distill,
             action_accuracy=accuracy.detach(),
         )

@@ -40,12 +40,13 @@ from transformers.modeling_outputs import ModelOutput
 from transformers.models.llama.modeling_llama import LlamaRotaryEmbedding
 
 from glad_train.errors import CheckpointError, ConfigError
-from glad_train.model.vision import IMAGENET_MEAN, IMAGENET_STD, SIGLIP_MEAN, SIGLIP_STD
-from glad_train.model.vla import IMAGE_START
 
 __all__ = [
     "IGNORE_INDEX",
     "IMAGE_SIZE",
+    "IMAGE_START",
+    "PATCH_GRID",
+    "TOWER_OVERRIDES_KEY",
     "UNUSED_HEAD",
     "FusedProjector",
     "FusedVisionBackbone",
@@ -54,11 +55,20 @@ __all__ = [
     "build_univla",
     "load_univla",
     "pixel_values",
+    "resize_frame",
     "save_univla",
 ]
 
 IGNORE_INDEX = -100  # the label of the image positions: cross-entropy skips them
 IMAGE_SIZE = 224
+IMAGE_START = 1  # the image tokens sit right after BOS
+PATCH_GRID = (16, 16)  # 224 px through the towers' 14 px patches (timm's ids fix the patch size; overrides cannot)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)  # DINOv2's normalisation
+IMAGENET_STD = (0.229, 0.224, 0.225)
+SIGLIP_MEAN = SIGLIP_STD = (0.5, 0.5, 0.5)
+# Tower sizes other than the timm ids' (the tiny preset, test fixtures) have no place in UniVLA's config.json; they
+# are recorded under this extra key, which UniVLA's own config class keeps as an unused attribute.
+TOWER_OVERRIDES_KEY = "timm_tower_overrides"
 CONFIG_FILE = "config.json"
 SINGLE_FILE = "model.safetensors"
 INDEX_FILE = "model.safetensors.index.json"
@@ -152,7 +162,8 @@ class UniVLAOutput(ModelOutput):
 
 
 class UniVLA(nn.Module):
-    """UniVLA-7B's modules under UniVLA's names; ``config`` is the UniVLA ``config.json`` it was built from."""
+    """UniVLA-7B's modules under UniVLA's names; ``config`` is the UniVLA ``config.json`` it was built from (with
+    the tower overrides it was built with, if any)."""
 
     def __init__(self, config: dict[str, Any], vision_backbone: FusedVisionBackbone, language_model: LlamaForCausalLM
                  ) -> None:
@@ -205,19 +216,22 @@ def _read_config(config: str | Path | Mapping[str, Any]) -> dict[str, Any]:
         raise ConfigError(f"cannot read the UniVLA config {path}: {err}") from err
 
 
-def _tower_overrides(towers: Sequence[Mapping[str, int]] | None) -> list[Mapping[str, int]]:
-    if towers is None:
+def _tower_overrides(cfg: Mapping[str, Any], towers: Sequence[Mapping[str, int]] | None) -> list[dict[str, int]]:
+    chosen = cfg.get(TOWER_OVERRIDES_KEY) if towers is None else towers
+    if chosen is None:
         return [{}, {}]
-    if len(towers) != 2:
-        raise ConfigError(f"towers overrides the DINOv2 and the SigLIP tower: two entries, got {len(towers)}")
-    return list(towers)
+    if len(chosen) != 2:
+        raise ConfigError(f"towers overrides the DINOv2 and the SigLIP tower: two entries, got {len(chosen)}")
+    return [dict(over) for over in chosen]
 
 
 def build_univla(config: str | Path | Mapping[str, Any], towers: Sequence[Mapping[str, int]] | None = None) -> UniVLA:
     """UniVLA from its ``config.json`` (a path or its dict), randomly initialised, as UniVLA's constructor builds it.
 
     ``towers``: ``[dino, siglip]`` overrides of ``embed_dim``/``depth``/``num_heads`` for towers smaller than their
-    timm model ids (test fixtures); everything else of a tower is as its id defines it. Build inside
+    timm model ids (the tiny preset, test fixtures); everything else of a tower is as its id defines it. Without
+    ``towers``, the config's ``timm_tower_overrides`` apply, if any. Overrides in use are written into the model's
+    config, so :func:`save_univla` → :func:`load_univla` needs no ``towers``. Build inside
     ``with torch.device("meta"):`` to get the 7B layout without allocating it.
     """
     cfg = _read_config(config)
@@ -231,8 +245,12 @@ def build_univla(config: str | Path | Mapping[str, Any], towers: Sequence[Mappin
     if text.get("model_type", "llama") != "llama":
         raise ConfigError(f"UniVLA's language model is LLaMA, the config names {text['model_type']!r}")
     act_layers = cfg.get("timm_override_act_layers") or [None, None]
+    overrides = _tower_overrides(cfg, towers)
+    cfg.pop(TOWER_OVERRIDES_KEY, None)
+    if any(overrides):  # the config says what was built, so that it rebuilds the same
+        cfg[TOWER_OVERRIDES_KEY] = overrides
     dino, siglip = (_tower(model_id, IMAGE_SIZE, act, over)
-                    for model_id, act, over in zip(model_ids, act_layers, _tower_overrides(towers), strict=True))
+                    for model_id, act, over in zip(model_ids, act_layers, overrides, strict=True))
     # UniVLA makes its text config with LlamaConfig(**text_config): absent fields take transformers' defaults.
     language_model = LlamaForCausalLM(LlamaConfig(**text))
     return UniVLA(cfg, FusedVisionBackbone(dino, siglip), language_model)
@@ -286,7 +304,8 @@ def load_univla(folder: str | Path, towers: Sequence[Mapping[str, int]] | None =
     the checkpoint with its shape, and nothing else may be; errors name the keys. The one exception is SigLIP's
     unused ``attn_pool`` head: loaded when present, zero-filled when absent. The model is built on the meta device
     and takes the checkpoint's tensors as they are (``dtype``: cast them, e.g. bf16 → fp32), so loading 7B
-    allocates it once. ``towers`` as for :func:`build_univla`.
+    allocates it once. ``towers`` as for :func:`build_univla` (a checkpoint that :func:`save_univla` wrote records
+    its own).
     """
     folder = Path(folder)
     if not (folder / CONFIG_FILE).is_file():
@@ -354,11 +373,17 @@ def save_univla(model: UniVLA, folder: str | Path, max_shard_size: int = DEFAULT
     (folder / INDEX_FILE).write_text(json.dumps(index, indent=2) + "\n")
 
 
+def resize_frame(frame: np.ndarray) -> np.ndarray:
+    """One ``[H, W, 3]`` uint8 frame to 224x224 with Pillow's LANCZOS (a=3, antialiased), aspect ratio ignored
+    (``resize-naive``); how far that is from UniVLA's TensorFlow resize: see :func:`pixel_values`."""
+    if frame.shape[:2] == (IMAGE_SIZE, IMAGE_SIZE):
+        return frame
+    return np.asarray(Image.fromarray(frame).resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.LANCZOS))
+
+
 def _resize(images: torch.Tensor) -> torch.Tensor:
-    """Each frame to 224x224 with Pillow's Lanczos filter, aspect ratio ignored (``resize-naive``)."""
-    frames = [Image.fromarray(frame.permute(1, 2, 0).numpy()).resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.LANCZOS)
-              for frame in images.cpu()]
-    return torch.from_numpy(np.stack([np.asarray(frame) for frame in frames])).permute(0, 3, 1, 2).to(images.device)
+    frames = [resize_frame(frame.permute(1, 2, 0).numpy()) for frame in images.cpu()]
+    return torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).to(images.device)
 
 
 def _normalise(unit: torch.Tensor, mean: tuple[float, ...], std: tuple[float, ...]) -> torch.Tensor:

@@ -10,7 +10,7 @@ import logging
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,10 +20,13 @@ from tqdm import tqdm
 
 from glad_train.config import PretrainConfig
 from glad_train.data import (
-    ActionTokenizer,
+    ActionTokens,
+    BinnedActions,
     Collate,
+    ColumnCodes,
     EpochBatchSampler,
     GladDataset,
+    LatentActions,
     PairedSpec,
     StudentView,
     TargetReader,
@@ -37,8 +40,14 @@ from glad_train.data import (
     teacher_crop,
 )
 from glad_train.errors import DataMismatchError
-from glad_train.model import GladModel, StudentVLA, vla_preset
-from glad_train.train.checkpoint import check_resumable, load_checkpoint, resolve_resume, save_checkpoint
+from glad_train.model import PATCH_GRID, GladModel, make_student
+from glad_train.train.checkpoint import (
+    check_resumable,
+    load_alignment,
+    load_checkpoint,
+    resolve_resume,
+    save_checkpoint,
+)
 from glad_train.train.distributed import DistEnv, close_distributed, init_distributed, mean_across
 from glad_train.train.metrics import MetricsLog, plot_loss_curve, read_metrics
 from glad_train.train.schedule import LRSchedule
@@ -48,7 +57,7 @@ __all__ = ["PretrainResult", "PretrainRecipe", "pretrain"]
 
 log = logging.getLogger("glad_train")
 
-_BATCH_KEYS = ("pixels", "input_ids", "attention_mask", "action_positions", "targets")
+_BATCH_KEYS = ("pixels", "input_ids", "attention_mask", "labels", "targets")
 
 
 @dataclass
@@ -72,6 +81,7 @@ class PretrainRecipe:
         self.config = config
         self.state = TrainState()
         self.result = PretrainResult(out=config.out, steps=0)
+        self.checkpoint_path: Path | None = None  # the checkpoint this run resumes from
 
     # ── setup ──────────────────────────────────────────────────────────────────────────────────────────────────
     def setup(self) -> None:
@@ -90,34 +100,25 @@ class PretrainRecipe:
     def _load_checkpoint(self) -> dict[str, Any] | None:
         if self.config.resume is None:
             return None
-        path = resolve_resume(self.config.resume, self.config.out)
-        checkpoint = load_checkpoint(path)
+        self.checkpoint_path = resolve_resume(self.config.resume, self.config.out)
+        checkpoint = load_checkpoint(self.checkpoint_path)
         check_resumable(checkpoint["config"], self.config)
         return checkpoint
 
     def _setup_data(self, checkpoint: dict[str, Any] | None) -> None:
         cfg = self.config
         self.paired = paired = open_paired(cfg.cache, cfg.root, cfg.camera, cfg.verify_checksums)
-        student_grid = vla_preset(cfg.preset).grid if cfg.preset != "tiny" else paired.grid
-        if student_grid != paired.grid:
+        if paired.grid != PATCH_GRID:
+            rows, cols = PATCH_GRID
             raise DataMismatchError(
                 f"store {cfg.cache} holds a {paired.grid[0]}x{paired.grid[1]} teacher grid ({paired.num_patches} "
-                f"patches); the {cfg.preset} student has a {student_grid[0]}x{student_grid[1]} patch grid "
-                f"({student_grid[0] * student_grid[1]} image tokens): extract with --grid "
-                f"{student_grid[0]}x{student_grid[1]}"
+                f"patches); the UniVLA student sees {rows}x{cols} patches ({rows * cols} image tokens): extract with "
+                f"--grid {rows}x{cols}"
             )
-        self.tokenizer = load_tokenizer(cfg.preset, cfg.tokenizer)
-        self.vla_config = vla_preset(cfg.preset, grid=paired.grid, vocab_size=self.tokenizer.vocab_size)
-        if checkpoint is not None:
-            self.actions = ActionTokenizer(**checkpoint["actions"])
-        elif cfg.action_column:
-            self.actions = ActionTokenizer(self.tokenizer.action_start, bins=cfg.action_bins)
-        else:
-            low, high = action_bounds(paired.root)
-            self.actions = ActionTokenizer(self.tokenizer.action_start, cfg.action_bins, low, high)
-        view = StudentView(self.vla_config.image_size, teacher_crop(*paired.frame_shape, paired.preprocessing))
-        spec = PairedSpec(paired.root, paired.cache, paired.camera, view, cfg.action_column or "action",
-                          cfg.verify_checksums)
+        self.tokenizer = load_tokenizer(cfg.tokenizer)
+        self.actions = self._actions(checkpoint)
+        view = StudentView(teacher_crop(*paired.frame_shape, paired.preprocessing))
+        spec = PairedSpec(paired.root, paired.cache, paired.camera, view, cfg.verify_checksums)
         train_eps, val_eps = map(paired.usable, split_episodes(len(paired.info.episodes), cfg.val_episodes))
         if paired.quarantined:
             log.warning("leaving out quarantined episodes %s (no targets for %s)", sorted(paired.quarantined),
@@ -125,7 +126,7 @@ class PretrainRecipe:
         train_frames, val_frames = frames_of(paired.info, train_eps), frames_of(paired.info, val_eps)
         check_rows_written(paired, train_frames)
         check_rows_written(paired, val_frames)
-        collate = Collate(self.tokenizer.bos_id, self.tokenizer.pad_id)
+        collate = Collate(self.tokenizer.pad_id)
         pin = self.env.device.type == "cuda"
         self.sampler = EpochBatchSampler(len(train_frames), cfg.batch_size, cfg.seed, self.env.rank,
                                          self.env.world_size)
@@ -141,16 +142,26 @@ class PretrainRecipe:
         self.split = {"train_episodes": train_eps, "val_episodes": val_eps,
                       "train_frames": len(train_frames), "val_frames": len(val_frames)}
 
+    def _actions(self, checkpoint: dict[str, Any] | None) -> ActionTokens:
+        cfg = self.config
+        if cfg.action_mode == "latent":
+            assert cfg.action_column is not None  # PretrainConfig refuses latent actions without a source
+            return LatentActions(ColumnCodes(cfg.action_column), self.tokenizer.act_ids)
+        column = cfg.action_column or "action"
+        # A resumed run keeps its bins even if the dataset's statistics moved since (the dataset grew).
+        low, high = checkpoint["action_bounds"] if checkpoint is not None else action_bounds(self.paired.root, column)
+        return BinnedActions(column, self.tokenizer.bins_start, tuple(low), tuple(high))
+
     def _setup_model(self, checkpoint: dict[str, Any] | None) -> None:
         cfg = self.config
-        student = StudentVLA(self.vla_config)
+        # A resumed run's weights are its checkpoint's, which is a UniVLA checkpoint like any --init-from.
+        start = self.checkpoint_path or cfg.init_from
+        student = make_student(cfg.preset, start, self.tokenizer.size, self.tokenizer.pad_id)
         if cfg.freeze_vision:
-            student.vision.requires_grad_(False)
+            student.vision_backbone.requires_grad_(False)
         self.model = GladModel(student, self.paired.feature_dim, cfg.align_layer, cfg.distill_weight, cfg.distill_loss)
-        if not 1 <= self.model.align_layer <= student.num_layers:
-            raise DataMismatchError(f"--align-layer must be in 1..{student.num_layers}, got {self.model.align_layer}")
-        if checkpoint is not None:
-            self.model.load_state_dict(checkpoint["model"])
+        if self.checkpoint_path is not None:
+            self.model.align.load_state_dict(load_alignment(self.checkpoint_path))
         self.model.to(self.env.device)
         self.ddp = (DistributedDataParallel(self.model, device_ids=[self.env.device] if self.env.device.type == "cuda"
                                             else None) if self.env.distributed else None)
@@ -270,15 +281,15 @@ class PretrainRecipe:
 
     # ── save / cleanup ─────────────────────────────────────────────────────────────────────────────────────────
     def save(self) -> Path | None:
-        """A checkpoint of everything needed to continue exactly: model, optimizer, scheduler, state, RNG, config."""
+        """A checkpoint to continue exactly from, and to load with UniVLA's code: the student in UniVLA's layout,
+        the alignment MLP, and optimizer, scheduler, state, RNG and config beside them."""
         if not self.env.is_main:
             return None
-        path = save_checkpoint(self.config.out, self.state.step, {
+        bounds = (self.actions.low, self.actions.high) if isinstance(self.actions, BinnedActions) else None
+        path = save_checkpoint(self.config.out, self.state.step, self.model.student, self.model.align, {
             "config": self.config.to_dict(),
-            "model_config": self.vla_config.to_dict(),
-            "actions": asdict(self.actions),
+            "action_bounds": bounds,
             "split": self.split,
-            "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "state": self.state.to_dict(),

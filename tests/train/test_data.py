@@ -9,30 +9,33 @@ import torch
 from featcache.errors import MissingRowsError
 from featcache.sources import SourceSpec, open_source
 from glad_train.data import (
-    ActionTokenizer,
-    ByteTokenizer,
+    BinnedActions,
     Collate,
+    ColumnCodes,
     EpochBatchSampler,
     GladDataset,
+    LatentActions,
     PairedSpec,
     StudentView,
     TargetReader,
     frames_of,
+    load_tokenizer,
     make_loader,
     open_paired,
     split_episodes,
 )
 from glad_train.errors import DataMismatchError
-from tests.train.conftest import CAMERA_OFFSET, TOP, WRIST, write_index_store
+from tests.train.conftest import CAMERA_OFFSET, CODES_COLUMN, TOP, WRIST, frame_codes, write_index_store
+
+TOKENIZER = load_tokenizer(None)
 
 
-def _dataset(store, camera, episodes=None, size=(16, 16)):
-    paired = open_paired(str(store), camera=camera)
+def _dataset(store, camera, episodes=None, root=None, actions=None):
+    paired = open_paired(str(store), root=root, camera=camera)
     episodes = list(range(len(paired.info.episodes))) if episodes is None else episodes
-    tok = ByteTokenizer()
-    actions = ActionTokenizer(tok.action_start, 256, (-1.0,) * 7, (1.0,) * 7)
-    spec = PairedSpec(paired.root, paired.cache, camera, StudentView(size))
-    return GladDataset(spec, frames_of(paired.info, episodes), tok, actions), paired
+    actions = actions or BinnedActions("action", TOKENIZER.bins_start, (-1.0,) * 7, (1.0,) * 7)
+    spec = PairedSpec(paired.root, paired.cache, camera, StudentView())
+    return GladDataset(spec, frames_of(paired.info, episodes), TOKENIZER, actions), paired
 
 
 @pytest.mark.parametrize("camera", [TOP, WRIST])
@@ -50,8 +53,7 @@ def test_every_item_carries_its_own_frames_target(index_store, camera):
 def test_batches_read_in_the_training_process_pair_targets_by_index(index_store, camera):
     data, paired = _dataset(index_store, camera)
     data.with_targets = False
-    tok = ByteTokenizer()
-    loader = make_loader(data, EpochBatchSampler(len(data), 4, seed=3), Collate(tok.bos_id, tok.pad_id))
+    loader = make_loader(data, EpochBatchSampler(len(data), 4, seed=3), Collate(TOKENIZER.pad_id))
     reader = TargetReader(paired.cache, camera)
     seen = []
     for batch in loader:
@@ -73,19 +75,32 @@ def test_an_episode_subset_pairs_global_indices(index_store, sample_dataset):
         item = data[position]
         assert item["episode"] == 2 and item["index"] == episode.start + position
         assert torch.all(item["target"] == episode.start + position + CAMERA_OFFSET[WRIST])
-        assert torch.equal(item["pixels"], StudentView((16, 16))(frames[position]))
-        assert ByteTokenizer().decode(item["prompt_ids"].tolist()).startswith("What action should the robot take to ")
+        assert torch.equal(item["pixels"], StudentView()(frames[position]))
+        assert item["pixels"].shape == (3, 224, 224)
+        prompt = TOKENIZER.prompt_ids(episode.tasks[0])
+        assert item["input_ids"][: len(prompt)].tolist() == prompt and prompt[0] == TOKENIZER.bos_id
+        assert item["input_ids"][-1] == TOKENIZER.eos_id and len(item["input_ids"]) == len(prompt) + 7 + 1
+
+
+def test_latent_codes_come_from_the_column_of_each_items_frame(train_store, codes_dataset):
+    actions = LatentActions(ColumnCodes(CODES_COLUMN), TOKENIZER.act_ids)
+    data, _ = _dataset(train_store, TOP, root=str(codes_dataset), actions=actions)
+    for i in range(len(data)):
+        item = data[i]
+        codes = frame_codes(np.array([item["index"]]))[0]
+        expected = [TOKENIZER.act_ids[c] for c in codes] + [TOKENIZER.eos_id]
+        assert item["input_ids"][-5:].tolist() == expected == item["labels"][-5:].tolist()
 
 
 def test_batches_from_spawned_workers_stay_paired(index_store):
     data, _ = _dataset(index_store, TOP)
     sampler = EpochBatchSampler(len(data), 4, seed=3)
-    loader = make_loader(data, sampler, Collate(ByteTokenizer.bos_id, ByteTokenizer.pad_id), num_workers=1)
+    loader = make_loader(data, sampler, Collate(TOKENIZER.pad_id), num_workers=1)
     assert loader.multiprocessing_context.get_start_method() == "spawn"
     seen = []
     for batch in loader:
         assert torch.equal(batch["targets"][:, 0, 0].long(), batch["index"])
-        assert torch.all(batch["input_ids"][:, 0] == ByteTokenizer.bos_id)
+        assert torch.all(batch["input_ids"][:, 0] == TOKENIZER.bos_id)
         seen += batch["index"].tolist()
     assert len(seen) == 16 and len(set(seen)) == 16
 

@@ -1,4 +1,5 @@
-"""docs/training.md explains the objective, the presets and every option of `glad-train pretrain`."""
+"""docs/training.md explains the student, the objective, the presets, the saved layout and every option of
+`glad-train pretrain`."""
 
 from __future__ import annotations
 
@@ -11,9 +12,10 @@ DOC = Path(__file__).resolve().parents[2] / "docs" / "training.md"
 
 def test_docs_cover_objective_presets_and_options():
     text = DOC.read_text()
-    for needle in ("L = CE(a) + λ", "--align-layer", "univla-7b", "tiny", "2176", "4096", "16x16 = 256", "5e-7",
-                   "torchrun", "FSDP", "samples/s"):
+    for needle in ("L = CE(a, </s>) + λ", "--align-layer", "hidden_states[k]", "after** the final RMSNorm",
+                   "univla-7b", "tiny", "2176", "4096", "16x16 = 256", "5e-7", "<PAD>` = 32000", "`<ACT_k>` = 32001",
+                   "alignment.safetensors", "model.safetensors.index.json", "torchrun", "FSDP", "samples/s"):
         assert needle in text, needle
     for param in pretrain.params:
-        for flag in param.opts:
+        for flag in param.opts + param.secondary_opts:
             assert flag in text, flag

@@ -1,121 +1,122 @@
-"""The student: the sequence layout, the aligned positions, the univla-7b shapes (on the meta device)."""
+"""The GLaD model over the UniVLA student: which states are aligned, and the loss."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+import torch.nn.functional as F
 
+from glad_train.data import load_tokenizer, sample_ids
 from glad_train.errors import ConfigError
-from glad_train.model import IMAGE_START, GladModel, StudentVLA, distill_loss, vla_preset
+from glad_train.model import (
+    IGNORE_INDEX,
+    TINY_TOWERS,
+    GladModel,
+    UniVLA,
+    distill_loss,
+    make_student,
+    pixel_values,
+)
 
-NP = 16
+NP = 256
+TEACHER_DIM = 8
 
 
-def _inputs(batch=2, prompt=10, actions=7):
+@pytest.fixture(scope="module")
+def student() -> UniVLA:
+    tok = load_tokenizer(None)
+    torch.manual_seed(0)
+    return make_student("tiny", None, tok.size, tok.pad_id).eval()
+
+
+def _batch(batch: int = 2) -> dict[str, torch.Tensor]:
+    tok = load_tokenizer(None)
     g = torch.Generator().manual_seed(0)
-    pixels = torch.randint(0, 256, (batch, 3, 16, 16), dtype=torch.uint8, generator=g)
-    input_ids = torch.randint(0, 256, (batch, 1 + prompt + actions), generator=g)
-    input_ids[:, 0] = 257
-    positions = torch.arange(1 + prompt, 1 + prompt + actions).expand(batch, -1)
-    return pixels, input_ids, torch.ones_like(input_ids), positions
+    rows = [sample_ids(tok.prompt_ids(f"task {i}"), list(tok.act_ids[i : i + 4]), tok.eos_id) for i in range(batch)]
+    return {
+        "pixels": torch.randint(0, 256, (batch, 3, 224, 224), dtype=torch.uint8, generator=g),
+        "input_ids": torch.tensor([ids for ids, _ in rows]),
+        "attention_mask": torch.ones(batch, len(rows[0][0]), dtype=torch.int64),
+        "labels": torch.tensor([labels for _, labels in rows]),
+        "targets": torch.randn(batch, NP, TEACHER_DIM, generator=g),
+    }
 
 
-def test_aligned_states_are_exactly_the_image_tokens_after_bos():
-    torch.manual_seed(0)
-    student = StudentVLA(vla_preset("tiny", grid=(4, 4))).eval()
-    pixels, input_ids, mask, positions = _inputs()
-    seen: dict[str, torch.Tensor] = {}
+def test_tiny_preset_is_univla_at_toy_sizes(student):
+    assert type(student) is UniVLA and student.num_patches == NP and student.image_positions == slice(1, 1 + NP)
+    llm = student.language_model.config
+    assert (llm.vocab_size, llm.pad_token_id, llm.hidden_size, llm.num_hidden_layers) == (576, 515, 64, 2)
+    towers = student.vision_backbone.featurizer, student.vision_backbone.fused_featurizer
+    assert [(t.embed_dim, len(t.blocks)) for t in towers] == [(o["embed_dim"], o["depth"]) for o in TINY_TOWERS]
+    assert student.config["timm_tower_overrides"] == [dict(o) for o in TINY_TOWERS]
 
-    def keep(name):
-        def hook(module, args, out):
-            seen.setdefault(name, out)
-        return hook
 
-    def keep_input(module, args, kwargs):
-        seen.setdefault("embeds", args[0] if args else kwargs["hidden_states"])
-
-    hooks = [
-        student.projector.register_forward_hook(keep("patches")),
-        student.llm.model.layers[0].register_forward_pre_hook(keep_input, with_kwargs=True),
-        student.llm.model.layers[1].register_forward_hook(keep("layer2")),
-        student.llm.model.layers[0].register_forward_hook(keep("layer1")),
-        student.llm.model.norm.register_forward_hook(keep("final")),
-    ]
-    with torch.no_grad():
-        out = student(pixels, input_ids, mask, positions, align_layer=1)
-        out_last = student(pixels, input_ids, mask, positions, align_layer=2)
-    for hook in hooks:
+def _aligned(model: GladModel, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    seen = []
+    hook = model.align.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
+    try:
+        with torch.no_grad():
+            model(**batch)
+    finally:
         hook.remove()
-    embed = student.llm.get_input_embeddings()
-    sequence = seen["embeds"]
-    assert sequence.shape[1] == input_ids.shape[1] + NP
-    assert torch.equal(sequence[:, 0], embed(input_ids[:, 0]))  # BOS first
-    assert torch.equal(sequence[:, 1 : 1 + NP], seen["patches"])  # then the Np image tokens
-    assert torch.equal(sequence[:, 1 + NP :], embed(input_ids[:, 1:]))  # then prompt and actions
-    assert IMAGE_START == 1
-    layer1 = seen["layer1"][0] if isinstance(seen["layer1"], tuple) else seen["layer1"]
-    assert out.image_states.shape == (2, NP, 64)
-    assert torch.equal(out.image_states, layer1[:, 1 : 1 + NP])
-    for wrong in (slice(0, NP), slice(2, NP + 2)):  # an off-by-one either way gathers other states
-        assert not torch.allclose(out.image_states, layer1[:, wrong])
-    layer2 = seen["layer2"][0] if isinstance(seen["layer2"], tuple) else seen["layer2"]
-    assert torch.equal(out_last.image_states, layer2[:, 1 : 1 + NP])
-    # Action token at input position p sits at p + Np and is predicted from the state just before it.
-    expected = student.llm.lm_head(seen["final"][:, positions[0] + NP - 1])
-    assert torch.allclose(out.action_logits, expected)
+    return seen[0]
 
 
-def test_image_token_gathering_tracks_each_patch():
-    """Patch j's token, and only tokens from there on (causal attention), change when patch j's pixels do."""
-    torch.manual_seed(0)
-    student = StudentVLA(vla_preset("tiny", grid=(4, 4))).eval()
-    pixels, input_ids, mask, positions = _inputs(batch=1)
-    changed = pixels.clone()
-    changed[:, :, 4:8, 8:12] = 255 - changed[:, :, 4:8, 8:12]  # patch (1, 2): index 6 in row-major order
-    student.vision.towers[0].model.encoder.layer = student.vision.towers[0].model.encoder.layer[:0]  # no mixing
+@pytest.mark.parametrize("align_layer", [None, 1])
+def test_aligned_states_are_hidden_states_k_at_the_image_tokens(student, align_layer):
+    batch = _batch()
+    model = GladModel(student, TEACHER_DIM, align_layer=align_layer)
+    captured = {}
+    hooks = [student.language_model.model.layers[0].register_forward_hook(
+                 lambda m, a, out: captured.setdefault("block1", out[0] if isinstance(out, tuple) else out)),
+             student.language_model.model.norm.register_forward_hook(lambda m, a, out: captured.setdefault("norm", out))]
+    try:
+        aligned = _aligned(model, batch)
+    finally:
+        for hook in hooks:
+            hook.remove()
     with torch.no_grad():
-        a = student(pixels, input_ids, mask, positions, align_layer=1).image_states
-        b = student(changed, input_ids, mask, positions, align_layer=1).image_states
-    differs = (a - b).abs().amax(-1)[0] > 1e-6
-    assert differs.tolist() == [False] * 6 + [True] * (NP - 6)
+        out = student(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
+                      pixel_values=pixel_values(batch["pixels"]), output_hidden_states=True)
+    k = 2 if align_layer is None else align_layer
+    assert model.align_layer == k and len(out.hidden_states) == 3
+    assert torch.equal(aligned, out.hidden_states[k][:, 1 : 1 + NP])
+    # The default is the last entry, after the final RMSNorm; --align-layer 1 is block 1's output, before any norm.
+    assert torch.equal(aligned, (captured["norm"] if align_layer is None else captured["block1"])[:, 1 : 1 + NP])
+    for wrong in (slice(0, NP), slice(2, NP + 2)):  # an off-by-one either way gathers other states
+        assert not torch.allclose(aligned, out.hidden_states[k][:, wrong])
+    assert torch.equal(out.hidden_states[0][:, 1 : 1 + NP], out.projector_features)  # the image tokens follow BOS
 
 
-def test_align_layer_out_of_range_is_refused():
-    student = StudentVLA(vla_preset("tiny"))
-    with pytest.raises(ConfigError, match="1..2"):
-        student(*_inputs(), align_layer=3)
-
-
-def test_glad_loss_is_action_ce_plus_weighted_distill():
-    torch.manual_seed(0)
-    model = GladModel(StudentVLA(vla_preset("tiny")), teacher_dim=8, distill_weight=0.5)
-    targets = torch.randn(2, NP, 8)
-    out = model(*_inputs(), targets=targets)
+def test_glad_loss_is_univlas_ce_plus_weighted_distill(student):
+    batch = _batch()
+    model = GladModel(student, TEACHER_DIM, distill_weight=0.5)
+    with torch.no_grad():
+        out = model(**batch)
+        logits = student(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
+                         pixel_values=pixel_values(batch["pixels"])).logits
+    # CE on the last five input tokens (four ACT tokens and </s>), each predicted from the position before it.
+    predicting = logits[:, -6:-1].reshape(-1, logits.shape[-1])
+    assert torch.allclose(out.action_ce, F.cross_entropy(predicting, batch["input_ids"][:, -5:].reshape(-1)))
+    assert (batch["labels"][:, :-5] == IGNORE_INDEX).all()
     assert torch.allclose(out.loss, out.action_ce + 0.5 * out.distill)
+    accuracy = (predicting.argmax(-1) == batch["input_ids"][:, -5:].reshape(-1)).float().mean()
+    assert out.action_accuracy == accuracy
     a, b = torch.randn(3, 4, 5), torch.randn(3, 4, 5)
     assert torch.allclose(distill_loss(a, b, "mse"), ((a - b) ** 2).mean())
     assert torch.allclose(distill_loss(a, a * 3, "cosine"), torch.tensor(0.0), atol=1e-6)
 
 
-def test_univla_7b_shapes_on_the_meta_device():
-    cfg = vla_preset("univla-7b")
-    with torch.device("meta"):
-        student = StudentVLA(cfg)
-        model = GladModel(student, teacher_dim=2048)
-        features = student.vision(torch.zeros(1, 3, 224, 224, dtype=torch.uint8))
-    assert cfg.grid == (16, 16) and cfg.num_patches == 256 and cfg.image_size == (224, 224)
-    assert [t.hidden_size for t in cfg.towers] == [1024, 1152] and student.vision.dim == 2176
-    assert features.shape == (1, 256, 2176)
-    assert [tuple(layer.weight.shape) for layer in student.projector if hasattr(layer, "weight")] == [
-        (8704, 2176), (4096, 8704), (4096, 4096)]
-    llm = student.llm.config
-    assert (llm.hidden_size, llm.num_hidden_layers, llm.intermediate_size) == (4096, 32, 11008)
-    assert model.align_layer == 32
-    assert tuple(model.align.net[-1].weight.shape) == (2048, 4096)
-    billions = sum(p.numel() for p in student.parameters()) / 1e9
-    assert 7.0 < billions < 8.0
+def test_align_layer_out_of_range_is_refused(student):
+    with pytest.raises(ConfigError, match=r"--align-layer must be in 1\.\.2"):
+        GladModel(student, TEACHER_DIM, align_layer=3)
 
 
-def test_univla_7b_needs_a_16x16_grid():
-    with pytest.raises(ConfigError, match="16x16"):
-        vla_preset("univla-7b", grid=(4, 4))
+def test_a_checkpoint_without_embeddings_for_the_tokenizer_is_refused(tmp_path, student):
+    from glad_train.model import save_univla
+
+    save_univla(student, tmp_path / "tiny")
+    with pytest.raises(ConfigError, match="embeds 576 token ids, the tokenizer has 600"):
+        make_student("tiny", tmp_path / "tiny", 600, 515)
+    with pytest.raises(ConfigError, match="<PAD> is id 515, the tokenizer's 32000"):
+        make_student("tiny", tmp_path / "tiny", 532, 32000)

@@ -1,4 +1,5 @@
-"""The training loop: the distill loss falls, resume is exact, the CLI works and reports errors in one line."""
+"""The training loop: the distill loss falls, resume is exact, checkpoints are UniVLA checkpoints that load back
+exactly and start new runs, latent actions train, the CLI works and reports errors in one line."""
 
 from __future__ import annotations
 
@@ -7,18 +8,23 @@ import json
 import pytest
 import torch
 from click.testing import CliRunner
+from safetensors.torch import load_file
 
 from glad_train import PretrainConfig, pretrain
 from glad_train.cli import main
-from glad_train.errors import CheckpointError
-from glad_train.train import load_checkpoint, read_metrics
-from tests.train.conftest import tiny_config
+from glad_train.errors import CheckpointError, ConfigError
+from glad_train.model import load_univla
+from glad_train.train import PretrainRecipe, load_checkpoint, read_metrics
+from glad_train.train.checkpoint import load_alignment
+from tests.train.conftest import CODES_COLUMN, tiny_config
+
+PINNED_FIRST_DISTILL = 0.90793  # seed 0, tiny preset, the session train_store
 
 
-def test_distill_loss_falls_over_50_steps(train_store, tmp_path):
-    result = pretrain(tiny_config(train_store, tmp_path, steps=50, seed=0))
+def test_distill_loss_falls(train_store, tmp_path):
+    result = pretrain(tiny_config(train_store, tmp_path, steps=30, seed=0))
     distill = [r["distill"] for r in result.history]
-    assert len(distill) == 50
+    assert len(distill) == 30
     first, last = sum(distill[:5]) / 5, sum(distill[-5:]) / 5
     assert last < 0.6 * first, (first, last)
     ce = [r["action_ce"] for r in result.history]
@@ -27,11 +33,18 @@ def test_distill_loss_falls_over_50_steps(train_store, tmp_path):
     assert result.history[0]["distill"] == pytest.approx(PINNED_FIRST_DISTILL, rel=1e-3)
 
 
-PINNED_FIRST_DISTILL = 0.78235  # seed 0, tiny preset, the session train_store
+def _trained(store, out, **overrides) -> PretrainRecipe:
+    recipe = PretrainRecipe(tiny_config(store, out, **overrides))
+    try:
+        recipe.setup()
+        recipe.train()
+    finally:
+        recipe.cleanup()
+    return recipe
 
 
-def _params(checkpoint_dir):
-    return load_checkpoint(checkpoint_dir)["model"]
+def _equal(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_resume_continues_exactly_as_an_uninterrupted_run(train_store, tmp_path):
@@ -44,13 +57,52 @@ def test_resume_continues_exactly_as_an_uninterrupted_run(train_store, tmp_path)
     losses = [(r["loss"], r["distill"], r["action_ce"], r["lr"]) for r in whole.history]
     resumed = [(r["loss"], r["distill"], r["action_ce"], r["lr"]) for r in first.history + second.history]
     assert resumed == losses  # exact on the CPU
-    a, b = _params(whole.checkpoint), _params(second.checkpoint)
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert _equal(load_file(f"{whole.checkpoint}/model.safetensors"), load_file(f"{second.checkpoint}/model.safetensors"))
     state = load_checkpoint(second.checkpoint)
     assert state["state"]["step"] == 6 and state["state"]["samples"] == 6 * 2 * 4
-    assert {"optimizer", "scheduler", "rng", "config"} <= state.keys()
+    assert {"optimizer", "scheduler", "rng", "config", "state", "split"} <= state.keys()
     steps = [r["step"] for r in read_metrics(tmp_path / "parts" / "metrics.jsonl")]
     assert steps == [1, 2, 3, 4, 5, 6]
+
+
+def test_a_checkpoint_is_a_univla_checkpoint_that_loads_back_exactly(train_store, tmp_path):
+    recipe = _trained(train_store, tmp_path, steps=2)
+    folder = tmp_path / "checkpoints" / "step_00000002"
+    assert recipe.result.checkpoint == str(folder)
+    assert sorted(p.name for p in folder.iterdir()) == ["alignment.safetensors", "config.json", "model.safetensors",
+                                                        "state.pt"]
+    assert json.loads((folder / "config.json").read_text()) == recipe.model.student.config
+    assert _equal(load_univla(folder).state_dict(), recipe.model.student.state_dict())
+    assert _equal(load_alignment(folder), recipe.model.align.state_dict())
+    state = load_checkpoint(folder)
+    assert not any(isinstance(v, torch.Tensor) and v.numel() > 1000 for v in state.values())  # no weights in it
+
+
+def test_init_from_a_saved_tiny_checkpoint(train_store, tmp_path):
+    first = pretrain(tiny_config(train_store, tmp_path / "a", steps=2))
+    recipe = PretrainRecipe(tiny_config(train_store, tmp_path / "b", steps=1, init_from=first.checkpoint, seed=5))
+    try:
+        recipe.setup()
+        assert _equal(recipe.model.student.state_dict(), load_univla(first.checkpoint).state_dict())
+        recipe.train()
+    finally:
+        recipe.cleanup()
+    assert recipe.result.steps == 1
+    result = CliRunner().invoke(main, ["pretrain", "--cache", str(train_store), "--out", str(tmp_path / "c"),
+                                       "--init-from", first.checkpoint, "--steps", "1", "--batch-size", "2",
+                                       "--no-progress", "--no-plot"])
+    assert result.exit_code == 0, result.output
+
+
+def test_latent_actions_from_a_column_train_with_a_tokenizer_folder(train_store, codes_dataset, tokenizer_dir,
+                                                                    tmp_path):
+    result = CliRunner().invoke(main, ["pretrain", "--cache", str(train_store), "--root", str(codes_dataset),
+                                       "--action-column", CODES_COLUMN, "--tokenizer", str(tokenizer_dir),
+                                       "--out", str(tmp_path), "--steps", "2", "--batch-size", "2", "--no-progress",
+                                       "--no-plot"])
+    assert result.exit_code == 0, result.output
+    state = load_checkpoint(json.loads(result.output.strip().splitlines()[-1])["checkpoint"])
+    assert state["config"]["action_column"] == CODES_COLUMN and state["action_bounds"] is None
 
 
 def test_resume_with_other_settings_is_refused(train_store, tmp_path):
@@ -65,7 +117,7 @@ def test_validation_metrics_and_curve(train_store, tmp_path):
     assert result.validation and result.validation[-1]["step"] == 3
     records = read_metrics(tmp_path / "metrics.jsonl")
     assert [r["split"] for r in records] == ["train"] * 3 + ["val"]
-    assert {"loss", "action_ce", "distill", "samples_per_s", "lr", "grad_norm"} <= records[0].keys()
+    assert {"loss", "action_ce", "distill", "action_accuracy", "samples_per_s", "lr", "grad_norm"} <= records[0].keys()
     assert (tmp_path / "loss_curve.png").stat().st_size > 1000
     assert load_checkpoint(result.checkpoint)["split"]["val_episodes"] == [3]
 
@@ -88,10 +140,10 @@ def test_cli_refuses_a_mismatched_store_in_one_line(train_store, other_dataset, 
     assert len(result.output.strip().splitlines()) == 1
 
 
-def test_cli_refuses_a_grid_the_student_cannot_see(train_store, tmp_path):
-    result = CliRunner().invoke(main, ["pretrain", "--cache", str(train_store), "--preset", "univla-7b",
-                                       "--tokenizer", str(tmp_path), "--out", str(tmp_path)])
-    assert result.exit_code == 1 and "16x16" in result.output and result.output.startswith("Error:")
+def test_cli_refuses_a_grid_the_student_cannot_see(index_store, tmp_path):
+    result = CliRunner().invoke(main, ["pretrain", "--cache", str(index_store), "--out", str(tmp_path)])
+    assert result.exit_code == 1 and result.output.startswith("Error:")
+    assert "4x4 teacher grid" in result.output and "--grid 16x16" in result.output
 
 
 @pytest.mark.parametrize("args", [["--help"], ["pretrain", "--help"]])
@@ -101,9 +153,15 @@ def test_help(args):
 
 
 def test_config_checks_values():
-    with pytest.raises(Exception, match="--steps must be >= 1"):
+    with pytest.raises(ConfigError, match="--steps must be >= 1"):
         PretrainConfig(cache="x", steps=0)
-    with pytest.raises(Exception, match="--optim-preset"):
+    with pytest.raises(ConfigError, match="--optim-preset must be one of default, paper, got 'fast'"):
         PretrainConfig(cache="x", optim_preset="fast")
+    with pytest.raises(ConfigError, match="--preset univla-7b starts from UniVLA's checkpoint: give --init-from"):
+        PretrainConfig(cache="x", preset="univla-7b", tokenizer="llama2")
+    with pytest.raises(ConfigError, match="--actions latent reads each frame's four codes from --action-column"):
+        PretrainConfig(cache="x", actions="latent")
+    assert PretrainConfig(cache="x", action_column="codes").action_mode == "latent"
+    assert PretrainConfig(cache="x").action_mode == "bins"
     assert PretrainConfig(cache="x", optim_preset="paper").optim.lr == 5e-7
     assert PretrainConfig(cache="x", lr=3e-4).optim.lr == 3e-4

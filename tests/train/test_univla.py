@@ -202,6 +202,14 @@ def test_sharded_round_trip(tmp_path, tiny_model, towers):
         load_univla(folder, towers=towers)
 
 
+def test_tower_overrides_travel_in_the_saved_config(tmp_path, tiny_model, towers):
+    """The fixture's tower sizes are not in UniVLA's config.json; a saved model records them, so it loads alone."""
+    save_univla(tiny_model, tmp_path / "saved")
+    assert json.loads((tmp_path / "saved" / "config.json").read_text())["timm_tower_overrides"] == towers
+    original, again = tiny_model.state_dict(), load_univla(tmp_path / "saved").state_dict()
+    assert original.keys() == again.keys() and all(torch.equal(original[key], again[key]) for key in original)
+
+
 def test_a_bf16_checkpoint_loads(tmp_path, tiny_dir, towers, tiny_state, tiny_io, tiny_outputs):
     bf16 = {key: value.to(torch.bfloat16) for key, value in tiny_state.items()}
     folder = write_checkpoint(tmp_path / "bf16", tiny_dir / "config.json", bf16)
