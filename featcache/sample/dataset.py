@@ -8,7 +8,9 @@ dataset behind.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal, cast
 
@@ -70,12 +72,32 @@ def _episode_frames(
         }
 
 
+@contextmanager
+def _scheduling_kept() -> Iterator[None]:
+    """Put back this thread's CPU scheduling after encoding: run as root, SVT-AV1 (lerobot's default AV1 encoder)
+    leaves the thread that encodes in real-time scheduling (SCHED_FIFO, priority 99), which processes and threads
+    started from it inherit, starving everything else on the machine."""
+    policy, parameters = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, parameters):
+            os.sched_setscheduler(0, policy, parameters)
+
+
 def _record_episodes(dataset: LeRobotDataset, lengths: Sequence[int], seed: int) -> None:
     """Add one scripted episode per length, then finalize: v3.0 parquet files are unreadable without their footer."""
     camera_keys = dataset.meta.camera_keys
     height, width, _ = dataset.meta.features[camera_keys[0]]["shape"]
     background = background_frame((height, width))
     first_episode = dataset.meta.total_episodes
+    with _scheduling_kept():
+        _add_episodes(dataset, lengths, seed, first_episode, camera_keys, background)
+
+
+def _add_episodes(
+    dataset: LeRobotDataset, lengths: Sequence[int], seed: int, first_episode: int, camera_keys, background
+) -> None:
     try:
         for offset, length in enumerate(lengths):
             script = episode_script(seed, first_episode + offset)

@@ -191,3 +191,12 @@ def test_a_non_positive_image_size_is_refused_naming_the_option(tmp_path, image_
         write_sample_dataset(root, lengths=[3], image_size=image_size)
     assert str(caught.value) == f"--image-size must be HEIGHTxWIDTH with both >= 1, got {shown}"
     assert not root.exists()
+
+
+def test_writing_video_leaves_the_process_in_normal_scheduling(tmp_path):
+    import os
+
+    # Run as root, SVT-AV1 switches the encoding thread to real-time scheduling; the writer must put it back.
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    write_sample_dataset(tmp_path / "ds", lengths=[2], cameras={"observation.images.top": "video"}, image_size=(32, 48))
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
