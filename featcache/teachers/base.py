@@ -14,6 +14,14 @@ class Teacher(Protocol):
     @property
     def feature_dim(self) -> int: ...
 
+    def prepare(self, windows: np.ndarray) -> torch.Tensor:
+        """``[N, T, H, W, 3]`` uint8 RGB windows → the teacher's input, on the CPU: no device work."""
+        ...
+
+    def encode(self, prepared: torch.Tensor) -> torch.Tensor:
+        """``prepare``'s output → ``[N, Np, D]`` float32 targets of each window's last frame (on the device)."""
+        ...
+
     def targets(self, windows: np.ndarray) -> torch.Tensor:
-        """``[N, T, H, W, 3]`` uint8 RGB windows → ``[N, Np, D]`` float32 targets of each window's last frame."""
+        """``encode(prepare(windows))`` on the CPU."""
         ...

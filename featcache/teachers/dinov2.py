@@ -37,7 +37,8 @@ def imagenet_normalize(images: torch.Tensor) -> torch.Tensor:
     """RGB in [0, 1] on axis -3 → normalised with ImageNet's mean and std, as DINOv2 was trained to see it."""
     mean = torch.tensor(IMAGENET_MEAN, device=images.device, dtype=images.dtype).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD, device=images.device, dtype=images.dtype).view(3, 1, 1)
-    return (images - mean) / std
+    # In place on the difference, so one image-sized temporary is live rather than two; the same numbers.
+    return (images - mean).div_(std)
 
 
 class Attention(nn.Module):

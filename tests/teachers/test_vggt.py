@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+import weakref
+
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from featcache.errors import TeacherError, WeightsMismatchError
 from featcache.teachers.vggt import (
@@ -15,14 +19,18 @@ from featcache.teachers.vggt import (
     TargetSpec,
     VGGTConfig,
     VGGTTeacher,
+    activation_bytes_per_frame,
+    auto_batch_size,
     crop_size,
     file_sha256,
     load_aggregator,
+    patch_grid,
     pool_patch_tokens,
     preprocess_frame,
     random_aggregator,
     window_positions,
 )
+from featcache.teachers.vggt.layers import RotaryPositionEmbedding2D, token_positions
 
 
 @pytest.fixture(scope="module")
@@ -216,3 +224,135 @@ def test_layer_out_of_range_is_refused(tiny_config):
 def test_image_sides_must_be_multiples_of_the_patch(tiny_aggregator):
     with pytest.raises(TeacherError, match="multiples of 14"):
         tiny_aggregator(torch.zeros(1, 1, 3, 140, 150))
+
+
+def test_layer_output_equals_the_full_runs_layer_exactly(tiny_aggregator, tiny_io):
+    images = tiny_io["images_uint8"].float() / 255
+    outputs, _ = tiny_aggregator(images)
+    for layer in (0, 1, -1, -2):
+        assert torch.equal(tiny_aggregator.layer_output(images, layer), outputs[layer])
+    with pytest.raises(TeacherError, match="layer 2 out of range"):
+        tiny_aggregator.layer_output(images, 2)
+
+
+# Published in docs/teacher.md ("On CUDA", "Precision"): the largest error over the reference's outputs, as a fraction
+# of the reference's largest magnitude. Measured on the CPU (bf16 matmuls in float32 accumulation, as on CUDA):
+# bf16 weights 0.0156 (tokens) and 0.0075 (pooled); CPU bf16 autocast 0.0034 and 0.0025.
+PUBLISHED_BOUNDS = {"bf16": (0.02, 0.01), "bf16-autocast": (0.005, 0.004)}
+
+
+@pytest.mark.parametrize("precision", ["bf16", "bf16-autocast"])
+def test_bf16_error_against_the_fp32_reference_is_within_the_published_bound(
+    tiny_weights, tiny_config, tiny_io, precision
+):
+    # A fresh aggregator: the bf16 teacher casts its aggregator in place.
+    teacher = VGGTTeacher(load_aggregator(tiny_weights, tiny_config), TargetSpec(window=2), precision=precision)
+    images = tiny_io["images_uint8"].float() / 255
+    with torch.inference_mode(), teacher._autocast():
+        tokens = teacher.aggregator.layer_output(images, -1)
+    assert tokens.dtype == (torch.bfloat16 if precision == "bf16" else torch.float32)
+    pooled = teacher.encode(images)
+    assert pooled.dtype == torch.float32
+    token_bound, pooled_bound = PUBLISHED_BOUNDS[precision]
+    for ours, reference, bound in (
+        (tokens.float(), tiny_io["last_layer_all_tokens"], token_bound),
+        (pooled, tiny_io["last_layer_patch_tokens_pooled16"][:, 1], pooled_bound),
+    ):
+        error = (ours - reference).abs().max() / reference.abs().max()
+        assert 0 < error <= bound, error
+
+
+def test_bf16_tokens_are_rotated_by_float32_angles():
+    # Rounding the angles (up to 38 rad here) to bf16 first, as upstream would, puts the rotation 0.8 % (rms) off;
+    # float32 tables rounded after the sine and cosine leave 0.27 %, near bf16's own 0.17 %.
+    rope = RotaryPositionEmbedding2D(100)
+    tables = rope.tables(token_positions(37, 37, 5, torch.device("cpu")), 64)
+    assert tables.cos.dtype == torch.float32
+    x = torch.randn(2, 4, 5 + 37 * 37, 64, generator=torch.Generator().manual_seed(0)).to(torch.bfloat16)
+    exact = rope(x.float(), tables)
+    rotated = rope(x, tables.to(torch.bfloat16))
+    assert rotated.dtype == torch.bfloat16
+    assert ((rotated.float() - exact).norm() / exact.norm()).item() < 0.004
+
+
+def test_precision_defaults_to_fp32_on_the_cpu_and_compile_to_off(tiny_config):
+    teacher = _small_teacher(tiny_config)
+    assert teacher.precision == "fp32" and not teacher.compiled
+    assert next(teacher.aggregator.parameters()).dtype == torch.float32
+    with pytest.raises(TeacherError, match="unknown teacher precision 'fp16'"):
+        VGGTTeacher(random_aggregator(tiny_config), precision="fp16")
+
+
+@pytest.mark.parametrize(
+    ("frame_hw", "grid"),
+    [((256, 256), (37, 37)), ((480, 640), (28, 37)), ((224, 320), (26, 37)), ((640, 480), (37, 37))],
+)
+def test_patch_grid_is_the_preprocessed_frame_in_patches(tiny_config, frame_hw, grid):
+    assert patch_grid(tiny_config, frame_hw) == grid
+    height, width = crop_size(*frame_hw)
+    assert (height // 14, width // 14) == grid
+
+
+def test_a_grid_larger_than_the_patch_grid_is_refused(tiny_config):
+    with pytest.raises(TeacherError, match=r"--grid 30x30 is larger than the teacher's patch grid 28x37"):
+        _small_teacher(tiny_config, grid=(30, 30)).targets(_frames(1, 480, 640)[:, None])
+    with pytest.raises(TeacherError, match=r"--grid 16x38 is larger than the teacher's patch grid 37x37"):
+        _small_teacher(tiny_config, grid=(16, 38)).encode(torch.zeros(1, 1, 3, 518, 518))
+    assert _small_teacher(tiny_config, grid=(28, 37)).targets(_frames(1, 480, 640)[:, None]).shape == (1, 28 * 37, 128)
+
+
+def test_a_patch_size_that_does_not_divide_the_crop_is_refused(tiny_config):
+    config = dataclasses.replace(tiny_config, img_size=512, patch_size=16)
+    with pytest.raises(TeacherError, match="518x518 crop of a 256x256 frame is not a whole number of .* 16-pixel"):
+        patch_grid(config, (256, 256))
+
+
+class _LiveBytes(TorchDispatchMode):
+    """The largest total of tensor storages alive at once among those the operations inside it create."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.live: dict[int, list[int]] = {}  # storage -> [bytes, tensors using it]
+        self.current = self.peak = 0
+
+    def _release(self, key: int) -> None:
+        entry = self.live[key]
+        entry[1] -= 1
+        if entry[1] == 0:
+            self.current -= entry[0]
+            del self.live[key]
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for tensor in out if isinstance(out, (tuple, list)) else (out,):
+            if isinstance(tensor, torch.Tensor):
+                storage = tensor.untyped_storage()
+                key = storage._cdata
+                if key not in self.live:
+                    self.live[key] = [storage.nbytes(), 0]
+                    self.current += storage.nbytes()
+                    self.peak = max(self.peak, self.current)
+                self.live[key][1] += 1
+                weakref.finalize(tensor, self._release, key)
+        return out
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_the_activation_estimate_matches_the_forward_pass_live_tensors(tiny_config, precision):
+    teacher = VGGTTeacher(random_aggregator(tiny_config), TargetSpec(window=2), precision=precision)
+    frames = np.ascontiguousarray(_frames(6, 518, 518).transpose(0, 3, 1, 2))
+    images = torch.from_numpy(frames).reshape(3, 2, 3, 518, 518)  # uint8, as prepare gives them
+    with _LiveBytes() as traced:
+        teacher.encode(images)
+    estimate = 6 * activation_bytes_per_frame(tiny_config, (518, 518), precision)
+    # Within 1 %: the estimate leaves out what does not grow with the batch (the RoPE tables, the pooled targets).
+    assert abs(estimate - traced.peak) <= 0.01 * traced.peak, (traced.peak, estimate)
+
+
+def test_auto_batch_size_fills_the_free_memory_within_its_limits(tiny_config):
+    teacher = _small_teacher(tiny_config, window=2)
+    per_window = 2 * activation_bytes_per_frame(tiny_config, (480, 640), "fp32")
+    assert auto_batch_size(teacher, (480, 640), free_bytes=10 * per_window) == 8  # 80 % of the free memory
+    assert auto_batch_size(teacher, (480, 640), free_bytes=per_window // 2) == 1
+    assert auto_batch_size(teacher, (480, 640), free_bytes=10**15) == 64
+    assert auto_batch_size(teacher, (480, 640), free_bytes=10**15, limit=256) == 256

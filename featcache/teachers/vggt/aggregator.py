@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from itertools import islice
+
 import torch
 from torch import nn
 
 from featcache.errors import TeacherError
 from featcache.teachers.dinov2 import IMAGENET_MEAN, IMAGENET_STD, Block, DinoV2ViT, imagenet_normalize
 from featcache.teachers.vggt.config import VGGTConfig
-from featcache.teachers.vggt.layers import RotaryPositionEmbedding2D, grid_positions
+from featcache.teachers.vggt.layers import RopeTables, RotaryPositionEmbedding2D, token_positions
 
 __all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD"]
 
@@ -24,6 +27,8 @@ class Aggregator(nn.Module):
     """Maps ``[B, S, 3, H, W]`` RGB in [0, 1] to one ``[B, S, 5 + h*w, 2C]`` output per layer.
 
     Each output is the frame-attention block's tokens beside the global-attention block's tokens of that layer.
+    ``forward`` returns all of them, as upstream does; ``layer_output`` runs only as far as one layer and keeps only
+    that layer's output, which is all a teacher target needs.
     """
 
     def __init__(self, config: VGGTConfig) -> None:
@@ -56,37 +61,54 @@ class Aggregator(nn.Module):
         self.patch_start_idx = config.patch_start_idx
 
     def forward(self, images: torch.Tensor) -> tuple[list[torch.Tensor], int]:
+        outputs = [torch.cat(pair, dim=-1) for pair in self._layers(images)]
+        return outputs, self.patch_start_idx
+
+    def layer_output(self, images: torch.Tensor, layer: int) -> torch.Tensor:
+        """``forward(images)[0][layer]``, computed without the layers after it and without keeping the ones before.
+
+        ``layer`` counts from 0, or from the end when negative (-1 = last).
+        """
+        depth = self.config.depth
+        if not -depth <= layer < depth:
+            raise TeacherError(f"layer {layer} out of range for a teacher of depth {depth}")
+        frame_out, global_out = next(islice(self._layers(images), layer % depth, None))
+        return torch.cat((frame_out, global_out), dim=-1)
+
+    def _layers(self, images: torch.Tensor) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        """Each layer's (frame-attention, global-attention) tokens ``[B, S, 5 + h*w, C]``, computed as consumed."""
         if images.ndim != 5 or images.shape[2] != 3:
             raise TeacherError(f"expected images [B, S, 3, H, W], got {list(images.shape)}")
         batch, frames, _, height, width = images.shape
         patch = self.config.patch_size
         if height % patch or width % patch:
             raise TeacherError(f"image height and width must be multiples of {patch}, got {height}x{width}")
-        images = imagenet_normalize(images).reshape(batch * frames, 3, height, width)
-
-        patches = self.patch_embed(images)
+        # Normalised in the input's precision, then given to the network in its weights' (bf16 weights take bf16).
+        # Neither the normalised images nor the patch embedding's output (of which the patch tokens are a view) is
+        # bound to a name: each is freed once used, rather than held through all the blocks.
         tokens = torch.cat(
             (
                 _first_frame_apart(self.camera_token, batch, frames),
                 _first_frame_apart(self.register_token, batch, frames),
-                patches,
+                self.patch_embed(
+                    imagenet_normalize(images).reshape(batch * frames, 3, height, width).to(self.camera_token.dtype)
+                ),
             ),
             dim=1,
         )
         n_tokens, dim = tokens.shape[1], tokens.shape[2]
-        pos = None
+        frame_rope: RopeTables | None = None
+        global_rope: RopeTables | None = None
         if self.rope is not None:
-            # Patches sit at (row+1, col+1); the special tokens share position (0, 0).
-            pos = grid_positions(batch * frames, height // patch, width // patch, images.device) + 1
-            special = torch.zeros(batch * frames, self.patch_start_idx, 2, device=images.device, dtype=pos.dtype)
-            pos = torch.cat((special, pos), dim=1)
+            positions = token_positions(height // patch, width // patch, self.patch_start_idx, tokens.device)
+            frame_rope = self.rope.tables(positions, dim // self.config.num_heads).to(tokens.dtype)
+            # A global block sees the S frames of a sequence one after another, each with the same positions.
+            global_rope = RopeTables(*(table.repeat(frames, 1) for table in frame_rope))
 
-        outputs = []
         for frame_block, global_block in zip(self.frame_blocks, self.global_blocks, strict=True):
-            tokens = frame_block(tokens.reshape(batch * frames, n_tokens, dim), pos=pos)
+            tokens = frame_block(tokens.reshape(batch * frames, n_tokens, dim), pos=frame_rope)
             frame_out = tokens.reshape(batch, frames, n_tokens, dim)
-            global_pos = None if pos is None else pos.reshape(batch, frames * n_tokens, 2)
-            tokens = global_block(tokens.reshape(batch, frames * n_tokens, dim), pos=global_pos)
-            global_out = tokens.reshape(batch, frames, n_tokens, dim)
-            outputs.append(torch.cat((frame_out, global_out), dim=-1))
-        return outputs, self.patch_start_idx
+            tokens = global_block(tokens.reshape(batch, frames * n_tokens, dim), pos=global_rope)
+            yield frame_out, tokens.reshape(batch, frames, n_tokens, dim)
+            # Whoever wanted this layer has it now: not kept alive through the next layer's frame block.
+            del frame_out

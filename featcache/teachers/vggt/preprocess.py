@@ -8,23 +8,41 @@ from PIL import Image
 
 from featcache.crop import PREPROCESSING, TARGET_WIDTH, crop_size, resized_height
 
-__all__ = ["crop_size", "preprocess_frame", "preprocess_frames", "PREPROCESSING"]
+__all__ = ["crop_size", "preprocess_frame", "preprocess_frames", "resize_frames", "to_unit_range", "PREPROCESSING"]
 
 
-def preprocess_frame(frame: np.ndarray) -> torch.Tensor:
-    """``[H, W, 3]`` uint8 RGB → ``[3, H', W']`` float32 in [0, 1]."""
+def resize_frame(frame: np.ndarray) -> torch.Tensor:
+    """``[H, W, 3]`` uint8 RGB → ``[3, H', W']`` uint8: VGGT's resize and crop, before the conversion to [0, 1].
+
+    Kept in uint8 (a quarter of the bytes) until it reaches the teacher's device: dividing there gives the same
+    float32 values, since IEEE division is correctly rounded everywhere."""
     if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
         raise ValueError(f"expected an [H, W, 3] uint8 RGB frame, got {frame.dtype} {list(frame.shape)}")
     height, width = frame.shape[:2]
     new_height = resized_height(height, width)
     image = Image.fromarray(frame).resize((TARGET_WIDTH, new_height), Image.Resampling.BICUBIC)
-    pixels = torch.from_numpy(np.asarray(image).copy()).permute(2, 0, 1).float().div_(255.0)
+    pixels = torch.from_numpy(np.asarray(image).copy()).permute(2, 0, 1)
     if new_height > TARGET_WIDTH:
         top = (new_height - TARGET_WIDTH) // 2
         pixels = pixels[:, top : top + TARGET_WIDTH]
     return pixels
 
 
+def to_unit_range(pixels: torch.Tensor) -> torch.Tensor:
+    """uint8 pixels → float32 in [0, 1], as the official preprocessing makes them."""
+    return pixels.float().div_(255.0)
+
+
+def preprocess_frame(frame: np.ndarray) -> torch.Tensor:
+    """``[H, W, 3]`` uint8 RGB → ``[3, H', W']`` float32 in [0, 1]."""
+    return to_unit_range(resize_frame(frame))
+
+
+def resize_frames(frames: np.ndarray) -> torch.Tensor:
+    """``[N, H, W, 3]`` uint8 → ``[N, 3, H', W']`` uint8."""
+    return torch.stack([resize_frame(frame) for frame in frames])
+
+
 def preprocess_frames(frames: np.ndarray) -> torch.Tensor:
     """``[N, H, W, 3]`` uint8 → ``[N, 3, H', W']`` float32."""
-    return torch.stack([preprocess_frame(frame) for frame in frames])
+    return to_unit_range(resize_frames(frames))

@@ -3,18 +3,38 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from contextlib import nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from featcache.crop import crop_size
 from featcache.errors import TeacherError
+from featcache.teachers.dinov2 import Block
 from featcache.teachers.vggt.aggregator import Aggregator
-from featcache.teachers.vggt.preprocess import PREPROCESSING, preprocess_frames
+from featcache.teachers.vggt.config import VGGTConfig
+from featcache.teachers.vggt.preprocess import PREPROCESSING, resize_frames, to_unit_range
 
-__all__ = ["TargetSpec", "VGGTTeacher", "pool_patch_tokens", "window_positions"]
+__all__ = [
+    "PRECISIONS",
+    "Precision",
+    "TargetSpec",
+    "VGGTTeacher",
+    "check_grid",
+    "default_precision",
+    "patch_grid",
+    "pool_patch_tokens",
+    "window_positions",
+]
+
+# fp32: float32 weights and arithmetic (the CPU default; equal to the official model on the reference).
+# bf16-autocast: float32 weights under torch.autocast(bfloat16), as the official README runs VGGT (the CUDA default).
+# bf16: bfloat16 weights and activations, RoPE angles in float32 (half the weight memory, no per-pass weight casts).
+Precision = Literal["fp32", "bf16-autocast", "bf16"]
+PRECISIONS: tuple[Precision, ...] = get_args(Precision)
 
 
 @dataclass(frozen=True)
@@ -49,6 +69,28 @@ def window_positions(positions: Sequence[int], window: int) -> np.ndarray:
     return np.maximum(np.asarray(positions, dtype=np.int64)[:, None] + offsets[None, :], 0)
 
 
+def patch_grid(config: VGGTConfig, frame_hw: tuple[int, int]) -> tuple[int, int]:
+    """(rows, cols) of patches the teacher sees in a ``frame_hw`` (height, width) frame, after VGGT's crop to
+    518 wide (``crop_size``): 37x37 for a square frame, 28x37 for 480x640."""
+    height, width = crop_size(*frame_hw)
+    patch = config.patch_size
+    if height % patch or width % patch:
+        raise TeacherError(f"the {height}x{width} crop of a {frame_hw[0]}x{frame_hw[1]} frame is not a whole number "
+                           f"of the teacher's {patch}-pixel patches")
+    return height // patch, width // patch
+
+
+def check_grid(grid: tuple[int, int], patches: tuple[int, int]) -> None:
+    """Refuse pooling ``grid`` from a smaller ``patches`` grid: adaptive pooling would repeat tokens, not add any."""
+    if grid[0] > patches[0] or grid[1] > patches[1]:
+        raise TeacherError(f"--grid {grid[0]}x{grid[1]} is larger than the teacher's patch grid "
+                           f"{patches[0]}x{patches[1]}; use at most {patches[0]}x{patches[1]}")
+
+
+def default_precision(device: torch.device) -> Precision:
+    return "bf16-autocast" if device.type == "cuda" else "fp32"
+
+
 def pool_patch_tokens(tokens: torch.Tensor, rows: int, cols: int, grid: tuple[int, int]) -> torch.Tensor:
     """``[..., rows*cols, D]`` row-major patch tokens → ``[..., grid_rows*grid_cols, D]`` average-pooled."""
     lead, dim = tokens.shape[:-2], tokens.shape[-1]
@@ -58,15 +100,40 @@ def pool_patch_tokens(tokens: torch.Tensor, rows: int, cols: int, grid: tuple[in
 
 
 class VGGTTeacher:
-    """Computes teacher targets ``[N, Np, 2*embed_dim]`` for batches of frame windows."""
+    """Computes teacher targets ``[N, Np, 2*embed_dim]`` for batches of frame windows.
 
-    def __init__(self, aggregator: Aggregator, spec: TargetSpec = TargetSpec(), device: str | torch.device = "cpu"):
+    ``aggregator`` is moved to ``device`` (and, with ``precision="bf16"``, cast to bfloat16) in place.
+    ``precision``: see ``Precision``; by default ``default_precision(device)``. ``compile``: compile the aggregator's
+    transformer blocks with ``torch.compile`` (the first batches of each shape then take a while; CUDA only pays
+    that back).
+    """
+
+    def __init__(
+        self,
+        aggregator: Aggregator,
+        spec: TargetSpec = TargetSpec(),
+        device: str | torch.device = "cpu",
+        *,
+        precision: Precision | None = None,
+        compile: bool = False,
+    ) -> None:
         depth = aggregator.config.depth
         if not -depth <= spec.layer < depth:
             raise TeacherError(f"layer {spec.layer} out of range for a teacher of depth {depth}")
-        self.aggregator = aggregator.to(device).eval()
-        self.spec = spec
         self.device = torch.device(device)
+        self.precision: Precision = precision or default_precision(self.device)
+        if self.precision not in PRECISIONS:
+            raise TeacherError(f"unknown teacher precision {self.precision!r}; known: {', '.join(PRECISIONS)}")
+        dtype = torch.bfloat16 if self.precision == "bf16" else None  # LayerNorms too: see docs/teacher.md
+        self.aggregator = aggregator.to(device=self.device, dtype=dtype).eval()
+        self.spec = spec
+        self.compiled = compile
+        if compile:
+            # Each block on its own ("regional compilation"): the 72 blocks share their code, so this compiles about
+            # two block graphs (patch-embedding and frame/global) instead of one graph unrolling all 72.
+            for module in self.aggregator.modules():
+                if isinstance(module, Block):
+                    module.compile()
 
     @property
     def feature_dim(self) -> int:
@@ -76,26 +143,38 @@ class VGGTTeacher:
     def preprocessing(self) -> str:
         return PREPROCESSING
 
-    def _autocast(self):
-        # As the official README runs VGGT: bf16 on CUDA, full precision elsewhere.
-        if self.device.type == "cuda":
-            return torch.autocast("cuda", dtype=torch.bfloat16)
+    def _autocast(self) -> AbstractContextManager:
+        if self.precision == "bf16-autocast":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return nullcontext()
 
     @torch.inference_mode()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """``[N, T, 3, H, W]`` preprocessed windows → ``[N, Np, D]`` float32 targets of each window's last frame."""
+        """``[N, T, 3, H, W]`` preprocessed windows (``prepare``'s uint8, or float32 in [0, 1]) → ``[N, Np, D]``
+        float32 targets of each window's last frame, on the device."""
         images = images.to(self.device, non_blocking=True)
-        with self._autocast():
-            outputs, patch_start = self.aggregator(images)
-        tokens = outputs[self.spec.layer][:, -1, patch_start:].float()
+        if images.dtype == torch.uint8:
+            images = to_unit_range(images)
         patch = self.aggregator.config.patch_size
-        return pool_patch_tokens(tokens, images.shape[-2] // patch, images.shape[-1] // patch, self.spec.grid)
+        rows, cols = images.shape[-2] // patch, images.shape[-1] // patch
+        check_grid(self.spec.grid, (rows, cols))
+        with self._autocast():
+            tokens = self.aggregator.layer_output(images, self.spec.layer)
+        # Pooled on the device, in float32 whatever the precision.
+        tokens = tokens[:, -1, self.aggregator.patch_start_idx :].float()
+        return pool_patch_tokens(tokens, rows, cols, self.spec.grid)
 
-    def targets(self, windows: np.ndarray) -> torch.Tensor:
-        """``[N, T, H, W, 3]`` uint8 RGB windows (T = spec.window) → ``[N, Np, D]`` float32 on the CPU."""
+    def prepare(self, windows: np.ndarray) -> torch.Tensor:
+        """``[N, T, H, W, 3]`` uint8 RGB windows (T = spec.window) → ``[N, T, 3, H', W']`` uint8 resized, on the CPU
+        (pinned where the teacher is on CUDA, so ``encode`` copies it without blocking). Needs no device: a worker
+        prepares the next batches while the device runs this one."""
         if windows.ndim != 5 or windows.shape[1] != self.spec.window:
             raise TeacherError(f"expected windows [N, {self.spec.window}, H, W, 3], got {list(windows.shape)}")
         n, window = windows.shape[:2]
-        images = preprocess_frames(windows.reshape(n * window, *windows.shape[2:]))
-        return self.encode(images.reshape(n, window, *images.shape[1:])).cpu()
+        images = resize_frames(windows.reshape(n * window, *windows.shape[2:]))
+        images = images.reshape(n, window, *images.shape[1:])
+        return images.pin_memory() if self.device.type == "cuda" else images
+
+    def targets(self, windows: np.ndarray) -> torch.Tensor:
+        """``[N, T, H, W, 3]`` uint8 RGB windows (T = spec.window) → ``[N, Np, D]`` float32 on the CPU."""
+        return self.encode(self.prepare(windows)).cpu()

@@ -14,7 +14,15 @@ from featcache.errors import TeacherError, WeightsMismatchError
 from featcache.teachers.vggt.aggregator import Aggregator
 from featcache.teachers.vggt.config import VGGTConfig
 
-__all__ = ["check_weights", "load_aggregator", "random_aggregator", "read_state_dict", "file_sha256"]
+__all__ = [
+    "check_weights",
+    "checkpoint_path",
+    "file_sha256",
+    "hub_checkpoint",
+    "load_aggregator",
+    "random_aggregator",
+    "read_state_dict",
+]
 
 PREFIX = "aggregator."
 HUB_CHECKPOINT_FILE = "model.safetensors"
@@ -27,17 +35,31 @@ def file_sha256(path: str | Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def _resolve(weights: str | Path) -> Path:
+def hub_checkpoint(repo_id: str) -> Path:
+    """``model.safetensors`` of hub repo ``repo_id``, downloaded once into the Hugging Face cache (``HF_HUB_CACHE``)
+    and found there afterwards, offline too (``HF_HUB_OFFLINE=1``). Only complete files ever reach the cache."""
+    from huggingface_hub import hf_hub_download
+
+    from featcache.hub import download_command, explain, one_line
+
+    try:
+        return Path(hf_hub_download(repo_id, HUB_CHECKPOINT_FILE))
+    except Exception as err:  # the hub's errors are many; the user needs one line
+        command = download_command(repo_id, "model", filename=HUB_CHECKPOINT_FILE)
+        message = explain(err, repo_id, "model", f"teacher checkpoint {repo_id}", command)
+        raise TeacherError(message or f"cannot download {HUB_CHECKPOINT_FILE} of {repo_id}: {one_line(err)}") from err
+
+
+def checkpoint_path(weights: str | Path) -> Path:
+    """The checkpoint file ``weights`` names, absolute: a local file, or a hub id's cached ``model.safetensors``.
+
+    Symlinks stay as named: the format is told by the name's suffix, and the hub cache links each file to a blob
+    named by its hash alone."""
     path = Path(weights)
     if path.exists():
-        return path
+        return path.absolute()
     if isinstance(weights, str) and _HUB_ID.match(weights):
-        from huggingface_hub import hf_hub_download
-
-        try:
-            return Path(hf_hub_download(weights, HUB_CHECKPOINT_FILE))
-        except Exception as err:  # the hub's errors are many; the user needs one line
-            raise TeacherError(f"cannot download {HUB_CHECKPOINT_FILE} of {weights!r}: {err}") from err
+        return hub_checkpoint(weights)
     raise TeacherError(f"teacher weights not found: {weights}")
 
 
@@ -118,7 +140,7 @@ def load_aggregator(weights: str | Path | Mapping[str, torch.Tensor], config: VG
     if isinstance(weights, Mapping):
         state, source = weights, "the state dict"
     else:
-        path = _resolve(weights)
+        path = checkpoint_path(weights)
         state, source, sha256 = read_state_dict(path), str(path), file_sha256(path)
     with torch.device("meta"):
         model = Aggregator(config)
