@@ -35,15 +35,23 @@ class NoopTeacher:
         self.spec = spec
         self.feature_dim = spec.feature_dim
 
-    def targets(self, windows: np.ndarray) -> torch.Tensor:
-        from featcache.teachers.vggt import pool_patch_tokens, preprocess_frames
+    def prepare(self, windows: np.ndarray) -> torch.Tensor:
+        from featcache.teachers.vggt import preprocess_frames
 
         n, window = windows.shape[:2]
-        images = preprocess_frames(windows.reshape(n * window, *windows.shape[2:]))
+        return preprocess_frames(windows.reshape(n * window, *windows.shape[2:]))
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        from featcache.teachers.vggt import pool_patch_tokens
+
+        n = len(images)
         patch = self.spec.config.patch_size
         rows, cols = images.shape[-2] // patch, images.shape[-1] // patch
         tokens = torch.zeros(n, rows * cols, self.feature_dim)
         return pool_patch_tokens(tokens, rows, cols, self.spec.target.grid)
+
+    def targets(self, windows: np.ndarray) -> torch.Tensor:
+        return self.encode(self.prepare(windows))
 
 
 def main() -> None:

@@ -5,9 +5,11 @@ Shared by the extraction task and by ``featcache verify --recompute``, so a reco
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
 from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
 
 from featcache.errors import NonFiniteTargetsError
 from featcache.sources.base import FrameSource, segments
@@ -31,13 +33,32 @@ def frame_windows(source: FrameSource, camera: str, start: int, stop: int, windo
     return np.concatenate(windows)
 
 
-def teacher_targets(teacher: Teacher, windows: np.ndarray, batch_size: int, frames: np.ndarray, camera: str) -> np.ndarray:
+def teacher_targets(
+    teacher: Teacher,
+    windows: np.ndarray,
+    batch_size: int,
+    frames: np.ndarray,
+    camera: str,
+    device_lock: AbstractContextManager = nullcontext(),
+) -> np.ndarray:
     """Targets ``[N, Np, D]`` in float16, computed ``batch_size`` windows at a time and checked finite. ``frames``:
-    the global frame index of each window, for the error that names the frames at fault."""
-    computed = [teacher.targets(windows[i : i + batch_size]).numpy() for i in range(0, len(windows), batch_size)]
-    with np.errstate(over="ignore"):  # overflow becomes inf, caught just below
-        features = np.concatenate(computed).astype(np.float16)
-    bad = ~np.isfinite(features).all(axis=(1, 2))
+    the global frame index of each window, for the error that names the frames at fault.
+
+    Only ``encode`` runs under ``device_lock``: other threads of the worker prepare their batches, convert and write
+    their shards meanwhile, so the device is kept busy (docs/distributed.md).
+    """
+    computed, finite = [], []
+    for i in range(0, len(windows), batch_size):
+        prepared = teacher.prepare(windows[i : i + batch_size])
+        with device_lock:
+            encoded = teacher.encode(prepared)
+        # Cast and checked on the device: half the bytes to copy back; values beyond float16's range become inf
+        # here (rounding as numpy's cast does), and are caught below.
+        half = encoded.to(torch.float16)
+        finite.append(torch.isfinite(half).flatten(1).all(1).cpu().numpy())
+        computed.append(half.cpu().numpy())
+    features = np.concatenate(computed)
+    bad = ~np.concatenate(finite)
     if bad.any():
         rows = np.asarray(frames)[bad].tolist()
         raise NonFiniteTargetsError(

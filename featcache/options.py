@@ -123,9 +123,15 @@ class ExtractOptions(_Options):
         "in-process on the CPU.",
         "--workers", "cluster",
     )  # fmt: skip
+    threads_per_worker: int = _option(
+        3,
+        "Shards each worker (or the in-process run) works on at once: while one runs the teacher, the others decode, "
+        "prepare and write.",
+        "--threads-per-worker", "cluster",
+    )  # fmt: skip
     scheduler: str | None = _option(None, "Join an existing dask cluster: tcp://HOST:PORT.", "--scheduler", "cluster")
     device: str = _option("cpu", "cpu, cuda or cuda:N.", "--device", "cluster")
-    max_in_flight: int | None = _option(None, "Tasks in flight at once (default: two per worker).", None, "cluster")
+    max_in_flight: int | None = _option(None, "Tasks in flight at once (default: two per task thread).", None, "cluster")
     worker_failures: int = _option(3, "Times a task may lose its worker before the run gives up on it.", None, "cluster")
     on_error: str = _option(
         "fail", "fail: stop at the first bad episode; skip-episode: quarantine it (recorded in the store) and go on.",
@@ -140,6 +146,7 @@ class ExtractOptions(_Options):
     def __post_init__(self) -> None:
         checks = [
             (self.batch_size >= 1, f"--batch-size must be >= 1, got {self.batch_size}"),
+            (self.threads_per_worker >= 1, f"--threads-per-worker must be >= 1, got {self.threads_per_worker}"),
             (self.frames_per_shard >= 1, f"--frames-per-shard must be >= 1, got {self.frames_per_shard}"),
             (self.workers is None or self.workers >= 0, f"--workers must be >= 0, got {self.workers}"),
             (self.device in ("cpu", "cuda") or self.device.startswith("cuda:"),

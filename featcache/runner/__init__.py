@@ -2,8 +2,8 @@
 
 from featcache.options import ExtractOptions
 from featcache.runner.executors import DaskExecutor, Executor, InProcess
+from featcache.runner.plan import ExtractJob, ShardReceipt
 from featcache.runner.run import ExtractFailed, ExtractSummary, extract, store_layout, wanted_provenance
-from featcache.runner.task import ExtractJob, ShardReceipt, run_unit
 
 __all__ = [
     "DaskExecutor",
@@ -15,7 +15,6 @@ __all__ = [
     "InProcess",
     "ShardReceipt",
     "extract",
-    "run_unit",
     "store_layout",
     "wanted_provenance",
 ]

@@ -7,10 +7,10 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from typing import Any, Protocol
 
-from featcache.runner.plan import ShardUnit
-from featcache.runner.task import ExtractJob, ShardReceipt, run_unit
+from featcache.runner.plan import ExtractJob, ShardReceipt, ShardUnit
 
 __all__ = ["Executor", "InProcess", "DaskExecutor", "Outcome"]
 
@@ -24,21 +24,48 @@ class Executor(Protocol):
 
 
 class InProcess:
+    """Tasks in threads of this process, ``threads`` at a time: while one runs the teacher, others decode and
+    prepare their frames or write their shards (the teacher itself runs one batch at a time)."""
+
+    def __init__(self, threads: int = 1) -> None:
+        self.threads = threads
+
     def run(self, job: ExtractJob, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
-        for unit in units:
-            if stop_early():
-                return
+        from featcache.runner import task  # torch and the teacher: only where tasks run
+
+        pending = iter(units)
+        with ThreadPoolExecutor(self.threads, thread_name_prefix="featcache-task") as pool:
+            running: dict[Future, ShardUnit] = {}
+
+            def submit_next() -> None:
+                unit = next(pending, None)
+                if unit is not None and not stop_early():
+                    running[pool.submit(task.run_unit, job, unit)] = unit
+
             try:
-                yield unit, run_unit(job, unit)
-            except Exception as err:  # the same policy as on dask: the task failed, the run summarises
-                yield unit, err
+                for _ in range(self.threads):
+                    submit_next()
+                while running:
+                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for future in done:
+                        unit = running.pop(future)
+                        error = future.exception()
+                        if error is not None and not isinstance(error, Exception):
+                            raise error  # an interrupt: stop now (tasks already running finish their shard)
+                        yield unit, error if error is not None else future.result()
+                        submit_next()
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
 
 
 class DaskExecutor:
-    """A LocalCluster of ``workers`` processes, or an existing cluster at ``scheduler``; bounded tasks in flight."""
+    """A LocalCluster of ``workers`` processes with ``threads`` task threads each, or an existing cluster at
+    ``scheduler``; bounded tasks in flight (by default two per task thread)."""
 
-    def __init__(self, workers: int, scheduler: str | None, max_in_flight: int | None, worker_failures: int) -> None:
-        self.workers, self.scheduler = workers, scheduler
+    def __init__(
+        self, workers: int, threads: int, scheduler: str | None, max_in_flight: int | None, worker_failures: int
+    ) -> None:
+        self.workers, self.threads, self.scheduler = workers, threads, scheduler
         self.max_in_flight, self.worker_failures = max_in_flight, worker_failures
 
     def torch_threads(self) -> int | None:
@@ -49,18 +76,20 @@ class DaskExecutor:
         import dask
         from distributed import Client, LocalCluster, as_completed
 
+        from featcache.runner import task
+
         # Importing distributed configures its loggers at INFO; its start-up chatter is not the user's business.
         logging.getLogger("distributed").setLevel(logging.WARNING)
         with dask.config.set({"distributed.scheduler.allowed-failures": self.worker_failures}):
             if self.scheduler:
                 cluster, client = None, Client(self.scheduler, timeout="30s")
-                workers = max(len(client.scheduler_info().get("workers", {})), 1)
+                slots = max(sum(client.nthreads().values()), 1)
             else:
                 cluster = LocalCluster(
-                    n_workers=self.workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                    n_workers=self.workers, threads_per_worker=self.threads, processes=True, dashboard_address=":0",
                     silence_logs=logging.ERROR,
                 )  # fmt: skip
-                client, workers = Client(cluster), self.workers
+                client, slots = Client(cluster), self.workers * self.threads
         try:
             pending = iter(units)
             by_key: dict[str, ShardUnit] = {}
@@ -70,9 +99,9 @@ class DaskExecutor:
                 if unit is None or stop_early():
                     return None
                 by_key[unit.key] = unit
-                return client.submit(run_unit, job, unit, key=unit.key)
+                return client.submit(task.run_unit, job, unit, key=unit.key)
 
-            initial = [f for f in (submit_next() for _ in range(self.max_in_flight or 2 * workers)) if f is not None]
+            initial = [f for f in (submit_next() for _ in range(self.max_in_flight or 2 * slots)) if f is not None]
             flow = as_completed(initial)
             for future in flow:
                 unit = by_key.pop(future.key)

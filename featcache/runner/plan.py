@@ -1,13 +1,18 @@
-"""Planning: which shards are left to compute. Pure: no I/O."""
+"""Planning: which shards are left to compute, and what a task is given and returns. Pure: no I/O, no torch."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 from featcache.store.layout import StoreLayout
 
-__all__ = ["ShardUnit", "plan_units"]
+if TYPE_CHECKING:
+    from featcache.sources.base import SourceSpec
+    from featcache.teachers.registry import TeacherSpec
+
+__all__ = ["ExtractJob", "ShardReceipt", "ShardUnit", "plan_units"]
 
 
 @dataclass(frozen=True)
@@ -52,3 +57,27 @@ def plan_units(layout: StoreLayout, written: Mapping[str, Mapping[int, tuple[int
             kept = covered[1] - start if covered and covered[0] == start and covered[1] < stop else 0
             units.append(ShardUnit(camera, shard, start, stop, kept))
     return units
+
+
+@dataclass(frozen=True)
+class ExtractJob:
+    """Everything a worker needs, small enough to send with every task."""
+
+    source: SourceSpec
+    dataset_fingerprint: str
+    teacher: TeacherSpec
+    store: str  # where this run writes: the store, or the replacement being built beside it
+    batch_size: int = 8
+    device: str = "cpu"
+    torch_threads: int | None = None
+    on_error: str = "fail"
+
+
+@dataclass(frozen=True)
+class ShardReceipt:
+    camera: str
+    shard: int
+    frames: int
+    seconds: float
+    checksum: str
+    quarantined: list[dict[str, Any]] = field(default_factory=list)

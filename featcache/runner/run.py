@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from importlib.metadata import version
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
@@ -18,8 +18,7 @@ from featcache import __version__
 from featcache.errors import BadInputError, FeatcacheError, StoreError
 from featcache.options import ExtractOptions
 from featcache.runner.executors import DaskExecutor, Executor, InProcess
-from featcache.runner.plan import plan_units
-from featcache.runner.task import ExtractJob, ShardReceipt
+from featcache.runner.plan import ExtractJob, ShardReceipt, plan_units
 from featcache.sources.base import DatasetInfo, SourceSpec
 from featcache.sources.lerobot import open_source
 from featcache.store import (
@@ -33,7 +32,9 @@ from featcache.store import (
     prepare_store,
     swap_in,
 )
-from featcache.teachers.registry import TeacherSpec
+
+if TYPE_CHECKING:
+    from featcache.teachers.registry import TeacherSpec
 
 __all__ = ["ExtractOptions", "ExtractSummary", "ExtractFailed", "extract", "wanted_provenance"]
 
@@ -107,8 +108,10 @@ def _executor(options: ExtractOptions) -> Executor:
         if workers == 0:
             raise BadInputError("--device cuda, but no CUDA device is visible")
     if options.scheduler is None and not workers:
-        return InProcess()
-    return DaskExecutor(workers or 1, options.scheduler, options.max_in_flight, options.worker_failures)
+        return InProcess(options.threads_per_worker)
+    return DaskExecutor(
+        workers or 1, options.threads_per_worker, options.scheduler, options.max_in_flight, options.worker_failures
+    )
 
 
 def extract(
@@ -167,6 +170,8 @@ def _execute(executor: Executor, job: ExtractJob, units, summary: ExtractSummary
     show_bar = sys.stderr.isatty() if progress is None else progress
     last_log = time.perf_counter()
     stop_early = lambda: summary.shards_failed > 0  # noqa: E731 - fail fast: start nothing new after a failure
+    order = {(unit.camera, unit.shard): position for position, unit in enumerate(units)}
+    failed: list[tuple[int, str]] = []
     with tqdm(total=sum(u.frames for u in units), unit="frame", disable=not show_bar, dynamic_ncols=True) as bar:
         for unit, outcome in executor.run(job, units, stop_early):
             if isinstance(outcome, ShardReceipt):
@@ -176,12 +181,14 @@ def _execute(executor: Executor, job: ExtractJob, units, summary: ExtractSummary
             else:
                 summary.shards_failed += 1
                 kind = "" if isinstance(outcome, FeatcacheError) else f"{type(outcome).__name__}: "
-                summary.failures.append(f"shard {unit.shard} of {unit.camera}: {kind}{outcome}")
+                failed.append((order[unit.camera, unit.shard], f"shard {unit.shard} of {unit.camera}: {kind}{outcome}"))
             now = time.perf_counter()
             if not show_bar and now - last_log >= LOG_EVERY_S:
                 last_log = now
                 rate = summary.frames / max(now - began, 1e-9)
                 log.info("extract: %d/%d shards, %.1f frames/s", summary.shards_done, len(units), rate)
+    # Tasks finish in any order; failures are reported in store order, so the first one named is the same every time.
+    summary.failures = [message for _, message in sorted(failed)]
 
 
 def _finish(prepared: PreparedStore, summary: ExtractSummary, publish: bool) -> None:

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import threading
 import time
 import zlib
-from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
 
@@ -13,45 +13,37 @@ import torch
 
 from featcache.compute import frame_windows, teacher_targets
 from featcache.errors import SourceError
-from featcache.runner.plan import ShardUnit
+from featcache.runner.plan import ExtractJob, ShardReceipt, ShardUnit
 from featcache.sources.base import SourceSpec, segments
 from featcache.sources.lerobot import LeRobotSource, open_source
 from featcache.store.writer import StoreWriter
 from featcache.teachers.registry import TeacherSpec, load_teacher
 
-__all__ = ["ExtractJob", "ShardReceipt", "compute_shard", "gpu_of_worker", "run_unit"]
+__all__ = ["compute_shard", "gpu_of_worker", "run_unit"]
 
 
-@dataclass(frozen=True)
-class ExtractJob:
-    """Everything a worker needs, small enough to send with every task."""
-
-    source: SourceSpec
-    dataset_fingerprint: str
-    teacher: TeacherSpec
-    store: str  # where this run writes: the store, or the replacement being built beside it
-    batch_size: int = 8
-    device: str = "cpu"
-    torch_threads: int | None = None
-    on_error: str = "fail"
-
-
-@dataclass(frozen=True)
-class ShardReceipt:
-    camera: str
-    shard: int
-    frames: int
-    seconds: float
-    checksum: str
-    quarantined: list[dict[str, Any]] = field(default_factory=list)
+# A worker runs several tasks at once in threads (``threads_per_worker``): they share one source and one teacher per
+# device, loaded once, and take turns on the device.
+_LOADING = threading.Lock()
+_DEVICE_LOCKS: dict[str, threading.Lock] = {}
 
 
 @lru_cache(maxsize=2)
-def _source(spec: SourceSpec, dataset_fingerprint: str) -> LeRobotSource:
+def _open_source(spec: SourceSpec, dataset_fingerprint: str) -> LeRobotSource:
     source = open_source(spec)
     if source.info.fingerprint != dataset_fingerprint:
         raise SourceError(f"dataset {source.root} changed since the run was planned; start the run again")
     return source
+
+
+def _source(spec: SourceSpec, dataset_fingerprint: str) -> LeRobotSource:
+    with _LOADING:
+        return _open_source(spec, dataset_fingerprint)
+
+
+def _teacher(spec: TeacherSpec, device: str):
+    with _LOADING:
+        return load_teacher(spec, device), _DEVICE_LOCKS.setdefault(device, threading.Lock())
 
 
 def gpu_of_worker(name: str, gpus: int) -> int:
@@ -98,7 +90,7 @@ def compute_shard(job: ExtractJob, unit: ShardUnit, writer: StoreWriter) -> tupl
     if job.torch_threads and torch.get_num_threads() != job.torch_threads:
         torch.set_num_threads(job.torch_threads)
     source = _source(job.source, job.dataset_fingerprint)
-    teacher = load_teacher(job.teacher, _device(job.device))
+    teacher, device_lock = _teacher(job.teacher, _device(job.device))
     layout = writer.layout
     rows = np.full((unit.stop - unit.start, layout.num_patches, layout.feature_dim), np.nan, dtype=np.float16)
     quarantined: list[dict[str, Any]] = []
@@ -109,7 +101,8 @@ def compute_shard(job: ExtractJob, unit: ShardUnit, writer: StoreWriter) -> tupl
     quarantined += newly_quarantined
     if decoded:
         frames = np.concatenate([np.arange(len(w)) + unit.start + offset for offset, w in decoded])
-        targets = teacher_targets(teacher, np.concatenate([w for _, w in decoded]), job.batch_size, frames, unit.camera)
+        windows = np.concatenate([w for _, w in decoded])
+        targets = teacher_targets(teacher, windows, job.batch_size, frames, unit.camera, device_lock)
         position = 0
         for offset, windows in decoded:
             rows[offset : offset + len(windows)] = targets[position : position + len(windows)]

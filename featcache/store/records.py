@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -93,7 +94,7 @@ def fsync_path(path: Path) -> None:
 def write_json_atomic(path: Path, data: dict) -> None:
     """Write, flush, rename into place, flush the directory: the file is there whole or not at all."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(path.name + f".{os.getpid()}{TEMP_SUFFIX}")
+    temp = path.with_name(path.name + f".{os.getpid()}-{threading.get_ident()}{TEMP_SUFFIX}")
     try:
         with open(temp, "w") as f:
             json.dump(data, f, indent=1, sort_keys=True)

@@ -9,6 +9,7 @@ replaced). A reader hashing its open file between any two steps finds it accepte
 from __future__ import annotations
 
 import os
+import threading
 import uuid
 from dataclasses import replace
 from datetime import UTC, datetime
@@ -116,7 +117,7 @@ class StoreWriter:
 
     def _probe_writable(self) -> None:
         # os.access says yes to root on a read-only filesystem; only a write tells.
-        probe = self.path / f".write-probe.{os.getpid()}{TEMP_SUFFIX}"
+        probe = self.path / f".write-probe.{os.getpid()}-{threading.get_ident()}{TEMP_SUFFIX}"
         try:
             probe.write_bytes(b"")
             probe.unlink()
@@ -153,7 +154,7 @@ class StoreWriter:
         if features.shape != expected:
             raise StoreError(f"shard {shard} of {camera}: features shape {features.shape}, expected {expected}")
         shard_file = self.path / self.layout.shard_key(camera, shard)
-        temp = shard_file.with_name(f"{shard_file.name}.{os.getpid()}{PARTIAL_SUFFIX}")
+        temp = shard_file.with_name(f"{shard_file.name}.{os.getpid()}-{threading.get_ident()}{PARTIAL_SUFFIX}")
         data = self.store.codec(camera).encode(shard, features)
         previous = self.store.record(camera, shard)
         try:

@@ -30,7 +30,7 @@ export DASK_SCHEDULER=$("$VENV/bin/python" -c "import json,sys; print(json.load(
 
 # The workers: one per task, each task owns one GPU; one thread, since a task is a whole shard on the GPU.
 srun --kill-on-bad-exit=0 "$VENV/bin/dask" worker --scheduler-file "$SCHEDULER_FILE" \
-  --nworkers 1 --nthreads 1 --memory-limit 0 --no-dashboard &
+  --nworkers 1 --nthreads 3 --memory-limit 0 --no-dashboard &
 WORKERS_PID=$!
 
 # Wait for the workers, then run the job as the client. Its exit code is the job's: 0 updated or nothing to do,

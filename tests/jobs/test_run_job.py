@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import shutil
@@ -16,7 +17,7 @@ from click.testing import CliRunner
 from featcache.cli import main
 from featcache.errors import BadInputError, LockHeldError
 from featcache.jobs import load_job_spec, run_job
-from featcache.store import StoreLock, lock_path, unverified_shards
+from featcache.store import StoreLock, lock_path, rebuild_path, unverified_shards
 from featcache.sample import append_sample_episodes, write_sample_dataset
 from featcache.store import open_store
 
@@ -154,7 +155,7 @@ def test_a_stale_lock_file_is_taken_over(sample_dir):
 
 
 def test_a_reader_during_an_update_sees_the_old_published_state(sample_dir, monkeypatch):
-    import featcache.runner.executors as run_module
+    import featcache.runner.task as run_module
 
     spec = load_job_spec(spec_file(sample_dir))
     run_job(spec)
@@ -231,25 +232,25 @@ def test_a_changed_teacher_or_layout_is_refused_naming_the_field_unless_rebuild(
 
 
 def test_a_rebuild_keeps_the_published_store_until_the_new_one_is_verified(sample_dir, monkeypatch):
-    import featcache.runner.executors as executors
+    import featcache.runner.task as tasks
 
     spec = load_job_spec(spec_file(sample_dir))
     run_job(spec)
     old_rows = open_store(spec.store).targets("observation.images.top", range(14))
-    real, calls = executors.run_unit, []
+    real, calls = tasks.run_unit, itertools.count()
 
     def look_then_fail(job, unit):
-        calls.append(unit)
         np.testing.assert_array_equal(open_store(spec.store).targets("observation.images.top", range(14)), old_rows)
-        if len(calls) == 3:
+        if next(calls) == 2:  # the third task to start (tasks run in threads: count atomically)
             raise RuntimeError("the node went away")
         return real(job, unit)
 
-    monkeypatch.setattr(executors, "run_unit", look_then_fail)
+    monkeypatch.setattr(tasks, "run_unit", look_then_fail)
     with pytest.raises(Exception, match="the node went away"):
         run_job(spec, rebuild=True)
     monkeypatch.undo()
     np.testing.assert_array_equal(open_store(spec.store).targets("observation.images.top", range(14)), old_rows)
+    assert open_store(rebuild_path(spec.store)).completeness().shards_done == 2
     result = run_job(spec, rebuild=True)  # resumes the replacement, verifies it, swaps it in
     assert result.status == "updated" and result.extract["shards_skipped"] == 2
     assert open_store(spec.store).is_complete

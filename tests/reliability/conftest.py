@@ -10,6 +10,7 @@ import pytest
 from featcache.runner import ExtractOptions, extract
 from featcache.sources import SourceSpec
 from featcache.store import open_store
+from tests.helpers import stop_after
 
 INJECT_DIR = Path(__file__).parent / "inject"
 FRAMES_PER_SHARD = 4
@@ -26,21 +27,6 @@ def run_extract(dataset: Path, teacher, out: Path, **options):
     return extract(
         SourceSpec(root=str(dataset)), teacher, ExtractOptions(out=str(out), frames_per_shard=FRAMES_PER_SHARD, **options)
     )
-
-
-def stop_after(monkeypatch, shards: int) -> None:
-    """Make in-process runs stop (as if interrupted) after ``shards`` shards."""
-    import featcache.runner.executors as run_module
-
-    real, done = run_module.run_unit, []
-
-    def run_unit(job, unit):
-        if len(done) == shards:
-            raise KeyboardInterrupt
-        done.append(unit)
-        return real(job, unit)
-
-    monkeypatch.setattr(run_module, "run_unit", run_unit)
 
 
 def partial_store(monkeypatch, dataset: Path, teacher, out: Path, shards: int = 3) -> Path:

@@ -74,6 +74,7 @@ def test_sigkill_at_many_moments_then_resume_gives_identical_arrays(dataset, tin
         else:  # inside a shard write: bytes staged in a .partial file, or written but not yet recorded
             reached = wait_for(lambda phase=phase: any(markers.glob(f"{phase}.*")), process)
         if not reached:
+            assert process.returncode == 0, process.stderr.read().decode()[-3000:]
             break  # the run finished before this kill point
         process.send_signal(signal.SIGKILL)
         process.wait()

@@ -21,7 +21,10 @@ class OverflowingTeacher:
 
     feature_dim = 128
 
-    def targets(self, windows):
+    def prepare(self, windows):
+        return windows
+
+    def encode(self, windows):
         values = torch.ones(len(windows), 16, 128)
         values[-1] = 1e6  # beyond float16's 65504: would be stored as inf
         return values

@@ -12,13 +12,13 @@ from featcache.runner import ExtractOptions, extract
 from featcache.sources import SourceSpec
 from featcache.store import open_store
 from featcache.teachers.registry import build_teacher, resolve_teacher
-from tests.helpers import lerobot_frames
+from tests.helpers import lerobot_frames, stop_after
 
 CAMERAS = ("observation.images.top", "observation.images.wrist")
 
 
 def run(dataset: Path, teacher, out: Path, **options):
-    return extract(SourceSpec(root=str(dataset)), teacher, ExtractOptions(out=str(out), frames_per_shard=4, **options))
+    return extract(SourceSpec(root=str(dataset)), teacher, ExtractOptions(out=str(out), **({"frames_per_shard": 4} | options)))
 
 
 def shard_bytes(store_path: Path) -> dict[str, bytes]:
@@ -74,22 +74,12 @@ def test_a_rerun_computes_nothing(reference_store, sample_dataset, tiny_teacher)
 
 
 def test_a_stopped_run_resumes_to_the_same_arrays(reference_store, sample_dataset, tiny_teacher, tmp_path, monkeypatch):
-    import featcache.runner.executors as run_module
-
-    real_run_unit, calls = run_module.run_unit, []
-
-    def stop_after_three(job, unit):
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        calls.append(unit)
-        return real_run_unit(job, unit)
-
-    monkeypatch.setattr(run_module, "run_unit", stop_after_three)
+    stop_after(monkeypatch, 3)
     out = tmp_path / "resumed.zarr"
     with pytest.raises(KeyboardInterrupt):
         run(sample_dataset, tiny_teacher, out)
     assert open_store(out).completeness().shards_done == 3
-    monkeypatch.setattr(run_module, "run_unit", real_run_unit)
+    monkeypatch.undo()
     summary = run(sample_dataset, tiny_teacher, out)
     assert (summary.shards_done, summary.shards_skipped) == (7, 3)
     assert shard_bytes(out) == shard_bytes(reference_store)
@@ -125,20 +115,6 @@ def test_summary_file_is_written(sample_dataset, tiny_teacher, tmp_path):
     written = json.loads(summary_path.read_text())
     assert written["frames"] == 38 and written["shards_done"] == 10 and written["shards_failed"] == 0
     assert written["frames_per_second"] > 0 and written["complete"] is True
-
-
-def stop_after(monkeypatch, shards: int, error: BaseException = KeyboardInterrupt()) -> None:
-    import featcache.runner.executors as executors
-
-    real, done = executors.run_unit, []
-
-    def run_unit(job, unit):
-        if len(done) == shards:
-            raise error
-        done.append(unit)
-        return real(job, unit)
-
-    monkeypatch.setattr(executors, "run_unit", run_unit)
 
 
 def test_overwrite_builds_beside_the_store_and_swaps_it_in(reference_store, sample_dataset, tmp_path, monkeypatch):
@@ -233,7 +209,10 @@ def test_non_finite_rows_are_named_by_their_frame_when_an_episode_was_skipped(sa
     from featcache.errors import NonFiniteTargetsError
 
     class Overflowing:
-        def targets(self, windows):
+        def prepare(self, windows):
+            return windows
+
+        def encode(self, windows):
             values = torch.ones(len(windows), 16, 128)
             values[1] = 1e6
             return values
@@ -241,3 +220,33 @@ def test_non_finite_rows_are_named_by_their_frame_when_an_episode_was_skipped(sa
     frames = np.array([4, 5, 9, 10])  # frames 6..8 (a quarantined episode) are not among them
     with pytest.raises(NonFiniteTargetsError, match=r"at frames \[5\]"):
         teacher_targets(Overflowing(), np.zeros((4, 1, 2, 2, 3), np.uint8), 8, frames, "cam")
+
+
+def test_the_pipelined_run_makes_the_serial_runs_bytes(reference_store, sample_dataset, tiny_teacher, tmp_path):
+    out = tmp_path / "serial.zarr"
+    run(sample_dataset, tiny_teacher, out, threads_per_worker=1, batch_size=3)
+    assert shard_bytes(out) == shard_bytes(reference_store)  # the reference ran with the default 3 task threads
+
+
+def test_tasks_in_flight_stay_bounded_whatever_the_dataset_size(sample_dataset, tiny_teacher, tmp_path, monkeypatch):
+    import threading
+
+    import featcache.runner.task as tasks
+
+    real, lock, state = tasks.run_unit, threading.Lock(), {"now": 0, "most": 0}
+
+    def counted(job, unit):
+        with lock:
+            state["now"] += 1
+            state["most"] = max(state["most"], state["now"])
+        try:
+            return real(job, unit)
+        finally:
+            with lock:
+                state["now"] -= 1
+
+    monkeypatch.setattr(tasks, "run_unit", counted)
+    for shard_size in (8, 2):  # 6 shards, then 20: the bound does not move
+        run(sample_dataset, tiny_teacher, tmp_path / f"s{shard_size}.zarr", threads_per_worker=2,
+            frames_per_shard=shard_size)  # fmt: skip
+        assert state["most"] == 2

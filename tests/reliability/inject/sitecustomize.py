@@ -14,13 +14,14 @@ _KILL_ONCE = os.environ.get("FEATCACHE_TEST_KILL_ONCE")
 
 
 def _paused(phase, call):
+    import threading
     import time
     from pathlib import Path
 
-    marker = Path(_MARKERS) / f"{phase}.{os.getpid()}"
+    marker = Path(_MARKERS) / f"{phase}.{os.getpid()}-{threading.get_ident()}"  # tasks run in threads
     marker.write_text(phase)
     time.sleep(_PAUSE)
-    marker.unlink()
+    marker.unlink(missing_ok=True)  # the test clears the markers after each kill
     return call()
 
 
