@@ -5,6 +5,7 @@ from __future__ import annotations
 import colorsys
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -184,3 +185,64 @@ def test_photometric_follows_dlimps_order_and_tfs_definitions():
             h, s, v = colorsys.rgb_to_hsv(*rgb)
             expected[:, y, x] = torch.tensor(colorsys.hsv_to_rgb((h + jitter.hue) % 1.0, s, v))
     torch.testing.assert_close(photometric(image, jitter), expected, rtol=0, atol=1e-5)
+
+
+# ── the teacher's own patch grid ─────────────────────────────────────────────────────────────────────────────
+# VGGT sees a square frame as 37x37 patches (518 / 14). A box on patch boundaries: rows [1, 33), columns [4, 36).
+PATCHES = (37, 37)
+PATCH_BOX = (1 / 37, 4 / 37, 32 / 37, 32 / 37)
+
+
+def _smooth_frames(count: int) -> np.ndarray:
+    """``[count, 1, 256, 256, 3]`` uint8 windows: smooth random colour fields (bicubic from 6x6), so the teacher's
+    tokens vary across the frame on the scale of a few patches."""
+    generator = torch.Generator().manual_seed(7)
+    low = torch.rand(count, 3, 6, 6, generator=generator)
+    images = F.interpolate(low, size=(256, 256), mode="bicubic", align_corners=False).clamp(0, 1)
+    return (images * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()[:, None]
+
+
+@pytest.fixture(scope="module")
+def teacher_patches() -> torch.Tensor:
+    """The random-weight tiny teacher's native patch tokens ``[2, 37*37, D]`` of two frames (grid 37x37: the
+    teacher's adaptive pooling to its own patch grid is the identity)."""
+    from featcache.teachers.registry import build_teacher, resolve_teacher
+
+    teacher = build_teacher(resolve_teacher("vggt-tiny", random_init=True, seed=1, grid=PATCHES))
+    patches = teacher.targets(_smooth_frames(2))
+    assert patches.shape[:2] == (2, PATCHES[0] * PATCHES[1])
+    return patches
+
+
+def _pooled_patches_in_box(patches: torch.Tensor) -> torch.Tensor:
+    """The exact mean of each 4x4 block of the patches inside ``PATCH_BOX``: ``[B, 8*8, D]``."""
+    depth = patches.shape[-1]
+    inside = patches.reshape(-1, *PATCHES, depth)[:, 1:33, 4:36].permute(0, 3, 1, 2)
+    return F.avg_pool2d(inside, 4).permute(0, 2, 3, 1).reshape(-1, 64, depth)
+
+
+def _token_cosines(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return F.cosine_similarity(a.double(), b.double(), dim=-1)
+
+
+def test_a_crop_of_the_teachers_own_patch_grid_pooled_is_matched(teacher_patches):
+    """Tolerances. Native grid, box on patch boundaries: the exact 4x4 pooling of the covered patches to float32
+    rounding (atol 1e-5 on tokens of magnitude ~3). From the cache's pooled grids (the teacher's own adaptive pooling,
+    whose cells do not fall on patch boundaries): mean token cosine >= 0.98 from 16x16 and >= 0.99 from 32x32, every
+    token >= 0.9 (measured with this teacher and seed: 0.993 / 0.997, worst token 0.96 / 0.98), and an error
+    (1 - cosine) under half that of the same box shifted by 1/64 of the frame (a quarter of a 16x16 cell; measured
+    0.25 / 0.10 of it), so the tolerance does resolve a misregistered box."""
+    from featcache.teachers.vggt.teacher import pool_patch_tokens
+
+    truth = _pooled_patches_in_box(teacher_patches)
+    exact = crop_targets(teacher_patches, PATCHES, PATCH_BOX, out_grid=(8, 8))
+    torch.testing.assert_close(exact, truth, rtol=0, atol=1e-5)
+
+    top, left, height, width = PATCH_BOX
+    shifted = (top + 1 / 64, left - 1 / 64, height, width)
+    for grid, mean_floor in [((16, 16), 0.98), ((32, 32), 0.99)]:
+        cached = pool_patch_tokens(teacher_patches, *PATCHES, grid)  # the teacher's pooling to --grid
+        aligned = _token_cosines(crop_targets(cached, grid, PATCH_BOX, out_grid=(8, 8)), truth)
+        misaligned = _token_cosines(crop_targets(cached, grid, shifted, out_grid=(8, 8)), truth)
+        assert aligned.mean() >= mean_floor and aligned.min() >= 0.9, (grid, aligned.mean(), aligned.min())
+        assert 1 - aligned.mean() < 0.5 * (1 - misaligned.mean()), (grid, aligned.mean(), misaligned.mean())
