@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,70 @@ def _check_layout(root: Path) -> dict[str, Any]:
     return info
 
 
+def _hub_cache() -> Path:
+    """Where lerobot keeps hub datasets: ``$HF_LEROBOT_HOME/hub``, a Hugging Face cache of its own."""
+    from lerobot.utils import constants
+
+    return constants.HF_LEROBOT_HUB_CACHE
+
+
+def _has_local_copy(repo_id: str) -> bool:
+    """Whether lerobot reads ``repo_id`` from ``$HF_LEROBOT_HOME/<repo_id>`` (a dataset recorded or converted there)
+    instead of the hub: then there is no hub revision to pin."""
+    from lerobot.datasets.utils import has_legacy_hub_download_metadata
+    from lerobot.utils import constants
+
+    local = constants.HF_LEROBOT_HOME / repo_id
+    return (local / "meta" / "info.json").is_file() and not has_legacy_hub_download_metadata(local)
+
+
+def _pin_revision(repo_id: str, revision: str | None) -> str:
+    """The commit that ``revision`` of a hub dataset names now. Without one, lerobot's own choice: the newest
+    ``v3.x`` version tag. Where the hub cannot be asked (``HF_HUB_OFFLINE=1``), the commit the cache recorded for
+    that name; lerobot's tag lookup needs the hub, so offline the default is the ``v3.0`` tag itself."""
+    from huggingface_hub import HfApi, constants
+    from lerobot.datasets.utils import is_valid_version
+
+    wanted = revision or SUPPORTED_VERSION
+    if is_valid_version(wanted) and not constants.is_offline_mode():
+        wanted = _version_tag(repo_id, wanted)
+    try:
+        return HfApi().resolve_revision(repo_id, repo_type="dataset", revision=wanted, cache_dir=_hub_cache()).resolved
+    except Exception as err:  # the hub's errors are many; the user needs one line
+        raise _failure(err, repo_id, wanted) from err
+
+
+def _version_tag(repo_id: str, version: str) -> str:
+    """The repo's tag for codebase ``version``, as lerobot picks it (the newest compatible one)."""
+    from lerobot.datasets.utils import get_safe_version
+
+    try:
+        return get_safe_version(repo_id, version)
+    except NotImplementedError as err:  # lerobot's answer to a dataset older than v2.1
+        raise _failure(err, repo_id, version) from err
+    except RuntimeError:  # lerobot's "no version tag at all"; hub failures are other kinds
+        raise SourceError(
+            f"dataset {repo_id} has no codebase-version tag (such as {SUPPORTED_VERSION}) on the hub, so lerobot "
+            "cannot tell which commit holds a v3.0 dataset: give one with --revision (a branch such as main, a tag "
+            "or a commit)"
+        ) from None
+    except Exception as err:  # the hub's errors are many; the user needs one line
+        raise _failure(err, repo_id, version) from err
+
+
+def _failure(err: Exception, where: str | Path, revision: str | None) -> SourceError:
+    """One line for a dataset that cannot be opened or fetched: what to do where the hub failed."""
+    from featcache.hub import download_command, explain, one_line
+
+    if isinstance(where, str):  # a hub repo id
+        label = f"dataset {where}" + (f" at revision {revision}" if revision else "")
+        command = download_command(where, "dataset", revision, cache_dir=_hub_cache())
+        message = explain(err, where, "dataset", label, command)
+        if message is not None:
+            return SourceError(message)
+    return SourceError(f"cannot read LeRobot dataset {where}: {one_line(err)}")
+
+
 def _height_width(feature: dict[str, Any]) -> tuple[int, int]:
     names = [str(n).lower() for n in (feature.get("names") or [])]
     shape = list(feature["shape"])
@@ -65,7 +130,11 @@ def episode_fingerprint(row: dict[str, Any], cameras: tuple[str, ...]) -> str:
 
 
 class LeRobotSource:
-    """Frames of a LeRobot v3.0 dataset, decoded sequentially per episode and camera."""
+    """Frames of a LeRobot v3.0 dataset, decoded sequentially per episode and camera.
+
+    A hub dataset is pinned first: its revision is resolved to the commit it names now, and everything (metadata,
+    ``fetch``, the recorded provenance, ``spec``) uses that commit, so every reader opens the same files.
+    """
 
     def __init__(self, spec: SourceSpec) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
@@ -76,11 +145,12 @@ class LeRobotSource:
         if root is not None:
             _check_layout(root)
         repo_id = spec.repo_id or f"local/{root.name}"
+        if root is None and not _has_local_copy(repo_id):
+            spec = replace(spec, revision=_pin_revision(repo_id, spec.revision))
         try:
             self.meta = LeRobotDatasetMetadata(repo_id, root=root, revision=spec.revision)
         except Exception as err:  # lerobot and the hub raise many kinds; the user needs one line
-            where = root or repo_id
-            raise SourceError(f"cannot read LeRobot dataset metadata of {where}: {err}") from err
+            raise _failure(err, root or repo_id, spec.revision) from err
         self.root = Path(self.meta.root)
         self.spec = spec
         self.info = self._describe(repo_id, spec)
@@ -145,10 +215,8 @@ class LeRobotSource:
         return table.sort_values("episode_index").to_dict("records")
 
     def fetch(self) -> None:
-        """Download a hub dataset's data and videos into the Hugging Face cache (a ``--root`` copy needs nothing).
-
-        Needs a network; not exercised by the tests, which work offline.
-        """
+        """Download a hub dataset's data and videos into lerobot's cache (``HF_LEROBOT_HOME/hub``) through lerobot's
+        own code, at the pinned commit; what is cached is not fetched again. A ``--root`` copy needs nothing."""
         if self.spec.root is not None:
             return
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -156,7 +224,7 @@ class LeRobotSource:
         try:
             LeRobotDataset(self.info.repo_id, revision=self.spec.revision, video_backend="pyav")
         except Exception as err:  # the hub's errors are many; the user needs one line
-            raise SourceError(f"cannot download dataset {self.info.repo_id}: {err}") from err
+            raise _failure(err, self.info.repo_id, self.spec.revision) from err
 
     def frame_shape(self, camera: str) -> tuple[int, int]:
         return _height_width(self.meta.features[camera])
@@ -170,7 +238,7 @@ class LeRobotSource:
             path = self.root / self.meta.get_video_file_path(episode.index, camera)
             row = self._episode_rows[episode.index]
             start_time = float(row[f"videos/{camera}/from_timestamp"]) + first / self.info.fps
-            frames = decode_video_run(path, start_time, self.info.fps, stop - first, what)
+            frames = decode_video_run(path, start_time, self.info.fps, stop - first, what, first, episode.length)
         else:
             frames = self._image_frames(camera, episode, first, stop, what)
         expected = self.frame_shape(camera)

@@ -21,6 +21,7 @@ from featcache.teachers.vggt import (
     load_aggregator,
     random_aggregator,
 )
+from featcache.teachers.vggt.weights import checkpoint_path
 
 __all__ = ["TeacherSpec", "resolve_teacher", "build_teacher", "load_teacher"]
 
@@ -32,7 +33,7 @@ class TeacherSpec:
     name: str
     config: VGGTConfig
     target: TargetSpec
-    weights: str | None = None  # a local file or a hub id; None with random_init_seed
+    weights: str | None = None  # the checkpoint file (a hub id's: its cached copy); None with random_init_seed
     weights_sha256: str | None = None
     random_init_seed: int | None = None
 
@@ -97,12 +98,12 @@ def resolve_teacher(
         return TeacherSpec(name, config, target, random_init_seed=seed)
     if weights is None:
         raise TeacherError("give --teacher-weights PATH (or a hub id such as facebook/VGGT-1B), or --random-init")
-    if Path(weights).exists():
-        check_weights(weights, config)
-        return TeacherSpec(name, config, target, weights=str(Path(weights).resolve()), weights_sha256=file_sha256(weights))
-    # A hub id: load once here, so the checksum is known before workers start.
-    aggregator = load_aggregator(weights, config)
-    return TeacherSpec(name, config, target, weights=weights, weights_sha256=aggregator.weights_sha256)
+    # The checkpoint is pinned by its file: a hub id's model.safetensors is downloaded here, once, into the hub cache.
+    # Only its header is read (to refuse a checkpoint that does not fit) and its bytes hashed; the workers load that
+    # same cached file, so they never ask the hub, and build_teacher checks they loaded what was hashed here.
+    path = checkpoint_path(weights)
+    check_weights(path, config)
+    return TeacherSpec(name, config, target, weights=str(path), weights_sha256=file_sha256(path))
 
 
 def build_teacher(spec: TeacherSpec, device: str | torch.device = "cpu") -> VGGTTeacher:
