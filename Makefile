@@ -32,10 +32,12 @@ test: $(STAMP)
 # Not part of `make test`; data goes to bench-output/. Stage 6 needs a CUDA GPU and says so where there is none.
 bench: $(STAMP)
 	$(PY) bench/pipeline_overhead.py
+	$(PY) bench/simulated_gpu.py
 	$(PY) bench/decode.py
 	$(PY) bench/training_reads.py
 	$(PY) bench/storage.py
 	$(PY) bench/cache_saving.py
+	$(PY) bench/augment_alignment.py
 	$(PY) bench/gpu_aggregator.py --optional
 
 clean:

@@ -30,6 +30,7 @@ __all__ = [
 ON_ERROR = ("fail", "skip-episode")
 COMPRESSORS = ("none", "zstd", "blosc")
 VERIFY_LEVELS = ("none", "checksums", "recompute")
+PRECISIONS = ("fp32", "bf16-autocast", "bf16")  # the teacher's arithmetic (featcache.teachers.vggt.Precision)
 
 
 def parse_grid(value: str | tuple[int, int] | list[int]) -> tuple[int, int]:
@@ -98,6 +99,14 @@ class TeacherOptions(_Options):
                                     type=_Grid())  # fmt: skip
     layer: int = _option(-1, "Aggregator layer (-1 = last).", "--layer", "teacher")
     window: int = _option(1, "Frames per window, ending at the target frame.", "--window", "teacher")
+    precision: str | None = _option(
+        None,
+        "fp32, bf16-autocast or bf16 (bf16 weights). Default: fp32 on the CPU, bf16-autocast on CUDA (docs/teacher.md "
+        "gives each one's error).",
+        "--precision", "teacher", choices=PRECISIONS,
+    )  # fmt: skip
+    compile: bool = _option(False, "torch.compile the teacher's blocks (faster after a slow first batch).",
+                            "--compile", "teacher", is_flag=True)  # fmt: skip
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "grid", parse_grid(self.grid))
@@ -106,8 +115,9 @@ class TeacherOptions(_Options):
         from featcache.teachers.registry import resolve_teacher
 
         return resolve_teacher(
-            self.name, self.config, self.weights, self.random_init, self.seed, self.layer, self.grid, self.window
-        )
+            self.name, self.config, self.weights, self.random_init, self.seed, self.layer, self.grid, self.window,
+            self.precision, self.compile,
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -66,3 +66,12 @@ def test_grids_parse_from_text_or_lists(value, grid):
 def test_a_bad_grid_is_named():
     with pytest.raises(BadInputError, match="--grid '0x4'"):
         parse_grid("0x4")
+
+
+def test_the_precision_choices_are_the_teachers():
+    from typing import get_args
+
+    from featcache.options import PRECISIONS
+    from featcache.teachers.vggt.teacher import Precision
+
+    assert get_args(Precision) == PRECISIONS

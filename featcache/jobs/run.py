@@ -72,12 +72,12 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
     ``JobFailed`` (nothing new published; every finished shard kept) where shards or verification fail."""
     began = time.perf_counter()
     result = JobResult(spec=spec.path, store=spec.store)
-    source, teacher = spec.source.resolve(), spec.teacher.resolve()
+    source, teacher = spec.source.resolve(), spec.teacher.resolve().for_device(spec.extract.device)
     options = replace(spec.extract, overwrite=rebuild, progress=progress, publish=False)
     with StoreLock(spec.store) as lock:
         result.took_over_lock_of = lock.took_over
         dataset = open_source(source)
-        info = dataset.info
+        source, info = dataset.spec, dataset.info  # pinned to the commit it opened
         if info.num_frames == 0:
             raise BadInputError(f"dataset {info.root} has no frames")
         existing = open_existing_store(spec.store)

@@ -114,21 +114,31 @@ def _executor(options: ExtractOptions) -> Executor:
     )
 
 
+def _check_grid(teacher: TeacherSpec, info: DatasetInfo) -> None:
+    """Refuse a --grid larger than the teacher's patch grid before any work: pooling would repeat tokens."""
+    from featcache.teachers.vggt.teacher import check_grid, patch_grid
+
+    for camera in info.cameras:
+        check_grid(teacher.target.grid, patch_grid(teacher.config, info.frame_shapes[camera]))
+
+
 def extract(
     source: SourceSpec, teacher: TeacherSpec, options: ExtractOptions, dataset_info: DatasetInfo | None = None
 ) -> ExtractSummary:
     """Compute every shard not yet in the store at ``options.out``; a rerun skips finished shards. Holds the store's
     lock throughout (``LockHeldError`` where another process writes it). ``dataset_info``: the source's metadata,
-    where the caller has already read it."""
+    where the caller has already opened ``source`` (pinned to its commit)."""
     began = time.perf_counter()
     executor = _executor(options)
+    teacher = teacher.for_device(options.device)
     if dataset_info is None:
         dataset = open_source(source)
         dataset.fetch()
-        dataset_info = dataset.info
+        source, dataset_info = dataset.spec, dataset.info  # the spec pinned to the commit it opened
     info = dataset_info
     if info.num_frames == 0:
         raise BadInputError(f"dataset {info.root} has no frames")
+    _check_grid(teacher, info)
     layout = store_layout(info, teacher, options)
     summary = ExtractSummary(store=str(options.out), frames_total=layout.num_frames * len(layout.cameras))
     with StoreLock(options.out):

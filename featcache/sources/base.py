@@ -37,6 +37,7 @@ class DatasetInfo:
     episodes: tuple[Episode, ...]
     header_fingerprint: str  # fps, codebase version, camera features
     episode_fingerprints: tuple[str, ...] = field(repr=False, default=())
+    frame_shapes: dict[str, tuple[int, int]] = field(default_factory=dict, compare=False)  # camera → (height, width)
 
     @property
     def fingerprint(self) -> str:

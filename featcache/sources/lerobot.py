@@ -193,6 +193,7 @@ class LeRobotSource:
             fps=float(meta.fps),
             cameras=cameras,
             camera_storage={c: "video" if c in meta.video_keys else "image" for c in cameras},
+            frame_shapes={c: _height_width(meta.features[c]) for c in cameras},
             episodes=tuple(episodes),
             header_fingerprint=fingerprint(header),
             episode_fingerprints=tuple(fingerprints),

@@ -26,7 +26,9 @@ __all__ = [
 # Fields of ``TeacherIdentity`` and ``StoreLayout`` that decide what every row holds. Where a weights file moved,
 # the dataset folder was renamed or the software is newer, the rows are still the same; the dataset's own content
 # is compared apart, by fingerprint, since a grown dataset extends its store.
-_TEACHER_IDENTITY = ("name", "config", "weights_sha256", "random_init_seed", "preprocessing", "layer", "grid", "window")
+_TEACHER_IDENTITY = (
+    "name", "config", "weights_sha256", "random_init_seed", "preprocessing", "layer", "grid", "window", "precision",
+)  # fmt: skip
 _LAYOUT_IDENTITY = ("cameras", "num_patches", "feature_dim", "dtype", "frames_per_shard", "compressor")
 
 
@@ -46,6 +48,7 @@ class TeacherIdentity:
     weights: str | None = None  # where the weights were loaded from: informative only
     weights_sha256: str | None = None
     random_init_seed: int | None = None
+    precision: str | None = None  # the forward pass's arithmetic (fp32, bf16-autocast, bf16); None before it was recorded
 
     @property
     def real_teacher(self) -> bool:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -11,6 +11,7 @@ import torch
 
 from featcache.errors import TeacherError
 from featcache.teachers.vggt import (
+    PRECISIONS,
     PREPROCESSING,
     PRESETS,
     TargetSpec,
@@ -36,6 +37,14 @@ class TeacherSpec:
     weights: str | None = None  # the checkpoint file (a hub id's: its cached copy); None with random_init_seed
     weights_sha256: str | None = None
     random_init_seed: int | None = None
+    # Arithmetic of the forward pass (PRECISIONS); None: by device, fp32 on the CPU, bf16-autocast on CUDA. Part of
+    # a store's identity: rows of two precisions differ by up to ~0.5 % (docs/teacher.md).
+    precision: str | None = None
+    compile: bool = False  # torch.compile each block: the same values, faster after the first batch
+
+    def for_device(self, device: str) -> TeacherSpec:
+        """This spec with its precision decided for ``device``."""
+        return self if self.precision else replace(self, precision="bf16-autocast" if device.startswith("cuda") else "fp32")
 
     @property
     def num_patches(self) -> int:
@@ -55,6 +64,7 @@ class TeacherSpec:
             weights=data["weights"],
             weights_sha256=data["weights_sha256"],
             random_init_seed=data["random_init_seed"],
+            precision=data.get("precision"),
         )
 
     def provenance(self) -> dict[str, Any]:
@@ -69,6 +79,7 @@ class TeacherSpec:
             "layer": self.target.layer,
             "grid": list(self.target.grid),
             "window": self.target.window,
+            "precision": self.precision,
         }
 
 
@@ -81,8 +92,17 @@ def resolve_teacher(
     layer: int = -1,
     grid: tuple[int, int] = (16, 16),
     window: int = 1,
+    precision: str | None = None,
+    compile: bool = False,
 ) -> TeacherSpec:
     """Check the options and pin the weights by checksum, once, before any work is planned."""
+    if precision is not None and precision not in PRECISIONS:
+        raise TeacherError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return replace(_resolve(name, config_path, weights, random_init, seed, layer, grid, window), precision=precision,
+                   compile=compile)  # fmt: skip
+
+
+def _resolve(name, config_path, weights, random_init, seed, layer, grid, window) -> TeacherSpec:
     if config_path is not None:
         config, name = VGGTConfig.from_json(config_path), CUSTOM
     elif name in PRESETS:
@@ -116,7 +136,7 @@ def build_teacher(spec: TeacherSpec, device: str | torch.device = "cpu") -> VGGT
                 f"teacher weights {spec.weights} changed since the run started "
                 f"(sha256 {aggregator.weights_sha256}, expected {spec.weights_sha256})"
             )
-    return VGGTTeacher(aggregator, spec.target, device=device)
+    return VGGTTeacher(aggregator, spec.target, device=device, precision=spec.precision, compile=spec.compile)
 
 
 @lru_cache(maxsize=2)

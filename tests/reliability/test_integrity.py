@@ -109,3 +109,12 @@ def test_a_run_reports_bad_input_as_its_status(tmp_path, monkeypatch):
                     f'[store]\npath = "{tmp_path}/s.zarr"\n')  # fmt: skip
     result = CliRunner().invoke(main, ["run", str(spec)])
     assert result.exit_code == 2 and '"status": "bad-input"' in result.output
+
+
+def test_a_grid_finer_than_the_teachers_patches_is_refused(sample_dataset, tmp_path):
+    result = CliRunner().invoke(main, [
+        "extract", "--root", str(sample_dataset), "--teacher", "vggt-tiny", "--random-init", "--grid", "40x40",
+        "--out", str(tmp_path / "s.zarr"),
+    ])  # fmt: skip
+    assert result.exit_code == 2 and "--grid 40x40 is larger than the teacher's patch grid 30x37" in result.output  # 64x80 frames: a 420x518 crop
+    assert not (tmp_path / "s.zarr").exists()

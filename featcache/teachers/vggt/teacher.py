@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import Literal
 
 import numpy as np
 import torch
@@ -13,6 +13,7 @@ import torch.nn.functional as F
 
 from featcache.crop import crop_size
 from featcache.errors import TeacherError
+from featcache.options import PRECISIONS as OPTION_PRECISIONS
 from featcache.teachers.dinov2 import Block
 from featcache.teachers.vggt.aggregator import Aggregator
 from featcache.teachers.vggt.config import VGGTConfig
@@ -34,7 +35,7 @@ __all__ = [
 # bf16-autocast: float32 weights under torch.autocast(bfloat16), as the official README runs VGGT (the CUDA default).
 # bf16: bfloat16 weights and activations, RoPE angles in float32 (half the weight memory, no per-pass weight casts).
 Precision = Literal["fp32", "bf16-autocast", "bf16"]
-PRECISIONS: tuple[Precision, ...] = get_args(Precision)
+PRECISIONS: tuple[Precision, ...] = OPTION_PRECISIONS  # the --precision choices; typed here
 
 
 @dataclass(frozen=True)
