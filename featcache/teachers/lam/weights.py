@@ -10,6 +10,7 @@ import torch
 from featcache.errors import TeacherError, WeightsMismatchError
 from featcache.teachers.lam.config import LAMConfig
 from featcache.teachers.lam.model import LatentActionModel
+from featcache.teachers.fit import fit_problems
 
 __all__ = ["DROPPED_PREFIXES", "PREFIX", "load_lam", "read_checkpoint"]
 
@@ -23,7 +24,6 @@ DROPPED_PREFIXES: tuple[str, ...] = (
     "lam.to_codebook_uncontrol.",  # the task-irrelevant latents' projection and codebook: not the latent action
     "lam.vq.",
 )
-_MAX_LISTED = 12
 
 
 def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
@@ -45,28 +45,11 @@ def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     return dict(state)
 
 
-def _listing(kind: str, items: list[str]) -> str:
-    shown = ", ".join(items[:_MAX_LISTED])
-    more = f" (and {len(items) - _MAX_LISTED} more)" if len(items) > _MAX_LISTED else ""
-    return f"{kind} {len(items)}: {shown}{more}"
-
-
 def _check_fits(model: LatentActionModel, state: Mapping[str, torch.Tensor], source: str) -> dict[str, torch.Tensor]:
     """The tensors ``model`` needs, unprefixed; anything missing, mis-shaped or unknown is refused, by name."""
     kept = {k: v for k, v in state.items() if not k.startswith(DROPPED_PREFIXES)}
     expected = {PREFIX + k: tuple(v.shape) for k, v in model.state_dict().items()}
-    missing = sorted(set(expected) - set(kept))
-    unexpected = sorted(set(kept) - set(expected))
-    misshaped = sorted(
-        f"{k} (checkpoint {list(kept[k].shape)}, config {list(expected[k])})"
-        for k in set(expected) & set(kept)
-        if tuple(kept[k].shape) != expected[k]
-    )
-    problems = [
-        _listing(kind, items)
-        for kind, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped))
-        if items
-    ]
+    problems = fit_problems(expected, kept)
     if problems:
         raise WeightsMismatchError(f"{source} does not fit the LAM config: " + "; ".join(problems))
     return {k[len(PREFIX) :]: v for k, v in kept.items()}

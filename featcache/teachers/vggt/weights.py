@@ -13,6 +13,7 @@ from torch import nn
 from featcache.errors import TeacherError, WeightsMismatchError
 from featcache.teachers.vggt.aggregator import Aggregator
 from featcache.teachers.vggt.config import VGGTConfig
+from featcache.teachers.fit import fit_problems
 
 __all__ = [
     "check_weights",
@@ -27,7 +28,6 @@ __all__ = [
 PREFIX = "aggregator."
 HUB_CHECKPOINT_FILE = "model.safetensors"
 _HUB_ID = re.compile(r"^[\w.-]+/[\w.-]+$")
-_MAX_LISTED = 12
 
 
 def file_sha256(path: str | Path) -> str:
@@ -81,29 +81,12 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     return dict(state)
 
 
-def _listing(kind: str, items: list[str]) -> str:
-    shown = ", ".join(items[:_MAX_LISTED])
-    more = f" (and {len(items) - _MAX_LISTED} more)" if len(items) > _MAX_LISTED else ""
-    return f"{kind} {len(items)}: {shown}{more}"
-
-
 def _check_fits(model: nn.Module, state: Mapping[str, torch.Tensor], source: str) -> dict[str, torch.Tensor]:
     ours = {k: v for k, v in state.items() if k.startswith(PREFIX)}
     if not ours:
         raise WeightsMismatchError(f"{source} holds no '{PREFIX}*' keys: not a VGGT checkpoint")
     expected = {PREFIX + k: tuple(v.shape) for k, v in model.state_dict().items()}
-    missing = sorted(set(expected) - set(ours))
-    unexpected = sorted(set(ours) - set(expected))
-    misshaped = sorted(
-        f"{k} (checkpoint {list(ours[k].shape)}, config {list(expected[k])})"
-        for k in set(expected) & set(ours)
-        if tuple(ours[k].shape) != expected[k]
-    )
-    problems = [
-        _listing(kind, items)
-        for kind, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped))
-        if items
-    ]
+    problems = fit_problems(expected, ours)
     if problems:
         raise WeightsMismatchError(f"{source} does not fit the teacher config: " + "; ".join(problems))
     return {k[len(PREFIX) :]: v for k, v in ours.items()}

@@ -1,0 +1,33 @@
+"""Whether a checkpoint's tensors fit a model: one check, for every teacher's strict loading."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+__all__ = ["fit_problems"]
+
+_MAX_LISTED = 12
+
+
+def _listing(kind: str, items: list[str]) -> str:
+    shown = ", ".join(items[:_MAX_LISTED])
+    more = f" (and {len(items) - _MAX_LISTED} more)" if len(items) > _MAX_LISTED else ""
+    return f"{kind} {len(items)}: {shown}{more}"
+
+
+def fit_problems(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, Any]) -> list[str]:
+    """``"missing N: …"``, ``"unexpected N: …"``, ``"mis-shaped N: …"`` (each listing its keys) for what of
+    ``found`` (tensors, or anything with a ``shape``) differs from the ``expected`` key → shape; empty where it fits."""
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    misshaped = sorted(
+        f"{k} (checkpoint {list(found[k].shape)}, config {list(expected[k])})"
+        for k in set(expected) & set(found)
+        if tuple(found[k].shape) != tuple(expected[k])
+    )
+    return [
+        _listing(kind, items)
+        for kind, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped))
+        if items
+    ]
