@@ -11,9 +11,9 @@ import torch
 from torch import nn
 
 from featcache.errors import TeacherError, WeightsMismatchError
+from featcache.teachers.fit import fit_problems
 from featcache.teachers.vggt.aggregator import Aggregator
 from featcache.teachers.vggt.config import VGGTConfig
-from featcache.teachers.fit import fit_problems
 
 __all__ = [
     "check_weights",
