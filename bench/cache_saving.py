@@ -1,14 +1,14 @@
 """Stage 5, the cache's saving: a training step with cached targets against the same step running the teacher.
 
-Measured here, side by side in one run (rounds alternating): glad_train's ``tiny`` student (16x16 grid, 256 image
-tokens) trained with AdamW on the same batches, either
+Measured here, side by side in one run (rounds alternating): glad_train's ``tiny`` student (UniVLA's layout at toy
+sizes: 224x224 frames, 14 px patches, 16x16 = 256 image tokens) trained with AdamW on the same batches, either
 * cached: each step reads its batch's targets from the feature store (``store.targets``), then forward + backward
   + optimiser step, or
 * online: each step runs the teacher (the same config the store was extracted with; forward only, no grad,
   ``teacher.targets`` on the batch's 256x256 frames: preprocess + forward + pool), then the same step.
 Frames are decoded once beforehand for both (decode is common to both paths and is stage 2's subject).
 Then the paper-scale estimate from FLOPs: VGGT-1B (computed from its config: ≈ 3.05 TFLOPs per 518x518 frame)
-against the UniVLA-7B-like student's forward + backward (6 x params x tokens).
+against UniVLA-7B's forward + backward (6 x params x tokens).
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ import torch  # noqa: E402
 from _common import (BENCH_DIR, CAMERA, bench_teacher_spec, interleaved, machine_header, median,  # noqa: E402
                      sample_dataset, table, vggt_flops_per_frame)
 
-# Paper scale (the issue's figures): UniVLA-7B-like student, BridgeData V2, 45 epochs.
-STUDENT_PARAMS = 7.5e9
-STUDENT_TOKENS = 256 + 30 + 7  # image tokens + text + action tokens
+# Paper scale (the issue's figures): the UniVLA-7B student, BridgeData V2, 45 epochs.
+STUDENT_PARAMS = 7_541_237_184
+STUDENT_TOKENS = 1 + 256 + 39  # BOS + image tokens + prompt, instruction, 4 action tokens and </s>
 FRAMES = 2.3e6
 EPOCHS = 45
 H100_BF16 = 989e12  # dense bf16 peak, for an illustrative GPU-hours figure
@@ -48,9 +48,9 @@ def main() -> None:
     from featcache.store import open_store
     from featcache.teachers.registry import load_teacher
     from featcache.teachers.vggt import PRESETS
-    from glad_train.data import (ActionTokenizer, ByteTokenizer, Collate, GladDataset, PairedSpec, StudentView,
-                                 action_bounds, open_paired, teacher_crop)
-    from glad_train.model import GladModel, StudentVLA, vla_preset
+    from glad_train.data import (BinnedActions, Collate, GladDataset, PairedSpec, StudentView, action_bounds,
+                                 load_tokenizer, open_paired, teacher_crop)
+    from glad_train.model import IMAGE_SIZE, GladModel, make_student
 
     machine_header("Stage 5: the cache's saving (cached targets vs teacher online)")
     root = sample_dataset("pipeline-256", [64, 64], (256, 256))
@@ -62,15 +62,14 @@ def main() -> None:
     store = open_store(cache)
     teacher = load_teacher(spec, "cpu")
 
-    tokenizer = ByteTokenizer()
+    tokenizer = load_tokenizer(None)  # the tiny preset's built-in byte tokenizer
     low, high = action_bounds(str(root))
-    actions = ActionTokenizer(tokenizer.action_start, 256, low, high)
-    config = vla_preset("tiny", grid=paired.grid, vocab_size=tokenizer.vocab_size)
-    view = StudentView(config.image_size, teacher_crop(*paired.frame_shape, paired.preprocessing))
+    actions = BinnedActions("action", tokenizer.bins_start, low, high)
+    view = StudentView(teacher_crop(*paired.frame_shape, paired.preprocessing))
     n_batches = args.steps
     frames = np.random.default_rng(0).permutation(paired.info.num_frames)[: n_batches * args.batch_size]
     dataset = GladDataset(PairedSpec(str(root), str(cache), CAMERA, view), frames, tokenizer, actions)
-    collate = Collate(tokenizer.bos_id, tokenizer.pad_id)
+    collate = Collate(tokenizer.pad_id)
     batches = [collate([dataset[i] for i in range(b * args.batch_size, (b + 1) * args.batch_size)])
                for b in range(n_batches)]
     source = open_source(SourceSpec(root=str(root)))
@@ -78,10 +77,11 @@ def main() -> None:
     raw = [decoded[batch["index"].numpy()][:, None] for batch in batches]  # [B, 1, 256, 256, 3] per batch
 
     torch.manual_seed(0)
-    model = GladModel(StudentVLA(config), paired.feature_dim)
+    student = make_student("tiny", None, tokenizer.size, tokenizer.pad_id)
+    model = GladModel(student, paired.feature_dim)
     model.train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    keys = ("pixels", "input_ids", "attention_mask", "action_positions")
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    keys = ("pixels", "input_ids", "attention_mask", "labels")
 
     def step(batch: dict, targets: torch.Tensor) -> None:
         out = model(**{k: batch[k] for k in keys}, targets=targets)
@@ -97,7 +97,7 @@ def main() -> None:
             step(batch, torch.from_numpy(store.targets(CAMERA, rows)[order]))
 
     def online() -> None:
-        for batch, frames_uint8 in zip(batches, raw):
+        for batch, frames_uint8 in zip(batches, raw, strict=True):
             with torch.no_grad():
                 targets = teacher.targets(frames_uint8).to(torch.float16)
             step(batch, targets)
@@ -112,7 +112,7 @@ def main() -> None:
     t_online = median(seconds["online"]) / n_batches
     cfg = spec.config
     print(f"student: glad_train tiny ({sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters with its "
-          f"alignment head, {config.num_patches} image tokens at {config.image_size[0]}x{config.image_size[1]}); "
+          f"alignment head, {student.num_patches} image tokens at {IMAGE_SIZE}x{IMAGE_SIZE}); "
           f"teacher: VGGT architecture {cfg.embed_dim}-d (random weights, fp32, 518x518 input); batch "
           f"{args.batch_size}, {n_batches} steps per path per round, median of {args.rounds} rounds\n")
     table(["path", "ms / step", "samples/s", "step time / cached"], [
@@ -122,7 +122,7 @@ def main() -> None:
     ])
     print(f"measured here: the online step costs {t_online / t_cached:.1f}x the cached step; the cache saves "
           f"{1 - t_cached / t_online:.1%} of the step time (per round: "
-          + ", ".join(f"{o / c:.1f}x" for c, o in zip(seconds["cached"], seconds["online"])) + ")\n")
+          + ", ".join(f"{o / c:.1f}x" for c, o in zip(seconds["cached"], seconds["online"], strict=True)) + ")\n")
 
     # Paper scale, from FLOPs.
     teacher_flops = vggt_flops_per_frame(PRESETS["vggt-1b"])
@@ -136,7 +136,8 @@ def main() -> None:
         [f"student forward + backward per sample (6 x {STUDENT_PARAMS / 1e9:.1f} B x {STUDENT_TOKENS} tokens)",
          f"{student_flops / 1e12:.2f} TFLOPs"],
         ["teacher-online step / cached step", f"{(student_flops + teacher_flops) / student_flops:.3f}"],
-        [f"teacher online, {EPOCHS} epochs x {FRAMES / 1e6:.1f} M frames", f"{EPOCHS * FRAMES * teacher_flops:.3g} FLOPs"],
+        [f"teacher online, {EPOCHS} epochs x {FRAMES / 1e6:.1f} M frames",
+         f"{EPOCHS * FRAMES * teacher_flops:.3g} FLOPs"],
         ["teacher once (the cache)", f"{FRAMES * teacher_flops:.3g} FLOPs"],
         ["saved", f"{saved:.3g} FLOPs = {saved / online_total:.1%} of online training, "
                   f"{1 / EPOCHS:.1%} of the teacher's online cost left"],

@@ -6,7 +6,8 @@
 * the floor: the same number of bytes (one VGGT-1B row, 256 x 2048 float16 = 1 MiB, per sample) read with
   ``os.preadv`` at random row offsets of a flat file of the same size, by as many processes as the loader has
   workers;
-* image + target: full ``GladDataset`` items (lerobot decode of the frame, student view, tokens, target).
+* image + target: full ``GladDataset`` items (lerobot decode of the 256x256 frame, the student's view of it: the
+  teacher's region resized to 224x224, UniVLA's prompt and action tokens) and each batch's targets.
 The store (uncompressed, as ``featcache extract`` writes by default) and the flat file are both read from the page
 cache here (24 GiB of RAM, files of a few hundred MiB, each read once before timing): this measures the read path's
 CPU cost, not a disk.
@@ -33,8 +34,9 @@ NP, D = 256, 2048  # VGGT-1B's targets at the 16x16 grid
 
 
 class TargetsInWorkers:
-    """The read path before: each item is ``store.targets(camera, [index])`` in a DataLoader worker, through Zarr,
-    and every 1 MiB row then travels to the training process through shared memory."""
+    """The read path before: each item is ``store.targets(camera, [index])`` in a DataLoader worker, through the
+    store's decoding path (whole shards decoded, as for a compressed store), and every 1 MiB row then travels to
+    the training process through shared memory."""
 
     def __init__(self, cache: str, camera: str, frames: np.ndarray) -> None:
         self.cache, self.camera, self.frames = cache, camera, frames
@@ -53,7 +55,7 @@ class TargetsInWorkers:
 
         if self._store is None:
             self._store = open_store(self.cache)
-        self._store._direct = {self.camera: None}  # force the Zarr path
+        self._store._direct = {self.camera: False}  # force the decoding path
         index = int(self.frames[i])
         return {"target": torch.from_numpy(self._store.targets(self.camera, [index])[0]), "index": index}
 
@@ -122,8 +124,8 @@ def main() -> None:
 
     import torch
 
-    from glad_train.data import (ActionTokenizer, ByteTokenizer, Collate, EpochBatchSampler, GladDataset, PairedSpec,
-                                 StudentView, TargetReader, action_bounds, make_loader, open_paired, teacher_crop)
+    from glad_train.data import (BinnedActions, Collate, EpochBatchSampler, GladDataset, PairedSpec, StudentView,
+                                 TargetReader, action_bounds, load_tokenizer, make_loader, open_paired, teacher_crop)
 
     machine_header("Stage 3: training reads (glad_train DataLoader vs raw random reads)")
     root = sample_dataset("reads-256", [args.episode_length] * args.episodes, (256, 256))
@@ -147,13 +149,14 @@ def main() -> None:
     workers = [int(w) for w in args.workers.split(",")]
     samples = len(frames) // args.batch_size * args.batch_size
     reader = TargetReader(str(cache), CAMERA)
-    assert reader.store._direct_reader(CAMERA) is not None  # the direct path applies to this store
+    assert reader.store._direct_layout(CAMERA)  # the direct path applies to this store
     rows = []
     for w in workers:
         sampler = EpochBatchSampler(len(frames), args.batch_size, seed=0)
         loaders = {
             "glad_train": make_loader(IndicesOnly(str(cache), CAMERA, frames), sampler, collate_rows, num_workers=w),
-            "in_workers": make_loader(TargetsInWorkers(str(cache), CAMERA, frames), sampler, collate_rows, num_workers=w),
+            "in_workers": make_loader(TargetsInWorkers(str(cache), CAMERA, frames), sampler, collate_rows,
+                                      num_workers=w),
         }
         epoch = [0]
 
@@ -190,7 +193,7 @@ def main() -> None:
         t = {k: median(v) for k, v in seconds.items()}
         samples_run = samples * args.passes
         rows.append([w, samples_run / t["loader"], samples_run / t["floor"], t["floor"] / t["loader"],
-                     ", ".join(f"{f / l:.2f}" for l, f in zip(seconds["loader"], seconds["floor"], strict=True)),
+                     ", ".join(f"{f / d:.2f}" for d, f in zip(seconds["loader"], seconds["floor"], strict=True)),
                      verdict(t["floor"] / t["loader"], TARGET, True), samples_run / t["before"],
                      t["floor"] / t["before"]])
         for _ in readers:
@@ -203,19 +206,19 @@ def main() -> None:
           "rounds. glad_train: the DataLoader's workers carry each sample's frame index and the training process "
           "reads the batch's targets (TargetReader: one preadv per row into the batch tensor); the floor: as many "
           "persistent processes as workers reading the same bytes at random offsets of a flat file; before: the "
-          "earlier path, store.targets through Zarr in each worker, rows sent through shared memory.\n")
+          "earlier path, store.targets in each worker (whole shards decoded), rows sent through shared memory.\n")
     table(["workers", "glad_train targets samples/s", "raw floor samples/s", "fraction of floor", "per round",
            "verdict", "before: samples/s", "before: fraction"], rows)
 
     # Image + target, as the training loop reads them: GladDataset items from the workers, targets read here.
-    tokenizer = ByteTokenizer()
+    tokenizer = load_tokenizer(None)  # the tiny preset's built-in byte tokenizer
     low, high = action_bounds(str(root))
-    actions = ActionTokenizer(tokenizer.action_start, 256, low, high)
-    view = StudentView((224, 224), teacher_crop(*paired.frame_shape, paired.preprocessing))
+    actions = BinnedActions("action", tokenizer.bins_start, low, high)
+    view = StudentView(teacher_crop(*paired.frame_shape, paired.preprocessing))
     spec = PairedSpec(str(root), str(cache), CAMERA, view)
     subset = np.random.default_rng(2).permutation(n)[: args.image_items]
     glad = GladDataset(spec, subset, tokenizer, actions, with_targets=False)
-    collate = Collate(tokenizer.bos_id, tokenizer.pad_id)
+    collate = Collate(tokenizer.pad_id)
     image_rows = []
     for w in workers:
         sampler = EpochBatchSampler(len(subset), args.batch_size, seed=0)

@@ -19,7 +19,8 @@ import click
 
 from glad_train.errors import ConfigError
 
-__all__ = ["OPTIM_PRESETS", "RESUME_SAFE_FIELDS", "OptimPreset", "PretrainConfig", "click_options", "optim_preset"]
+__all__ = ["OPTIM_PRESETS", "RESUME_CHECKED_FIELDS", "RESUME_SAFE_FIELDS", "OptimPreset", "PretrainConfig",
+           "click_options", "optim_preset"]
 
 Preset = Literal["tiny", "univla-7b"]
 OptimName = Literal["default", "paper"]
@@ -27,6 +28,8 @@ DistillLoss = Literal["mse", "cosine"]
 Schedule = Literal["cosine", "constant"]
 ActionMode = Literal["latent", "bins"]
 Precision = Literal["auto", "bf16", "fp32"]
+Strategy = Literal["ddp", "fsdp", "hsdp"]
+ReportTo = Literal["jsonl", "tensorboard"]
 
 
 @dataclass(frozen=True)
@@ -115,19 +118,35 @@ class PretrainConfig:
     schedule: Schedule | None = _option(None, "After warm-up (default: the preset's).", "--schedule")
     clip_grad: float | None = _option(None, "Gradient-norm clip (default: the preset's, 1.0).", "--clip-grad")
     # bookkeeping
-    out: str = _option("glad-output", "Checkpoints, metrics.jsonl and loss_curve.png.", "--out", metavar="DIR")
+    out: str = _option("glad-output", "Checkpoints, metrics.jsonl and loss_curve.png. Must be empty or absent "
+                       "unless --resume or --overwrite.", "--out", metavar="DIR")
+    overwrite: bool = _option(False, "Start a new run in a used --out: its checkpoints, metrics and curve are "
+                              "deleted first.", "--overwrite")
     checkpoint_every: int = _option(0, "Steps between checkpoints (0: only at the end).", "--checkpoint-every")
+    keep_checkpoints: int = _option(0, "Keep only the newest N checkpoints (0: all).", "--keep-checkpoints",
+                                    metavar="N")
     eval_every: int = _option(0, "Steps between validations (0: only at the end).", "--eval-every")
     log_every: int = _option(1, "Steps between metrics records.", "--log-every")
+    report_to: ReportTo = _option("jsonl", "jsonl: metrics.jsonl; tensorboard: also TensorBoard events under "
+                                  "OUT/tensorboard (the tensorboard extra).", "--report-to")
     resume: str | None = _option(None, "Continue from a checkpoint folder; alone: the newest under --out.",
                                  "--resume", is_flag=False, flag_value="latest", metavar="[CHECKPOINT]")
     stop_after: int | None = _option(None, "End this invocation after that many steps (resume later), as a "
                                      "time-limited job would.", "--stop-after")
     seed: int = _option(0, "Seed of the initialisation and of the data order.", "--seed")
     device: str = _option("auto", "auto, cpu, cuda or cuda:N.", "--device")
-    precision: Precision = _option("auto", "auto: bf16 autocast on CUDA, fp32 on CPU.", "--precision")
+    precision: Precision = _option("auto", "auto: bf16 on CUDA (autocast; with FSDP also bf16 parameters, fp32 "
+                                   "gradient reduction), fp32 on CPU.", "--precision")
+    # several processes
+    strategy: Strategy = _option("ddp", "ddp: a full replica per process; fsdp: parameters, gradients and AdamW state "
+                                 "sharded over all processes (FSDP2, each vision and LLaMA block a unit); hsdp: "
+                                 "sharded within --shard-size processes, replicated across the groups.", "--strategy")
+    shard_size: int | None = _option(None, "hsdp: processes a model is sharded over (default: the processes of a "
+                                     "node, torchrun's LOCAL_WORLD_SIZE).", "--shard-size", metavar="N")
+    activation_checkpointing: bool = _option(False, "Recompute each LLaMA block's activations in the backward pass "
+                                             "(non-reentrant) instead of keeping them.", "--activation-checkpointing")
     progress: bool | None = _option(None, "A progress bar (default: on a terminal).", "--progress/--no-progress")
-    plot: bool = _option(True, "Draw loss_curve.png at the end.", "--plot/--no-plot")
+    plot: bool = _option(True, "Draw loss_curve.png at the end (the plot extra: matplotlib).", "--plot/--no-plot")
     extra: dict[str, Any] = field(default_factory=dict, compare=False)  # free-form notes, saved with the run
 
     def __post_init__(self) -> None:
@@ -143,8 +162,8 @@ class PretrainConfig:
             if value < 1:
                 raise ConfigError(f"--{name} must be >= 1, got {value}")
         non_negative = {"num-workers": self.num_workers, "checkpoint-every": self.checkpoint_every,
-                        "eval-every": self.eval_every, "distill-weight": self.distill_weight,
-                        "val-episodes": self.val_episodes}
+                        "keep-checkpoints": self.keep_checkpoints, "eval-every": self.eval_every,
+                        "distill-weight": self.distill_weight, "val-episodes": self.val_episodes}
         for name, value in non_negative.items():
             if value < 0:
                 raise ConfigError(f"--{name} must be >= 0, got {value}")
@@ -162,6 +181,11 @@ class PretrainConfig:
                               "qwbu/univla-7b folder) and --tokenizer PATH (LLaMA-2's tokenizer folder)")
         if self.action_mode == "latent" and self.action_column is None:
             raise ConfigError("--actions latent reads each frame's four codes from --action-column COLUMN")
+        if self.shard_size is not None and (self.strategy != "hsdp" or self.shard_size < 1):
+            raise ConfigError(f"--shard-size is the hsdp shard group, 1 or more, got {self.shard_size} with "
+                              f"--strategy {self.strategy}")
+        if self.overwrite and self.resume is not None:
+            raise ConfigError("--overwrite starts a new run and --resume continues one: give one of them")
 
     @property
     def action_mode(self) -> ActionMode:
@@ -192,12 +216,19 @@ class PretrainConfig:
         return cls(**{k: v for k, v in data.items() if k in known})
 
 
-# Fields a resumed run may change: how long, where and how it reports, where its inputs now are; not what it
-# computes (a resumed run takes its weights from the checkpoint, so --init-from may move too).
+# Fields a resumed run may change: how long, where and how it reports and checks, how it is spread over processes
+# (strategy, world size and activation checkpointing change the order of floating-point sums, not what is
+# computed), and --init-from (a resumed run's weights are its checkpoint's); not what it computes.
 RESUME_SAFE_FIELDS = frozenset(
-    {"steps", "resume", "out", "num_workers", "checkpoint_every", "eval_every", "log_every", "progress", "plot",
-     "device", "verify_checksums", "stop_after", "root", "tokenizer", "init_from", "extra"}
+    {"steps", "resume", "out", "overwrite", "num_workers", "checkpoint_every", "keep_checkpoints", "eval_every",
+     "log_every", "report_to", "progress", "plot", "device", "verify_checksums", "stop_after", "strategy",
+     "shard_size", "activation_checkpointing", "init_from", "extra"}
 )
+# Fields a resumed run may change as long as what they stand for stays: --root may move (the store checks the
+# dataset's content fingerprint wherever it is, and the split must be the checkpoint's), --tokenizer may move (its
+# content fingerprint must be the checkpoint's), --batch-size may change with the number of processes (their
+# product, the global micro-batch, must be the checkpoint's).
+RESUME_CHECKED_FIELDS = frozenset({"root", "tokenizer", "batch_size"})
 
 
 @functools.cache

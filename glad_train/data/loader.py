@@ -19,8 +19,12 @@ __all__ = ["EpochBatchSampler", "Collate", "make_loader"]
 class EpochBatchSampler(Sampler[list[int]]):
     """Batches of item positions: a fresh seeded permutation each epoch, rank ``r`` of ``w`` taking every ``w``-th.
 
-    Every rank gets the same number of batches, so DDP ranks step together. ``set_position(epoch, batch)`` makes the
-    next iteration start at that batch of that epoch, which is what makes a resumed run see the same data.
+    Batch ``b`` of all ranks together is the same items whatever ``w``, as long as ``w`` x ``batch_size`` is the
+    same, so runs on any number of processes see the same data at every step. With ``drop_last`` (training) every
+    rank gets ``len(self)`` full batches, so the ranks step together. Without it (validation) every item is served
+    once and a rank may get a smaller last batch or one batch fewer than ``len(self)`` (never an empty one).
+    ``set_position(epoch, batch)`` makes the next iteration start at that batch of that epoch, which is what makes a
+    resumed run see the same data.
     """
 
     def __init__(self, num_items: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1,
@@ -50,7 +54,10 @@ class EpochBatchSampler(Sampler[list[int]]):
         if self.drop_last:
             mine = mine[: (self.num_items // self.world_size)]
         for b in range(self.start, len(self)):
-            yield mine[b * self.batch_size : (b + 1) * self.batch_size]
+            batch = mine[b * self.batch_size : (b + 1) * self.batch_size]
+            if not batch:  # without drop_last the later ranks hold one item fewer and may run out a batch early
+                return
+            yield batch
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,8 @@ The tokenizer: Prismatic adds ``<PAD>`` as the pad token (32000 on LLaMA-2's 320
 
 from __future__ import annotations
 
+import hashlib
+import json
 from typing import Any
 
 from glad_train.errors import ConfigError
@@ -66,6 +68,15 @@ class UniVLATokenizer:
                 f"<PAD> ({self.pad_id}) at {expected[0]}..{expected[-1]}; use LLaMA-2's tokenizer without added tokens"
             )
         self.size = len(tokenizer)
+
+    @property
+    def fingerprint(self) -> str:
+        """sha256 of what the tokenizer does (its vocabulary, merges, normalisation and special tokens), not of
+        where it was loaded from: a resumed run must tokenize as its checkpoint did, from wherever."""
+        backend = getattr(self._tokenizer, "backend_tokenizer", None)
+        # A tokenizer without the Rust backend (sentencepiece) is fingerprinted by its vocabulary alone.
+        text = backend.to_str() if backend is not None else json.dumps(sorted(self._tokenizer.get_vocab().items()))
+        return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
 
     @property
     def bins_start(self) -> int:

@@ -1,7 +1,14 @@
 """The student VLA (UniVLA) and the GLaD objective."""
 
 from glad_train.model.losses import AlignmentHead, GladModel, GladOutput, distill_loss
-from glad_train.model.student import TINY_TEXT, TINY_TOWERS, make_student, tiny_config
+from glad_train.model.student import (
+    LLAMA2_7B_TEXT,
+    TINY_TEXT,
+    TINY_TOWERS,
+    make_student,
+    tiny_config,
+    univla_config,
+)
 from glad_train.model.univla import (
     IGNORE_INDEX,
     IMAGE_SIZE,
@@ -12,14 +19,17 @@ from glad_train.model.univla import (
     build_univla,
     load_univla,
     pixel_values,
+    rebuild_buffers,
     resize_frame,
     save_univla,
+    save_univla_state,
 )
 
 __all__ = [
     "IGNORE_INDEX",
     "IMAGE_SIZE",
     "IMAGE_START",
+    "LLAMA2_7B_TEXT",
     "PATCH_GRID",
     "TINY_TEXT",
     "TINY_TOWERS",
@@ -33,7 +43,10 @@ __all__ = [
     "load_univla",
     "make_student",
     "pixel_values",
+    "rebuild_buffers",
     "resize_frame",
     "save_univla",
+    "save_univla_state",
     "tiny_config",
+    "univla_config",
 ]

@@ -52,7 +52,7 @@ class GladOutput:
 
 
 class GladModel(nn.Module):
-    """The UniVLA student and the alignment head as one module: what DDP wraps.
+    """The UniVLA student and the alignment head as one module: what DDP wraps, or FSDP shards (the root unit).
 
     ``align_layer``: ``k`` of ``hidden_states[k]``, in 1..(LLaMA blocks); ``None``: the last, after the final norm.
     """

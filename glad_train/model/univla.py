@@ -55,8 +55,11 @@ __all__ = [
     "build_univla",
     "load_univla",
     "pixel_values",
+    "rebuild_buffers",
     "resize_frame",
     "save_univla",
+    "save_univla_state",
+    "write_univla_config",
 ]
 
 IGNORE_INDEX = -100  # the label of the image positions: cross-entropy skips them
@@ -329,9 +332,17 @@ def load_univla(folder: str | Path, towers: Sequence[Mapping[str, int]] | None =
     for key in expected.keys() - state.keys():
         state[key] = torch.zeros(expected[key], dtype=fill_dtype)
     model.load_state_dict(state, strict=True, assign=True)
-    # inv_freq is a non-persistent buffer: no checkpoint holds it, so make it for real off the meta device.
-    model.language_model.model.rotary_emb = LlamaRotaryEmbedding(config=model.language_model.config)
+    rebuild_buffers(model)
     return model
+
+
+def rebuild_buffers(model: UniVLA, device: torch.device | str | None = None) -> None:
+    """Make the model's non-persistent buffers (the rotary embedding's ``inv_freq``) for real on ``device``.
+
+    No checkpoint holds them, so a model built on the meta device (or moved off it with ``to_empty``) has none.
+    """
+    lm = model.language_model
+    lm.model.rotary_emb = LlamaRotaryEmbedding(config=lm.config).to(device)
 
 
 def _size(tensor: torch.Tensor) -> int:
@@ -339,18 +350,30 @@ def _size(tensor: torch.Tensor) -> int:
 
 
 def save_univla(model: UniVLA, folder: str | Path, max_shard_size: int = DEFAULT_MAX_SHARD_SIZE) -> None:
-    """Write ``model`` in UniVLA's Hugging Face layout, which :func:`load_univla` and UniVLA's own code read.
+    """Write ``model`` in UniVLA's Hugging Face layout, which :func:`load_univla` and UniVLA's own code read."""
+    save_univla_state(model.config, model.state_dict(), folder, max_shard_size)
 
-    ``config.json`` is the config the model was built from; tensors go in state-dict order into shards of at most
-    ``max_shard_size`` bytes (a tensor larger than that gets a shard of its own), named and indexed as transformers
-    does (``model-00001-of-00003.safetensors`` + ``model.safetensors.index.json``), or ``model.safetensors`` when
-    one shard suffices. Refuses a folder that already holds a checkpoint, so shards of two saves cannot mix.
+
+def write_univla_config(config: Mapping[str, Any], folder: str | Path) -> None:
+    """``config.json`` alone: what :func:`build_univla` rebuilds the model's layout from."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / CONFIG_FILE).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+
+
+def save_univla_state(config: Mapping[str, Any], state: Mapping[str, torch.Tensor], folder: str | Path,
+                      max_shard_size: int = DEFAULT_MAX_SHARD_SIZE) -> None:
+    """Write a UniVLA's ``config.json`` and its state dict ``state`` (UniVLA's keys) in UniVLA's Hugging Face layout.
+
+    Tensors go in ``state``'s order into shards of at most ``max_shard_size`` bytes (a tensor larger than that gets
+    a shard of its own), named and indexed as transformers does (``model-00001-of-00003.safetensors`` +
+    ``model.safetensors.index.json``), or ``model.safetensors`` when one shard suffices. Refuses a folder that
+    already holds a checkpoint, so shards of two saves cannot mix.
     """
     folder = Path(folder)
     if any(folder.glob("model*.safetensors*")):
         raise CheckpointError(f"{folder} already holds a checkpoint; save into a new folder")
-    folder.mkdir(parents=True, exist_ok=True)
-    state = {key: value.detach().to("cpu").contiguous() for key, value in model.state_dict().items()}
+    state = {key: value.detach().to("cpu").contiguous() for key, value in state.items()}
     shards: list[dict[str, torch.Tensor]] = [{}]
     used = 0
     for key, tensor in state.items():
@@ -359,7 +382,7 @@ def save_univla(model: UniVLA, folder: str | Path, max_shard_size: int = DEFAULT
             used = 0
         shards[-1][key] = tensor
         used += _size(tensor)
-    (folder / CONFIG_FILE).write_text(json.dumps(model.config, indent=2, sort_keys=True) + "\n")
+    write_univla_config(config, folder)
     metadata = {"format": "pt"}  # transformers refuses safetensors files without it
     if len(shards) == 1:
         save_file(shards[0], folder / SINGLE_FILE, metadata=metadata)

@@ -1,9 +1,17 @@
-"""The pretraining recipe and its parts: state, checkpoints, schedule, metrics, distributed setup."""
+"""The pretraining recipe and its parts: state, checkpoints, schedule, metrics, distributed setup, parallelism."""
 
-from glad_train.train.checkpoint import checkpoint_dir, load_checkpoint, resolve_resume, save_checkpoint
+from glad_train.train.checkpoint import (
+    checkpoint_dir,
+    load_checkpoint,
+    prune_checkpoints,
+    resolve_resume,
+    save_checkpoint,
+    verify_checkpoint,
+)
 from glad_train.train.distributed import DistEnv, init_distributed
 from glad_train.train.loop import PretrainRecipe, PretrainResult, pretrain
 from glad_train.train.metrics import MetricsLog, plot_loss_curve, read_metrics
+from glad_train.train.parallel import Parallel
 from glad_train.train.schedule import LRSchedule
 from glad_train.train.state import TrainState
 
@@ -11,6 +19,7 @@ __all__ = [
     "DistEnv",
     "LRSchedule",
     "MetricsLog",
+    "Parallel",
     "PretrainRecipe",
     "PretrainResult",
     "TrainState",
@@ -19,7 +28,9 @@ __all__ = [
     "load_checkpoint",
     "plot_loss_curve",
     "pretrain",
+    "prune_checkpoints",
     "read_metrics",
     "resolve_resume",
     "save_checkpoint",
+    "verify_checkpoint",
 ]

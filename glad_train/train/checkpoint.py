@@ -1,74 +1,203 @@
-"""Checkpoints: one folder per step under ``OUT/checkpoints``, written beside and renamed into place.
+"""Checkpoints: one folder per step under ``OUT/checkpoints``, staged beside its final name, checksummed, flushed to
+stable storage and renamed into place, so a folder under its final name is whole.
 
-A checkpoint folder is a UniVLA checkpoint that UniVLA's own code loads (``config.json``, ``model.safetensors`` or
-``model-0000k-of-0000n.safetensors`` with ``model.safetensors.index.json``: ``save_univla``), plus GLaD's alignment
-MLP in ``alignment.safetensors`` and the training state in ``state.pt``, which neither UniVLA nor
-``--init-from`` reads.
+``step_NNNNNNNN/`` holds
+
+* ``train/``: the model's and AdamW's tensors as ``torch.distributed.checkpoint`` writes them: each process its
+  own shards (``__<rank>_0.distcp``), rank 0 the ``.metadata``; any number of processes, under any strategy,
+  reads them back (the loader reshards);
+* ``state.pt``: the rest of the training state: step, data position, scheduler, RNG, config, world size, the
+  tokenizer's fingerprint, action-bin bounds, the split;
+* ``config.json``: the student's UniVLA config, what a resumed run builds the model's layout from;
+* at the end of each invocation (not for ``--checkpoint-every``'s, which would gather 30 GB on rank 0 for the 7B
+  each time), the student in UniVLA's Hugging Face layout: ``model.safetensors`` or its shards and
+  ``model.safetensors.index.json`` (``save_univla_state``), which UniVLA's code and ``--init-from`` read;
+* ``manifest.json``, written last: every other file's size and sha256. A checkpoint is read only after every
+  file is checked against it, by all processes together, each a share of the files.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import shutil
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+import torch.distributed as dist
+import torch.distributed.checkpoint as dcp
 from torch import nn
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_state_dict,
+    set_state_dict,
+)
 
-from glad_train.config import RESUME_SAFE_FIELDS, PretrainConfig
+from featcache.store.records import checksum_file, fsync_path
+from glad_train.config import RESUME_CHECKED_FIELDS, RESUME_SAFE_FIELDS, PretrainConfig
 from glad_train.errors import CheckpointError
-from glad_train.model.univla import UniVLA, save_univla
+from glad_train.model import GladModel, save_univla_state
+from glad_train.model.univla import write_univla_config
+from glad_train.train.distributed import DistEnv, barrier, gather_lists
 
-__all__ = ["ALIGNMENT_FILE", "CHECKPOINT_FILE", "check_resumable", "checkpoint_dir", "load_alignment",
-           "load_checkpoint", "resolve_resume", "save_checkpoint"]
+__all__ = ["CHECKPOINT_FORMAT", "MANIFEST_FILE", "STATE_FILE", "TRAIN_DIR", "check_resumable", "checkpoint_dir",
+           "load_checkpoint", "load_training_state", "prune_checkpoints", "resolve_resume", "save_checkpoint",
+           "verify_checkpoint"]
 
-CHECKPOINT_FILE = "state.pt"  # optimizer, scheduler, step, data position, RNG, config
-ALIGNMENT_FILE = "alignment.safetensors"
-CHECKPOINT_FORMAT = 2  # 2: the student in UniVLA's Hugging Face layout beside state.pt (1: all in state.pt)
+STATE_FILE = "state.pt"
+TRAIN_DIR = "train"
+MANIFEST_FILE = "manifest.json"
+CHECKPOINT_FORMAT = 3  # 3: sharded training state and a manifest (2: whole optimizer in state.pt, no manifest)
+_STUDENT = "student."  # GladModel's prefix of the student's state-dict keys
+
+
+@contextlib.contextmanager
+def _single_process_quiet() -> Iterator[None]:
+    """DCP warns at every save and load without a process group that it assumes a single process: it is one."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="torch.distributed is disabled")
+        yield
 
 
 def checkpoint_dir(out: str | Path, step: int) -> Path:
     return Path(out) / "checkpoints" / f"step_{step:08d}"
 
 
-def save_checkpoint(out: str | Path, step: int, student: UniVLA, alignment: nn.Module, state: dict[str, Any]
-                    ) -> Path:
-    """Write the checkpoint of ``step``: the student, the alignment MLP, and ``state`` (all but the weights)."""
-    final = checkpoint_dir(out, step)
-    staging = final.with_name(f".{final.name}.writing")
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    save_univla(student, staging)
-    weights = {key: value.detach().to("cpu").contiguous() for key, value in alignment.state_dict().items()}
-    save_file(weights, staging / ALIGNMENT_FILE, metadata={"format": "pt"})
-    torch.save(state | {"format": CHECKPOINT_FORMAT}, staging / CHECKPOINT_FILE)
-    shutil.rmtree(final, ignore_errors=True)
+def _staging(final: Path) -> Path:
+    return final.with_name(f".{final.name}.writing")
+
+
+def _write_manifest(folder: Path, step: int) -> None:
+    """Checksum and flush every file of ``folder``, then write the manifest and flush it and every directory."""
+    files: dict[str, dict[str, Any]] = {}
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        fsync_path(path)  # the DCP writer flushes its shards itself; this covers the rest
+        checksum, size = checksum_file(path)
+        files[path.relative_to(folder).as_posix()] = {"checksum": checksum, "bytes": size}
+    manifest = folder / MANIFEST_FILE
+    manifest.write_text(json.dumps({"format": CHECKPOINT_FORMAT, "step": step, "files": files}, indent=1) + "\n")
+    fsync_path(manifest)
+    for directory in sorted({p.parent for p in folder.rglob("*")} | {folder}):
+        fsync_path(directory)
+
+
+def _replace(staging: Path, final: Path) -> None:
+    """Rename ``staging`` to ``final``, replacing a folder of that name (a rerun of a step) only once it is whole."""
+    replaced = final.with_name(f".{final.name}.replaced")
+    shutil.rmtree(replaced, ignore_errors=True)
+    if final.exists():
+        os.replace(final, replaced)
     os.replace(staging, final)
+    fsync_path(final.parent)
+    shutil.rmtree(replaced, ignore_errors=True)
+
+
+def save_checkpoint(out: str | Path, step: int, model: GladModel, optimizer: torch.optim.Optimizer,
+                    state: dict[str, Any], env: DistEnv, export: bool, keep: int = 0) -> Path:
+    """Write the checkpoint of ``step``; every process calls it. ``state``: everything but the tensors.
+
+    ``model`` is the model itself (FSDP-sharded or not), not a DDP wrapper. ``export``: also write the student in
+    UniVLA's Hugging Face layout, gathered whole on rank 0. ``keep``: then keep only the newest ``keep``
+    checkpoints (0: all).
+    """
+    final = checkpoint_dir(out, step)
+    staging = _staging(final)
+    if env.is_main:
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+    barrier(env)
+    model_state, optimizer_state = get_state_dict(model, optimizer)
+    with _single_process_quiet():
+        dcp.save({"model": model_state, "optimizer": optimizer_state}, checkpoint_id=staging / TRAIN_DIR,
+                 no_dist=not dist.is_initialized())
+    whole = None
+    if export:  # collective: every rank sends its shards, rank 0 alone receives (into CPU memory)
+        whole = get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+    if env.is_main:
+        torch.save(state | {"format": CHECKPOINT_FORMAT}, staging / STATE_FILE)
+        config = model.student.config
+        if whole is not None:
+            student = {key[len(_STUDENT):]: value for key, value in whole.items() if key.startswith(_STUDENT)}
+            save_univla_state(config, student, staging)
+        else:
+            write_univla_config(config, staging)
+        _write_manifest(staging, step)
+        _replace(staging, final)
+        prune_checkpoints(out, keep)
+    barrier(env)  # no rank goes on (to train, or to exit) before the checkpoint is in place
     return final
 
 
+def prune_checkpoints(out: str | Path, keep: int) -> list[Path]:
+    """Delete all but the newest ``keep`` checkpoints (0: keep all), and what interrupted saves left behind."""
+    folder = Path(out) / "checkpoints"
+    removed = sorted(folder.glob(".step_*.writing")) + sorted(folder.glob(".step_*.replaced"))
+    if keep:
+        removed += sorted(folder.glob("step_*"))[:-keep]
+    for path in removed:
+        shutil.rmtree(path)
+    return removed
+
+
 def resolve_resume(resume: str, out: str | Path) -> Path:
-    """``latest`` → the newest checkpoint under ``out``; otherwise the folder (or its ``state.pt``) given."""
+    """``latest`` → the newest checkpoint under ``out``; otherwise the folder (or a file in it) given."""
     if resume == "latest":
-        found = sorted((Path(out) / "checkpoints").glob("step_*/" + CHECKPOINT_FILE))
+        found = sorted((Path(out) / "checkpoints").glob("step_*"))
         if not found:
             raise CheckpointError(f"--resume latest: no checkpoint under {Path(out) / 'checkpoints'}")
-        return found[-1].parent
+        return found[-1]
     path = Path(resume)
-    path = path.parent if path.name == CHECKPOINT_FILE else path
-    if not (path / CHECKPOINT_FILE).is_file():
-        raise CheckpointError(f"--resume {resume}: no {CHECKPOINT_FILE} in {path}")
+    path = path.parent if path.is_file() else path
+    if not path.is_dir():
+        raise CheckpointError(f"--resume {resume}: no such checkpoint folder")
     return path
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """The training state of the checkpoint folder ``path`` (its weights: ``load_univla``, ``load_alignment``)."""
-    file = Path(path) / CHECKPOINT_FILE
+def _check_file(folder: Path, name: str, entry: dict[str, Any]) -> str | None:
+    """What is wrong with file ``name`` of checkpoint ``folder`` against its manifest entry, if anything."""
+    path = folder / name
+    if not path.is_file():
+        return f"{name} is missing"
+    size = path.stat().st_size
+    if size != entry["bytes"]:
+        change = "truncated" if size < entry["bytes"] else "grown"
+        return f"{name} is {change}: {size} bytes, {entry['bytes']} were written"
+    if checksum_file(path)[0] != entry["checksum"]:
+        return f"{name} differs from what was written (its sha256 is not the manifest's)"
+    return None
+
+
+def verify_checkpoint(folder: str | Path, env: DistEnv) -> None:
+    """Check every file of the checkpoint against its manifest before anything reads it; every process calls it
+    and checks a share of the files. Raises ``CheckpointError`` naming each damaged file."""
+    folder = Path(folder)
+    manifest = folder / MANIFEST_FILE
+    try:
+        files: dict[str, dict[str, Any]] = json.loads(manifest.read_text())["files"]
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {folder} has no {MANIFEST_FILE}: its save never finished, or an older "
+                              "glad-train wrote it; resume from another checkpoint") from None
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"checkpoint {folder}: {MANIFEST_FILE} is damaged ({err})") from err
+    names = sorted(files)[env.rank :: env.world_size]
+    problems = [problem for name in names if (problem := _check_file(folder, name, files[name])) is not None]
+    problems = sorted(gather_lists(problems, env))
+    if problems:
+        raise CheckpointError(f"checkpoint {folder} is damaged, refusing it: {'; '.join(problems)}; resume from "
+                              "another checkpoint (--resume DIR)")
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The training state of checkpoint ``path`` but its tensors (those: ``load_training_state``)."""
+    file = Path(path) / STATE_FILE
     try:
         # Our own files: they hold RNG states (numpy arrays, tuples), which the weights-only loader refuses.
-        payload = torch.load(file, map_location=map_location, weights_only=False)
+        payload = torch.load(file, map_location="cpu", weights_only=False)
     except Exception as err:  # torch raises several kinds for a truncated or foreign file
         raise CheckpointError(f"cannot read checkpoint {file}: {err}") from err
     if payload.get("format") != CHECKPOINT_FORMAT:
@@ -76,21 +205,38 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return payload
 
 
-def load_alignment(path: str | Path) -> dict[str, torch.Tensor]:
-    file = Path(path) / ALIGNMENT_FILE
+def load_training_state(path: str | Path, model: nn.Module, optimizer: torch.optim.Optimizer) -> None:
+    """Load the model's and AdamW's tensors of checkpoint ``path`` into ``model`` and ``optimizer``, resharded to
+    however they are spread now; every process calls it."""
+    # get_state_dict also gives a fresh optimizer its state tensors (a zero-learning-rate step), to load into.
+    model_state, optimizer_state = get_state_dict(model, optimizer)
+    tensors = {"model": model_state, "optimizer": optimizer_state}
     try:
-        return load_file(file)
-    except (OSError, RuntimeError) as err:  # missing, truncated, or not safetensors
-        raise CheckpointError(f"cannot read {file}: {err}") from err
+        with _single_process_quiet():
+            dcp.load(tensors, checkpoint_id=Path(path) / TRAIN_DIR, no_dist=not dist.is_initialized())
+    except Exception as err:  # DCP wraps each rank's failure in its own exception type
+        raise CheckpointError(f"cannot load the training state of {path}: {' '.join(str(err).split())}") from err
+    set_state_dict(model, optimizer, model_state_dict=tensors["model"], optim_state_dict=tensors["optimizer"])
 
 
-def check_resumable(saved: dict[str, Any], config: PretrainConfig) -> None:
-    """Refuse to resume a checkpoint written with settings that change what is computed."""
-    wanted = config.to_dict()
-    differences = [
-        f"{k}: checkpoint {saved.get(k)!r}, now {wanted[k]!r}"
-        for k in wanted
-        if k not in RESUME_SAFE_FIELDS and saved.get(k) != wanted[k]
-    ]
+def check_resumable(saved: dict[str, Any], config: PretrainConfig, world_size: int, tokenizer: str,
+                    split: dict[str, Any]) -> None:
+    """Refuse to resume a checkpoint written with settings that change what is computed.
+
+    ``saved``: the checkpoint's ``load_checkpoint``; ``tokenizer``: this run's tokenizer fingerprint; ``split``:
+    this run's episodes and frames.
+    """
+    was, wanted = saved["config"], config.to_dict()
+    differences = [f"{k}: checkpoint {was.get(k)!r}, now {wanted[k]!r}" for k in wanted
+                   if k not in RESUME_SAFE_FIELDS | RESUME_CHECKED_FIELDS and was.get(k) != wanted[k]]
+    batch_then, batch_now = was["batch_size"] * saved["world_size"], config.batch_size * world_size
+    if batch_then != batch_now:
+        differences.append(f"samples per micro-batch (processes x --batch-size): checkpoint {saved['world_size']} x "
+                           f"{was['batch_size']} = {batch_then}, now {world_size} x {config.batch_size} = {batch_now}")
+    if saved["tokenizer"] != tokenizer:
+        differences.append(f"tokenizer: {config.tokenizer or 'the built-in one'} is not the one the checkpoint was "
+                           f"trained with ({was.get('tokenizer') or 'the built-in one'}): its vocabulary differs")
+    if saved["split"] != split:
+        differences.append(f"episodes: checkpoint {saved['split']}, now {split}")
     if differences:
         raise CheckpointError("cannot resume with other settings than the checkpoint's: " + "; ".join(differences))

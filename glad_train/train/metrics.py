@@ -1,31 +1,63 @@
-"""Metrics as JSON lines, and the loss curve as a PNG drawn with OpenCV."""
+"""Metrics: JSON lines (always), TensorBoard events (``--report-to tensorboard``), the loss curve as a PNG.
+
+TensorBoard and matplotlib are optional extras (``tensorboard``, ``plot``): asking for TensorBoard without it is
+an error before training starts; without matplotlib the curve is skipped with a warning.
+"""
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
+from glad_train.errors import ConfigError
 
-__all__ = ["MetricsLog", "read_metrics", "plot_loss_curve"]
+__all__ = ["MetricsLog", "plot_loss_curve", "read_metrics", "tensorboard_writer"]
+
+log = logging.getLogger("glad_train")
+
+TENSORBOARD_DIR = "tensorboard"
+
+
+def tensorboard_writer() -> type:
+    """TensorBoard's ``SummaryWriter`` class; ``ConfigError`` naming the extra when the package is not installed."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as err:  # torch.utils.tensorboard is torch's; it imports the tensorboard package
+        raise ConfigError("--report-to tensorboard needs the tensorboard package: pip install "
+                          "'glad-featcache[tensorboard]'") from err
+    return SummaryWriter
 
 
 class MetricsLog:
-    """Appends one JSON object per line; a resumed run first drops the records after its checkpoint's step."""
+    """Appends one JSON object per line (and with ``tensorboard``, each number as a scalar under ``split/name``);
+    a resumed run first drops the records after its checkpoint's step, from both."""
 
-    def __init__(self, path: str | Path, resume_step: int | None = None) -> None:
+    def __init__(self, path: str | Path, resume_step: int | None = None, tensorboard: bool = False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         kept = [r for r in read_metrics(self.path) if r["step"] <= resume_step] if resume_step is not None else []
         self.path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        self.writer = None
+        if tensorboard:
+            # purge_step hides what an interrupted run logged after the checkpoint it is resumed from.
+            purge = None if resume_step is None else resume_step + 1
+            self.writer = tensorboard_writer()(str(self.path.parent / TENSORBOARD_DIR), purge_step=purge)
 
     def write(self, record: dict[str, Any]) -> None:
         with self.path.open("a") as f:
             f.write(json.dumps(record) + "\n")
+        if self.writer is not None:
+            for key, value in record.items():
+                if key != "step" and isinstance(value, int | float):
+                    self.writer.add_scalar(f"{record['split']}/{key}", value, record["step"])
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
 
 
 def read_metrics(path: str | Path) -> list[dict[str, Any]]:
@@ -35,59 +67,39 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-_COLORS = {"loss": (40, 40, 40), "action_ce": (200, 90, 30), "distill": (40, 120, 220), "val_loss": (60, 170, 60)}
-_W, _H, _MARGIN = 900, 540, 70
-
-
 def _series(records: Sequence[dict[str, Any]]) -> dict[str, list[tuple[int, float]]]:
+    """Each curve's (step, value) points; what a log axis cannot show (zero, negative, not finite) left out."""
     train = [r for r in records if r.get("split", "train") == "train"]
     val = [r for r in records if r.get("split") == "val"]
     series = {k: [(r["step"], r[k]) for r in train if k in r] for k in ("loss", "action_ce", "distill")}
     series["val_loss"] = [(r["step"], r["loss"]) for r in val]
+    series = {k: [(s, v) for s, v in points if v > 0 and math.isfinite(v)] for k, points in series.items()}
     return {k: v for k, v in series.items() if v}
 
 
-def plot_loss_curve(records: Sequence[dict[str, Any]], path: str | Path, title: str = "GLaD pretraining") -> Path:
-    """Total loss, action CE, distill loss (and validation loss) against the step, on a log-scaled y axis."""
-    image = np.full((_H, _W, 3), 255, np.uint8)
-    series = _series(records)
-    values = [v for points in series.values() for _, v in points if v > 0 and math.isfinite(v)]
-    steps = [s for points in series.values() for s, _ in points]
-    x0, x1, y0, y1 = _MARGIN, _W - 20, _H - _MARGIN, 40
-    cv2.rectangle(image, (x0, y1), (x1, y0), (0, 0, 0), 1)
-    cv2.putText(image, title, (x0, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 1, cv2.LINE_AA)
-    if values and steps:
-        lo, hi = math.log10(min(values)), math.log10(max(values))
-        hi = hi if hi > lo else lo + 1.0
-        first, last = min(steps), max(max(steps), min(steps) + 1)
+def plot_loss_curve(records: Sequence[dict[str, Any]], path: str | Path, title: str = "GLaD pretraining"
+                    ) -> Path | None:
+    """Total loss, action CE, distill loss (and validation loss) against the step, on a log-scaled y axis.
 
-        def xy(step: float, value: float) -> tuple[int, int]:
-            fx = (step - first) / (last - first)
-            fy = (math.log10(max(value, 10**lo)) - lo) / (hi - lo)
-            return int(x0 + fx * (x1 - x0)), int(y0 - fy * (y0 - y1))
-
-        for tick in np.linspace(lo, hi, 5):
-            _, y = xy(first, 10**tick)
-            cv2.line(image, (x0 - 5, y), (x0, y), (0, 0, 0), 1)
-            cv2.putText(image, f"{10**tick:.3g}", (5, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-        for tick in np.linspace(first, last, 6):
-            x, _ = xy(tick, 10**lo)
-            cv2.line(image, (x, y0), (x, y0 + 5), (0, 0, 0), 1)
-            cv2.putText(image, f"{tick:.0f}", (x - 10, y0 + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
-                        cv2.LINE_AA)
-        cv2.putText(image, "step", ((x0 + x1) // 2, _H - 25), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-        for row, (name, points) in enumerate(series.items()):
-            color = _COLORS[name]
-            pts = np.array([xy(s, v) for s, v in points if math.isfinite(v)], np.int32)
-            cv2.polylines(image, [pts.reshape(-1, 1, 2)], False, color, 2, cv2.LINE_AA)
-            if name == "val_loss":
-                for x, y in pts:
-                    cv2.circle(image, (int(x), int(y)), 4, color, -1, cv2.LINE_AA)
-            cv2.line(image, (x1 - 170, y1 + 20 + 20 * row), (x1 - 140, y1 + 20 + 20 * row), color, 2)
-            cv2.putText(image, name, (x1 - 130, y1 + 25 + 20 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.5, color, 1,
-                        cv2.LINE_AA)
+    ``None`` (and one warning) where matplotlib is not installed.
+    """
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:
+        log.warning("%s not drawn: matplotlib is not installed (pip install 'glad-featcache[plot]')", Path(path).name)
+        return None
+    figure = Figure(figsize=(9, 5.4), dpi=100, layout="constrained")  # no pyplot: no global state, no display
+    axes = figure.add_subplot()
+    for name, points in _series(records).items():
+        steps, values = zip(*points, strict=True)
+        axes.plot(steps, values, label=name, marker="o" if name == "val_loss" else None,
+                  linestyle="--" if name == "val_loss" else "-")
+    axes.set_yscale("log")
+    axes.set(title=title, xlabel="step", ylabel="loss")
+    axes.grid(True, which="both", alpha=0.3)
+    if axes.lines:
+        axes.legend()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"cannot write {path}")
+    figure.savefig(path)
     return path

@@ -14,7 +14,8 @@ def test_docs_cover_objective_presets_and_options():
     text = DOC.read_text()
     for needle in ("L = CE(a, </s>) + λ", "--align-layer", "hidden_states[k]", "after** the final RMSNorm",
                    "univla-7b", "tiny", "2176", "4096", "16x16 = 256", "5e-7", "<PAD>` = 32000", "`<ACT_k>` = 32001",
-                   "alignment.safetensors", "model.safetensors.index.json", "torchrun", "FSDP", "samples/s"):
+                   "manifest.json", "model.safetensors.index.json", "torchrun", "fully_shard", "MixedPrecisionPolicy",
+                   "Memory plan", "7,541,237,184", "extrapolated", "samples/s"):
         assert needle in text, needle
     for param in pretrain.params:
         for flag in param.opts + param.secondary_opts:

@@ -15,7 +15,6 @@ from glad_train.cli import main
 from glad_train.errors import CheckpointError, ConfigError
 from glad_train.model import load_univla
 from glad_train.train import PretrainRecipe, load_checkpoint, read_metrics
-from glad_train.train.checkpoint import load_alignment
 from tests.train.conftest import CODES_COLUMN, tiny_config
 
 PINNED_FIRST_DISTILL = 0.90793  # seed 0, tiny preset, the session train_store
@@ -60,22 +59,27 @@ def test_resume_continues_exactly_as_an_uninterrupted_run(train_store, tmp_path)
     assert _equal(load_file(f"{whole.checkpoint}/model.safetensors"), load_file(f"{second.checkpoint}/model.safetensors"))
     state = load_checkpoint(second.checkpoint)
     assert state["state"]["step"] == 6 and state["state"]["samples"] == 6 * 2 * 4
-    assert {"optimizer", "scheduler", "rng", "config", "state", "split"} <= state.keys()
+    assert {"scheduler", "rng", "config", "state", "split", "world_size", "tokenizer"} <= state.keys()
     steps = [r["step"] for r in read_metrics(tmp_path / "parts" / "metrics.jsonl")]
     assert steps == [1, 2, 3, 4, 5, 6]
 
 
 def test_a_checkpoint_is_a_univla_checkpoint_that_loads_back_exactly(train_store, tmp_path):
-    recipe = _trained(train_store, tmp_path, steps=2)
+    recipe = _trained(train_store, tmp_path, steps=2, checkpoint_every=1)
     folder = tmp_path / "checkpoints" / "step_00000002"
     assert recipe.result.checkpoint == str(folder)
-    assert sorted(p.name for p in folder.iterdir()) == ["alignment.safetensors", "config.json", "model.safetensors",
-                                                        "state.pt"]
+    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "manifest.json", "model.safetensors",
+                                                        "state.pt", "train"]
     assert json.loads((folder / "config.json").read_text()) == recipe.model.student.config
     assert _equal(load_univla(folder).state_dict(), recipe.model.student.state_dict())
-    assert _equal(load_alignment(folder), recipe.model.align.state_dict())
     state = load_checkpoint(folder)
     assert not any(isinstance(v, torch.Tensor) and v.numel() > 1000 for v in state.values())  # no weights in it
+    manifest = json.loads((folder / "manifest.json").read_text())["files"]
+    assert sorted(manifest) == ["config.json", "model.safetensors", "state.pt", "train/.metadata",
+                                "train/__0_0.distcp"]
+    # --checkpoint-every's checkpoints hold the training state, not the export (the 7B's would be 30 GB each).
+    assert sorted(p.name for p in (tmp_path / "checkpoints" / "step_00000001").iterdir()) == [
+        "config.json", "manifest.json", "state.pt", "train"]
 
 
 def test_init_from_a_saved_tiny_checkpoint(train_store, tmp_path):
@@ -111,25 +115,25 @@ def test_resume_with_other_settings_is_refused(train_store, tmp_path):
         pretrain(tiny_config(train_store, tmp_path, steps=2, resume="latest", distill_weight=0.5))
 
 
-def test_validation_metrics_and_curve(train_store, tmp_path):
-    result = pretrain(tiny_config(train_store, tmp_path, steps=3, val_episodes=1, plot=True, distill_loss="cosine",
+def test_validation_metrics(train_store, tmp_path):
+    result = pretrain(tiny_config(train_store, tmp_path, steps=3, val_episodes=1, distill_loss="cosine",
                                   align_layer=1))
     assert result.validation and result.validation[-1]["step"] == 3
     records = read_metrics(tmp_path / "metrics.jsonl")
     assert [r["split"] for r in records] == ["train"] * 3 + ["val"]
     assert {"loss", "action_ce", "distill", "action_accuracy", "samples_per_s", "lr", "grad_norm"} <= records[0].keys()
-    assert (tmp_path / "loss_curve.png").stat().st_size > 1000
     assert load_checkpoint(result.checkpoint)["split"]["val_episodes"] == [3]
 
 
-def test_cli_pretrain_prints_losses_and_writes_the_curve(train_store, tmp_path):
+def test_cli_pretrain_prints_losses_and_where_it_wrote(train_store, tmp_path):
     out = tmp_path / "run"
     result = CliRunner().invoke(main, ["pretrain", "--cache", str(train_store), "--out", str(out), "--steps", "2",
-                                       "--batch-size", "2", "--no-progress"])
+                                       "--batch-size", "2", "--no-progress", "--no-plot"])
     assert result.exit_code == 0, result.output
-    assert "step 2: loss" in result.output and "distill" in result.output
-    paths = json.loads(result.output.strip().splitlines()[-1])
-    assert paths["loss_curve"].endswith("loss_curve.png") and (out / "loss_curve.png").is_file()
+    assert "step 2: loss" in result.stdout and "distill" in result.stdout
+    paths = json.loads(result.stdout.strip().splitlines()[-1])
+    assert paths == {"checkpoint": str(out / "checkpoints" / "step_00000002"), "metrics": str(out / "metrics.jsonl"),
+                     "loss_curve": None}
 
 
 def test_cli_refuses_a_mismatched_store_in_one_line(train_store, other_dataset, tmp_path):
@@ -161,6 +165,8 @@ def test_config_checks_values():
         PretrainConfig(cache="x", preset="univla-7b", tokenizer="llama2")
     with pytest.raises(ConfigError, match="--actions latent reads each frame's four codes from --action-column"):
         PretrainConfig(cache="x", actions="latent")
+    with pytest.raises(ConfigError, match="--shard-size is the hsdp shard group"):
+        PretrainConfig(cache="x", strategy="fsdp", shard_size=2)
     assert PretrainConfig(cache="x", action_column="codes").action_mode == "latent"
     assert PretrainConfig(cache="x").action_mode == "bins"
     assert PretrainConfig(cache="x", optim_preset="paper").optim.lr == 5e-7
