@@ -8,9 +8,9 @@ from pathlib import Path
 import torch
 
 from featcache.errors import TeacherError, WeightsMismatchError
+from featcache.teachers.fit import fit_problems
 from featcache.teachers.lam.config import LAMConfig
 from featcache.teachers.lam.model import LatentActionModel
-from featcache.teachers.fit import fit_problems
 
 __all__ = ["DROPPED_PREFIXES", "PREFIX", "load_lam", "read_checkpoint"]
 
