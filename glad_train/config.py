@@ -19,7 +19,7 @@ import click
 
 from glad_train.errors import ConfigError
 
-__all__ = ["OPTIM_PRESETS", "RESUME_CHECKED_FIELDS", "RESUME_SAFE_FIELDS", "OptimPreset", "PretrainConfig",
+__all__ = ["IMAGE_AUG_DEFAULT", "OPTIM_PRESETS", "RESUME_CHECKED_FIELDS", "RESUME_SAFE_FIELDS", "OptimPreset", "PretrainConfig",
            "click_options", "optim_preset"]
 
 Preset = Literal["tiny", "univla-7b"]
@@ -30,6 +30,10 @@ ActionMode = Literal["latent", "bins"]
 Precision = Literal["auto", "bf16", "fp32"]
 Strategy = Literal["ddp", "fsdp", "hsdp"]
 ReportTo = Literal["jsonl", "tensorboard"]
+ImageAug = Literal["none", "univla"]
+
+# --image-aug's default by --preset: UniVLA trains the 7B with its augmentation; the toy student trains without.
+IMAGE_AUG_DEFAULT: dict[str, str] = {"tiny": "none", "univla-7b": "univla"}
 
 
 @dataclass(frozen=True)
@@ -103,6 +107,12 @@ class PretrainConfig:
     # data
     val_episodes: float = _option(0.0, "Validation split: the last N episodes, or a fraction (< 1) of them.",
                                   "--val-episodes", metavar="N|FRACTION")
+    image_aug: ImageAug | None = _option(None, "Training images: univla: UniVLA's augmentation (a random square crop "
+                                         "of 90 % of the area, resized back, then colour jitter), the cached target "
+                                         "resampled to the same crop; none: as they are. Default: univla for "
+                                         "univla-7b, none for tiny.", "--image-aug")
+    eval_crop: bool = _option(False, "Validate on the centre 90 % of each image (as UniVLA evaluates), the target "
+                              "cropped to match.", "--eval-crop")
     num_workers: int = _option(0, "DataLoader workers (spawned).", "--num-workers")
     verify_checksums: bool = _option(True, "Check each store shard's sha256 against its record on first read.",
                                      "--verify-checksums/--no-verify-checksums")
@@ -150,6 +160,9 @@ class PretrainConfig:
     extra: dict[str, Any] = field(default_factory=dict, compare=False)  # free-form notes, saved with the run
 
     def __post_init__(self) -> None:
+        if self.image_aug is None and self.preset in IMAGE_AUG_DEFAULT:
+            # Resolved here, so that a checkpoint's config names the augmentation its run trained with.
+            object.__setattr__(self, "image_aug", IMAGE_AUG_DEFAULT[self.preset])
         hints = _hints(type(self))
         for f in fields(self):
             choices = _choices(hints[f.name])
@@ -218,11 +231,12 @@ class PretrainConfig:
 
 # Fields a resumed run may change: how long, where and how it reports and checks, how it is spread over processes
 # (strategy, world size and activation checkpointing change the order of floating-point sums, not what is
-# computed), and --init-from (a resumed run's weights are its checkpoint's); not what it computes.
+# computed), --init-from (a resumed run's weights are its checkpoint's) and --eval-crop (the validation view, not
+# what training computes); not what it computes (--image-aug among them).
 RESUME_SAFE_FIELDS = frozenset(
     {"steps", "resume", "out", "overwrite", "num_workers", "checkpoint_every", "keep_checkpoints", "eval_every",
      "log_every", "report_to", "progress", "plot", "device", "verify_checksums", "stop_after", "strategy",
-     "shard_size", "activation_checkpointing", "init_from", "extra"}
+     "shard_size", "activation_checkpointing", "init_from", "eval_crop", "extra"}
 )
 # Fields a resumed run may change as long as what they stand for stays: --root may move (the store checks the
 # dataset's content fingerprint wherever it is, and the split must be the checkpoint's), --tokenizer may move (its

@@ -17,6 +17,7 @@ from torch.utils.data import Dataset
 
 from featcache.store import FeatureStore, open_store
 from glad_train.data.actions import ActionTokens
+from glad_train.data.augment import UniVLAAugment, crop_targets
 from glad_train.data.tokens import UniVLATokenizer, sample_ids
 from glad_train.data.transforms import StudentView
 from glad_train.errors import ConfigError, DataMismatchError
@@ -74,12 +75,25 @@ class GladDataset(Dataset):
     (``IGNORE_INDEX`` but on the action tokens and ``</s>``), int64; ``target`` [Np, D] float16 (the store's row of
     the same global frame index and camera); ``index`` and ``episode``. With ``with_targets=False`` items carry no
     ``target``: the training loop reads a batch's targets itself (``TargetReader``), by ``index``.
+
+    With ``augment`` (UniVLA's training augmentation), items are addressed ``(epoch, i)`` (``EpochBatchSampler``'s
+    ``with_epoch``; a bare ``i`` is epoch 0): the student's 224x224 image is augmented with the draw of
+    ``(seed, epoch, global frame index)`` and the item carries ``box`` [4] float64, the region it shows (top, left,
+    height, width in fractions). With ``eval_crop``, the image is its centre 90 % (``eval_crop_box``) and ``box`` that
+    box. A ``target`` read here is cropped to ``box`` (``crop_targets`` over ``grid``); ``TargetReader``'s are cropped
+    by the training loop, on its device.
     """
 
     def __init__(self, spec: PairedSpec, frames: np.ndarray, tokenizer: UniVLATokenizer, actions: ActionTokens,
-                 with_targets: bool = True) -> None:
+                 with_targets: bool = True, augment: UniVLAAugment | None = None, eval_crop: bool = False,
+                 grid: tuple[int, int] | None = None) -> None:
+        if augment is not None and eval_crop:
+            raise ValueError("an item is either augmented (training) or centre-cropped (validation), not both")
+        if with_targets and (augment is not None or eval_crop) and grid is None:
+            raise ValueError("cropping the targets read with the items needs the teacher grid")
         self.spec = spec
         self.with_targets = with_targets
+        self.augment, self.eval_crop, self.grid = augment, eval_crop, grid
         self.frames = np.asarray(frames, dtype=np.int64)
         self.tokenizer = tokenizer
         self.actions = actions
@@ -111,7 +125,8 @@ class GladDataset(Dataset):
             self._prompts[task] = self.tokenizer.prompt_ids(task)
         return self._prompts[task]
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def __getitem__(self, i: int | tuple[int, int]) -> dict[str, Any]:
+        epoch, i = i if isinstance(i, tuple) else (0, i)
         index = int(self.frames[i])
         row = self.lerobot[index]
         if int(row["index"]) != index:
@@ -125,6 +140,17 @@ class GladDataset(Dataset):
             "index": index,
             "episode": int(row["episode_index"]),
         }
+        box = None
+        if self.augment is not None:
+            item["pixels"], box = self.augment(item["pixels"], epoch, index)
+        elif self.eval_crop:
+            item["pixels"], box = UniVLAAugment(0).eval_view(item["pixels"])  # no draw: the seed is unused
+        if box is not None:
+            item["box"] = torch.tensor(box, dtype=torch.float64)
         if self.with_targets:
-            item["target"] = torch.from_numpy(self.store.targets(self.spec.camera, [index])[0])
+            target = torch.from_numpy(self.store.targets(self.spec.camera, [index])[0])
+            if box is not None:
+                assert self.grid is not None  # checked in __init__
+                target = crop_targets(target, self.grid, box)
+            item["target"] = target
         return item

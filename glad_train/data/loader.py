@@ -28,8 +28,9 @@ class EpochBatchSampler(Sampler[list[int]]):
     """
 
     def __init__(self, num_items: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1,
-                 shuffle: bool = True, drop_last: bool = True) -> None:
+                 shuffle: bool = True, drop_last: bool = True, with_epoch: bool = False) -> None:
         self.num_items, self.batch_size, self.seed = num_items, batch_size, seed
+        self.with_epoch = with_epoch  # yield (epoch, position) pairs: items that depend on the epoch (augmentation)
         self.rank, self.world_size, self.shuffle, self.drop_last = rank, world_size, shuffle, drop_last
         self.epoch = self.start = 0
         if len(self) == 0:
@@ -57,7 +58,7 @@ class EpochBatchSampler(Sampler[list[int]]):
             batch = mine[b * self.batch_size : (b + 1) * self.batch_size]
             if not batch:  # without drop_last the later ranks hold one item fewer and may run out a batch early
                 return
-            yield batch
+            yield [(self.epoch, i) for i in batch] if self.with_epoch else batch
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,8 @@ class Collate:
         }
         if "target" in items[0]:
             batch["targets"] = torch.stack([it["target"] for it in items])
+        if "box" in items[0]:
+            batch["boxes"] = torch.stack([it["box"] for it in items])
         return batch
 
 

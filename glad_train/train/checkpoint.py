@@ -39,7 +39,7 @@ from torch.distributed.checkpoint.state_dict import (
 )
 
 from featcache.store.records import checksum_file, fsync_path
-from glad_train.config import RESUME_CHECKED_FIELDS, RESUME_SAFE_FIELDS, PretrainConfig
+from glad_train.config import IMAGE_AUG_DEFAULT, RESUME_CHECKED_FIELDS, RESUME_SAFE_FIELDS, PretrainConfig
 from glad_train.errors import CheckpointError
 from glad_train.model import GladModel, save_univla_state
 from glad_train.model.univla import write_univla_config
@@ -227,6 +227,8 @@ def check_resumable(saved: dict[str, Any], config: PretrainConfig, world_size: i
     this run's episodes and frames.
     """
     was, wanted = saved["config"], config.to_dict()
+    if was.get("image_aug") is None:  # a checkpoint from before --image-aug trained with its preset's default
+        was = was | {"image_aug": IMAGE_AUG_DEFAULT.get(was.get("preset", "tiny"))}
     differences = [f"{k}: checkpoint {was.get(k)!r}, now {wanted[k]!r}" for k in wanted
                    if k not in RESUME_SAFE_FIELDS | RESUME_CHECKED_FIELDS and was.get(k) != wanted[k]]
     batch_then, batch_now = was["batch_size"] * saved["world_size"], config.batch_size * world_size

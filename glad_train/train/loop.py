@@ -30,8 +30,10 @@ from glad_train.data import (
     PairedSpec,
     StudentView,
     TargetReader,
+    UniVLAAugment,
     action_bounds,
     check_rows_written,
+    crop_targets,
     frames_of,
     load_tokenizer,
     make_loader,
@@ -157,16 +159,19 @@ class PretrainRecipe:
         check_rows_written(paired, val_frames)
         collate = Collate(self.tokenizer.pad_id)
         pin = self.env.device.type == "cuda"
+        augment = UniVLAAugment(cfg.seed) if cfg.image_aug == "univla" else None
         self.sampler = EpochBatchSampler(len(train_frames), cfg.batch_size, cfg.seed, self.env.rank,
-                                         self.env.world_size)
-        self.train_data = GladDataset(spec, train_frames, self.tokenizer, self.actions, with_targets=False)
+                                         self.env.world_size, with_epoch=augment is not None)
+        self.train_data = GladDataset(spec, train_frames, self.tokenizer, self.actions, with_targets=False,
+                                      augment=augment)
         self.read_targets = TargetReader(paired.cache, paired.camera, cfg.verify_checksums, pin)
         self.loader = make_loader(self.train_data, self.sampler, collate, cfg.num_workers, pin)
         self.val_loader = None
         if len(val_frames):
             val_sampler = EpochBatchSampler(len(val_frames), cfg.batch_size, cfg.seed, self.env.rank,
                                             self.env.world_size, shuffle=False, drop_last=False)
-            val_data = GladDataset(spec, val_frames, self.tokenizer, self.actions, with_targets=False)
+            val_data = GladDataset(spec, val_frames, self.tokenizer, self.actions, with_targets=False,
+                                   eval_crop=cfg.eval_crop)
             self.val_loader = make_loader(val_data, val_sampler, collate, 0, pin)
         self.split = {"train_episodes": train_eps, "val_episodes": val_eps,
                       "train_frames": len(train_frames), "val_frames": len(val_frames)}
@@ -237,7 +242,10 @@ class PretrainRecipe:
 
     def _on_device(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         batch = self.read_targets(batch)
-        return {k: batch[k].to(self.env.device, non_blocking=True) for k in _BATCH_KEYS}
+        moved = {k: batch[k].to(self.env.device, non_blocking=True) for k in _BATCH_KEYS}
+        if "boxes" in batch:  # an augmented or centre-cropped image: its target resampled to the region it shows
+            moved["targets"] = crop_targets(moved["targets"], self.paired.grid, batch["boxes"])
+        return moved
 
     def train(self) -> PretrainResult:
         cfg, env = self.config, self.env
