@@ -7,7 +7,6 @@ import logging
 import sys
 import time
 from dataclasses import asdict, dataclass, field
-from datetime import UTC, datetime
 from importlib.metadata import version
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,6 +31,7 @@ from featcache.store import (
     prepare_store,
     swap_in,
 )
+from featcache.store.writer import now
 
 if TYPE_CHECKING:
     from featcache.teachers.registry import TeacherSpec
@@ -83,7 +83,7 @@ def wanted_provenance(info: DatasetInfo, teacher: TeacherSpec, layout: StoreLayo
         dataset=DatasetState.from_dict(info.provenance()),
         layout=layout,
         software={name: version(pkg) for name, pkg in _SOFTWARE.items()} | {"featcache": __version__},
-        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
+        created_at=now(),
     )
 
 

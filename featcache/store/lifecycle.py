@@ -153,10 +153,11 @@ def prepare_store(
                 f"store {path} was made with other settings ({'; '.join(differences)}); "
                 "replace it with --overwrite (featcache extract) or --rebuild (featcache run), or choose another --out"
             )
+        # A replacement being resumed was checked by _resumable_rebuild already.
+        _check_dataset(existing, wanted, fingerprint_of, "recompute the store with --overwrite (featcache extract) or "
+                       "--rebuild (featcache run)")  # fmt: skip
     if existing is None:
         return PreparedStore(create_store(target, wanted, *frame_indices), target, path)
-    _check_dataset(existing, wanted, fingerprint_of, "recompute the store with --overwrite (featcache extract) or "
-                   "--rebuild (featcache run)")  # fmt: skip
     clean_leftovers(target)
     writer = StoreWriter(target)
     prepared = PreparedStore(writer, target, path)
