@@ -38,3 +38,15 @@ def tiny_teacher():
     from featcache.teachers.registry import resolve_teacher
 
     return resolve_teacher("vggt-tiny", random_init=True, seed=1, grid=(4, 4))
+
+
+@pytest.fixture(autouse=True)
+def _scheduling_unchanged(request):
+    """Fail a test that leaves this process in another CPU scheduling policy (real-time policies set by a video
+    encoder starve the machine: featcache.sample restores them)."""
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    yield
+    after = os.sched_getscheduler(0), os.sched_getparam(0)
+    if after != before:
+        os.sched_setscheduler(0, before[0], before[1])
+        pytest.fail(f"{request.node.nodeid} changed this process's CPU scheduling from {before} to {after}")

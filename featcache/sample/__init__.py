@@ -10,6 +10,7 @@ from featcache.sample.dataset import (
     DEFAULT_LENGTHS,
     CameraStorage,
     append_sample_episodes,
+    scheduling_kept,
     write_sample_dataset,
 )
 from featcache.sample.scenes import ACTION_NAMES, STATE_NAMES
@@ -21,5 +22,6 @@ __all__ = [
     "STATE_NAMES",
     "CameraStorage",
     "append_sample_episodes",
+    "scheduling_kept",
     "write_sample_dataset",
 ]

@@ -39,6 +39,7 @@ __all__ = [
     "DEFAULT_REPO_ID",
     "CameraStorage",
     "append_sample_episodes",
+    "scheduling_kept",
     "write_sample_dataset",
 ]
 
@@ -73,7 +74,7 @@ def _episode_frames(
 
 
 @contextmanager
-def _scheduling_kept() -> Iterator[None]:
+def scheduling_kept() -> Iterator[None]:
     """Put back this thread's CPU scheduling after encoding: run as root, SVT-AV1 (lerobot's default AV1 encoder)
     leaves the thread that encodes in real-time scheduling (SCHED_FIFO, priority 99), which processes and threads
     started from it inherit, starving everything else on the machine."""
@@ -91,7 +92,7 @@ def _record_episodes(dataset: LeRobotDataset, lengths: Sequence[int], seed: int)
     height, width, _ = dataset.meta.features[camera_keys[0]]["shape"]
     background = background_frame((height, width))
     first_episode = dataset.meta.total_episodes
-    with _scheduling_kept():
+    with scheduling_kept():
         _add_episodes(dataset, lengths, seed, first_episode, camera_keys, background)
 
 

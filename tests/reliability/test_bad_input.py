@@ -15,6 +15,7 @@ import pytest
 from click.testing import CliRunner
 
 from featcache.cli import main
+from featcache.sample import scheduling_kept
 from featcache.store import open_store
 from tests.reliability.conftest import (
     FRAMES_PER_SHARD,
@@ -51,7 +52,7 @@ def reencode(path: Path, keep: int | None = None, size: tuple[int, int] | None =
     frames = frames[:keep] if keep is not None else frames
     if size is not None:
         frames = [cv2.resize(frame, (size[1], size[0])) for frame in frames]
-    with av.open(str(path), "w") as container:
+    with scheduling_kept(), av.open(str(path), "w") as container:
         stream = container.add_stream("libsvtav1", rate=fps)
         stream.height, stream.width = frames[0].shape[:2]
         stream.pix_fmt = "yuv420p"
