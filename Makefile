@@ -19,11 +19,13 @@ demo: $(STAMP)
 	$(VENV)/bin/featcache sample-dataset $(DEMO)/dataset --episodes 4 --image-camera
 	$(VENV)/bin/featcache extract --root $(DEMO)/dataset --teacher vggt-tiny --random-init \
 	  --out $(DEMO)/store.zarr --summary $(DEMO)/extract-summary.json
+	$(VENV)/bin/featcache extract --root $(DEMO)/dataset --teacher univla-lam-tiny --random-init --lam-window 3 \
+	  --out $(DEMO)/store.zarr
 	$(VENV)/bin/featcache inspect $(DEMO)/store.zarr --png $(DEMO)/preview.png
 	$(VENV)/bin/featcache verify $(DEMO)/store.zarr --recompute 4
 	FEATCACHE_SAMPLE_DIR=$(abspath $(DEMO)) $(VENV)/bin/featcache run pipelines/sample.toml
 	$(VENV)/bin/glad-train pretrain --cache $(DEMO)/store.zarr --out $(DEMO)/train --steps 30 --batch-size 4 \
-	  --val-episodes 1 --no-progress
+	  --val-episodes 1 --no-progress --actions latent
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
@@ -38,6 +40,7 @@ bench: $(STAMP)
 	$(PY) bench/storage.py
 	$(PY) bench/cache_saving.py
 	$(PY) bench/augment_alignment.py
+	$(PY) bench/lam_speed.py
 	$(PY) bench/gpu_aggregator.py --optional
 
 clean:

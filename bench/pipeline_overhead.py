@@ -117,7 +117,7 @@ def main() -> None:
             n = min(args.batch_size, frames - i)
             pool_patch_tokens(torch.zeros(n, 37 * 37, spec_1b.feature_dim), 37, 37, (16, 16)).numpy().astype(np.float16)
     rows = np.zeros((args.frames_per_shard, 256, spec_1b.feature_dim), dtype=np.float16)
-    layout = StoreLayout(cameras=(CAMERA,), num_frames=frames, num_patches=256, feature_dim=spec_1b.feature_dim,
+    layout = StoreLayout(cameras=(CAMERA,), num_frames=frames, row_shape=(256, spec_1b.feature_dim),
                          frames_per_shard=args.frames_per_shard)
     write_path = BENCH_DIR / "stores" / "pipeline-write.zarr"
     shutil.rmtree(write_path, ignore_errors=True)

@@ -62,7 +62,7 @@ def main() -> None:
             for compressor in COMPRESSORS if r % 2 == 0 else COMPRESSORS[::-1]:
                 path = BENCH_DIR / "stores" / f"storage-{compressor}.zarr"
                 shutil.rmtree(path, ignore_errors=True)
-                layout = StoreLayout(cameras=(CAMERA,), num_frames=n, num_patches=256, feature_dim=values.shape[-1],
+                layout = StoreLayout(cameras=(CAMERA,), num_frames=n, row_shape=(256, values.shape[-1]),
                                      compressor=compressor)
                 writer = create_store(path, wanted_provenance(info, tspec, layout), *info.frame_indices())
                 began = time.perf_counter()

@@ -101,7 +101,7 @@ def make_store(root: Path, path: Path) -> None:
 
     info = open_source(SourceSpec(root=str(root))).info
     spec = resolve_teacher("vggt-1b", random_init=True, grid=(16, 16))
-    layout = StoreLayout(cameras=(CAMERA,), num_frames=info.num_frames, num_patches=NP, feature_dim=D)
+    layout = StoreLayout(cameras=(CAMERA,), num_frames=info.num_frames, row_shape=(NP, D))
     shutil.rmtree(path, ignore_errors=True)
     writer = create_store(path, wanted_provenance(info, spec, layout), *info.frame_indices())
     rng = np.random.default_rng(0)

@@ -15,6 +15,7 @@ from featcache.errors import FeatcacheError
 from featcache.logs import configure_logging
 from featcache.options import ExtractOptions, SourceOptions, TeacherOptions, click_options, parse_grid
 
+
 def _reported(command: Callable[..., Any]) -> Callable[..., Any]:
     """Library errors become one-line messages and their exit codes (``--debug`` shows the traceback)."""
 
@@ -60,7 +61,8 @@ def extract(**params: Any) -> None:
 
     Example: featcache extract --dataset libero --teacher-weights VGGT-1B/model.safetensors --out libero.zarr
     """
-    from featcache.runner import ExtractFailed, extract as run_extract
+    from featcache.runner import ExtractFailed
+    from featcache.runner import extract as run_extract
 
     options = ExtractOptions.from_params(params)
     source, teacher = SourceOptions.from_params(params).resolve(), TeacherOptions.from_params(params).resolve()
@@ -83,39 +85,63 @@ def datasets() -> None:
             click.echo(f"{'':10s} {preset.description}")
 
 
+def _arrays_of(store: str, array: str | None) -> list[str]:
+    """``array``, or every array the store holds."""
+    from featcache.store import open_store
+    from featcache.store.reader import read_provenance
+
+    held = sorted(read_provenance(Path(store))[1])
+    if array and array not in held:
+        open_store(store, array=array)  # raises, naming the arrays it holds
+    return [array] if array else held
+
+
+_ARRAY_OPTION = click.option("--array", type=click.Choice(["features", "latent_actions"]),
+                             help="One array of the store (default: every array it holds).")  # fmt: skip
+
+
 @main.command()
 @click.argument("store", type=click.Path())
+@_ARRAY_OPTION
 @click.option("--png", type=click.Path(dir_okay=False), help="Draw a few frames beside their features' PCA.")
 @click.option("--frames", default=4, show_default=True, type=click.IntRange(min=1), help="Frames in the --png picture.")
 @click.option("--camera", help="Camera for --png (default: the first).")
 @_reported
-def inspect(store: str, png: str | None, frames: int, camera: str | None) -> None:
-    """Provenance, completeness and sizes of a store."""
+def inspect(store: str, array: str | None, png: str | None, frames: int, camera: str | None) -> None:
+    """Provenance, completeness and sizes of each array of a store."""
     from featcache.store import open_store
 
-    opened = open_store(store)
-    click.echo(json.dumps({"provenance": opened.provenance.to_dict(), "status": opened.summary()}, indent=2))
+    opened = {name: open_store(store, array=name) for name in _arrays_of(store, array)}
+    described = {name: {"provenance": s.provenance.to_dict(), "status": s.summary()} for name, s in opened.items()}
+    click.echo(json.dumps({"arrays": described}, indent=2))
     if png:
         from featcache.preview import render_preview
 
-        click.echo(f"wrote {render_preview(opened, png, frames=frames, camera=camera)}")
+        features = opened.get("features") or open_store(store, array="features")
+        click.echo(f"wrote {render_preview(features, png, frames=frames, camera=camera)}")
 
 
 @main.command()
 @click.argument("store", type=click.Path())
+@_ARRAY_OPTION
 @click.option("--recompute", default=0, show_default=True, help="Re-run the teacher on K random frames and compare.")
 @click.option("--seed", default=0, show_default=True, help="Seed choosing the --recompute frames.")
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--root", type=click.Path(file_okay=False), help="The dataset's folder for --recompute, if it moved.")
 @_reported
-def verify(store: str, recompute: int, seed: int, device: str, root: str | None) -> None:
-    """Check every shard: recorded complete, bytes matching the checksum, no NaN/Inf."""
+def verify(store: str, array: str | None, recompute: int, seed: int, device: str, root: str | None) -> None:
+    """Check every shard of each array: recorded complete, bytes matching the checksum, rows valid (no NaN/Inf)."""
     from featcache.verify import verify_store
 
-    report = verify_store(store, recompute=recompute, seed=seed, device=device, root=root)
-    click.echo(json.dumps(report.to_dict(), indent=2))
-    if not report.ok:
-        raise click.ClickException(f"store {store} failed verification: {report.problems[0]}")
+    reports = [
+        verify_store(store, recompute=recompute, seed=seed, device=device, root=root, array=name)
+        for name in _arrays_of(store, array)
+    ]
+    ok = all(report.ok for report in reports)
+    click.echo(json.dumps({"ok": ok, "arrays": {r.array: r.to_dict() for r in reports}}, indent=2))
+    if not ok:
+        failed = next(report for report in reports if not report.ok)
+        raise click.ClickException(f"store {store} failed verification: {failed.problems[0]}")
 
 
 @main.command("sample-dataset")

@@ -17,7 +17,7 @@ from featcache.sources.base import FrameSource, segments
 if TYPE_CHECKING:
     from featcache.teachers.base import Teacher
 
-__all__ = ["frame_windows", "teacher_targets"]
+__all__ = ["frame_windows", "refuse_non_finite", "teacher_targets"]
 
 
 def frame_windows(source: FrameSource, camera: str, start: int, stop: int, window: int) -> np.ndarray:
@@ -57,12 +57,15 @@ def teacher_targets(
         half = encoded.to(torch.float16)
         finite.append(torch.isfinite(half).flatten(1).all(1).cpu().numpy())
         computed.append(half.cpu().numpy())
-    features = np.concatenate(computed)
+    refuse_non_finite(finite, frames, f"teacher output for camera {camera} is not finite (NaN/Inf, or beyond float16's "
+                      "range)")  # fmt: skip
+    return np.concatenate(computed)
+
+
+def refuse_non_finite(finite: list[np.ndarray], frames: np.ndarray, what: str) -> None:
+    """Raise ``NonFiniteTargetsError`` naming the frames (``frames``: each row's global index) whose flag in the
+    concatenated ``finite`` is False: a shard with any such row stores nothing."""
     bad = ~np.concatenate(finite)
     if bad.any():
         rows = np.asarray(frames)[bad].tolist()
-        raise NonFiniteTargetsError(
-            f"teacher output for camera {camera} is not finite (NaN/Inf, or beyond float16's range) "
-            f"at frames {rows[:8]}{' …' if len(rows) > 8 else ''}; nothing of it was stored"
-        )
-    return features
+        raise NonFiniteTargetsError(f"{what} at frames {rows[:8]}{' …' if len(rows) > 8 else ''}; nothing of it was stored")

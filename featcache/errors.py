@@ -14,6 +14,7 @@ __all__ = [
     "StoreError",
     "StoreMismatchError",
     "MissingRowsError",
+    "MissingArrayError",
 ]
 
 
@@ -70,3 +71,7 @@ class MissingRowsError(StoreError, KeyError):
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0]) if self.args else ""
+
+
+class MissingArrayError(StoreError):
+    """A store holds no array of the kind asked for (say, latent actions never extracted into it)."""

@@ -87,11 +87,20 @@ class SourceOptions(_Options):
 
 @dataclass(frozen=True)
 class TeacherOptions(_Options):
-    name: str = _option("vggt-1b", "Teacher preset.", "--teacher", "teacher")
-    config: str | None = _option(None, "A VGGT config JSON (any size).", "--teacher-config", "teacher", path=True)
+    name: str = _option(
+        "vggt-1b",
+        "Teacher preset: a VGGT (vggt-1b, vggt-tiny: features), or univla-lam (UniVLA's latent action model: four "
+        "codes per frame). Each fills its own array of the store.",
+        "--teacher", "teacher",
+    )  # fmt: skip
+    config: str | None = _option(None, "A config JSON of the teacher's kind (any size).", "--teacher-config", "teacher",
+                                 path=True)  # fmt: skip
     weights: str | None = _option(
-        None, "Checkpoint: local .safetensors/.pt, or a hub id (facebook/VGGT-1B).", "--teacher-weights", "teacher"
-    )
+        None,
+        "Checkpoint: local .safetensors/.pt or a hub id (facebook/VGGT-1B); for univla-lam, lam-stage-2.ckpt or "
+        "qwbu/univla-latent-action-model.",
+        "--teacher-weights", "teacher",
+    )  # fmt: skip
     random_init: bool = _option(False, "Random weights (demos only; recorded as not a real teacher).", "--random-init",
                                 "teacher", is_flag=True)  # fmt: skip
     seed: int = _option(0, "Seed of --random-init.", "--seed", "teacher")
@@ -107,6 +116,12 @@ class TeacherOptions(_Options):
     )  # fmt: skip
     compile: bool = _option(False, "torch.compile the teacher's blocks (faster after a slow first batch).",
                             "--compile", "teacher", is_flag=True)  # fmt: skip
+    lam_window: int | None = _option(
+        None,
+        "univla-lam: frame t is paired with frame t + window - 1 (the episode's last, near its end). Default 10, "
+        "UniVLA's pretraining window; it uses 3 for low-frequency datasets, 15 for high-frequency ones.",
+        "--lam-window", "teacher",
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "grid", parse_grid(self.grid))
@@ -116,7 +131,7 @@ class TeacherOptions(_Options):
 
         return resolve_teacher(
             self.name, self.config, self.weights, self.random_init, self.seed, self.layer, self.grid, self.window,
-            self.precision, self.compile,
+            self.precision, self.compile, self.lam_window,
         )  # fmt: skip
 
 

@@ -1,5 +1,6 @@
-"""``featcache verify``: every shard recorded, its bytes matching the record, its values finite outside quarantined
-episodes; optionally a few random frames recomputed with the teacher and compared."""
+"""``featcache verify``: every shard of an array recorded, its bytes matching the record, its rows valid (features
+finite, codes written) outside quarantined episodes; optionally a few random frames recomputed with the teacher and
+compared."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from typing import Any
 import numpy as np
 
 from featcache.errors import DatasetChangedError, StoreError
-from featcache.store import FeatureStore, ShardRecord, open_store
+from featcache.store import FeatureStore, ShardRecord, StoreLayout, open_store
+from featcache.store.layout import FEATURES
 
 __all__ = ["VerifyReport", "verify_store"]
 
@@ -22,6 +24,7 @@ RECOMPUTE_TOLERANCE = 1e-2
 @dataclass
 class VerifyReport:
     store: str
+    array: str = FEATURES
     shards_checked: int = 0
     problems: list[str] = field(default_factory=list)
     recomputed: int = 0
@@ -46,11 +49,12 @@ def verify_store(
     device: str = "cpu",
     shards: Mapping[str, Iterable[int]] | None = None,
     root: str | None = None,
+    array: str = FEATURES,
 ) -> VerifyReport:
-    """Check a store; ``shards`` limits the checks (and the recomputed frames) to some shards, say those not yet
-    verified. ``root``: the dataset's folder for ``recompute``, where it moved since the store was made."""
-    store = open_store(path)
-    report = VerifyReport(store=str(path))
+    """Check one array of a store; ``shards`` limits the checks (and the recomputed frames) to some shards, say those
+    not yet verified. ``root``: the dataset's folder for ``recompute``, where it moved since the store was made."""
+    store = open_store(path, array=array)
+    report = VerifyReport(store=str(path), array=array)
     layout = store.layout
     episode_of_row = store.episode_index()
     left_out = {(q.camera, q.episode) for q in store.quarantine}
@@ -71,10 +75,12 @@ def verify_store(
             start, stop = record.start, record.stop
             quarantined = {q["episode"] for q in record.quarantined} | {e for c, e in left_out if c == camera}
             expected = ~np.isin(episode_of_row[start:stop], list(quarantined))
-            bad = ~np.isfinite(rows).all(axis=(1, 2)) & expected
+            bad = _invalid_rows(rows, layout) & expected
             if bad.any():
+                what = "NaN/Inf" if layout.array == FEATURES else "unwritten codes"
                 report.problems.append(
-                    f"camera {camera}: shard {shard} holds NaN/Inf at frames {(start + np.flatnonzero(bad)).tolist()[:8]}"
+                    f"camera {camera}: shard {shard} of {layout.array} holds {what} at frames "
+                    f"{(start + np.flatnonzero(bad)).tolist()[:8]}"
                 )
                 continue
             report.passed.append(record)
@@ -83,14 +89,29 @@ def verify_store(
     return report
 
 
+def _invalid_rows(rows: np.ndarray, layout: StoreLayout) -> np.ndarray:
+    """Per row: True where any value is not finite (features), or is the fill value no code takes (codes)."""
+    axes = tuple(range(1, rows.ndim))
+    if np.issubdtype(rows.dtype, np.floating):
+        return ~np.isfinite(rows).all(axis=axes)
+    return (rows == layout.fill_value).any(axis=axes)
+
+
+def _difference(fresh: np.ndarray, stored: np.ndarray) -> float:
+    """Features: the largest error relative to the row's largest value. Codes: the fraction that differ."""
+    if not np.issubdtype(stored.dtype, np.floating):
+        return float(np.mean(fresh != stored))
+    fresh, stored = fresh.astype(np.float32), stored.astype(np.float32)
+    return float(np.abs(fresh - stored).max() / max(np.abs(fresh).max(), 1e-6))
+
+
 def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int, device: str, root: str | None) -> None:
     # Imported here: verifying checksums needs neither torch nor the dataset.
-    from featcache.compute import frame_windows, teacher_targets
     from featcache.sources import SourceSpec, open_source
-    from featcache.teachers.registry import TeacherSpec, build_teacher
+    from featcache.teachers.registry import spec_from_provenance
 
     provenance = store.provenance
-    teacher_spec = TeacherSpec.from_provenance(provenance.teacher.to_dict())
+    teacher_spec = spec_from_provenance(provenance.teacher.to_dict())
     dataset = provenance.dataset
     source = open_source(SourceSpec.from_provenance(dataset, root))
     if source.info.fingerprint_of(dataset.num_episodes) != dataset.fingerprint:
@@ -98,7 +119,7 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
             f"dataset {source.root} is not the one store {store.path} was made from (its fingerprint differs); "
             "cannot recompute (give the dataset's folder with --root)"
         )
-    teacher = build_teacher(teacher_spec, device)
+    teacher = teacher_spec.build(device)
     rng = np.random.default_rng(seed)
     quarantined = {(q.camera, q.episode) for q in store.quarantine}
     episode_of_row = store.episode_index()
@@ -108,12 +129,11 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
         camera, frame = record.camera, int(rng.integers(record.start, record.stop))
         if (camera, int(episode_of_row[frame])) in quarantined:
             continue
-        windows = frame_windows(source, camera, frame, frame + 1, teacher_spec.target.window)
-        fresh = teacher_targets(teacher, windows, 1, np.array([frame]), camera)[0].astype(np.float32)
+        inputs = teacher_spec.decode(source, camera, frame, frame + 1)
+        fresh = teacher_spec.compute(teacher, inputs, 1, np.array([frame]), camera)[0]
         # From the verified shard bytes: rows of a store not yet published are checked before readers may see them.
         _, rows = store.recorded_rows(camera, record.shard)
-        stored = rows[frame - record.start].astype(np.float32)
-        error = float(np.abs(fresh - stored).max() / max(np.abs(fresh).max(), 1e-6))
+        error = _difference(fresh, rows[frame - record.start])
         worst = max(worst, error)
         if error > RECOMPUTE_TOLERANCE:
             report.problems.append(f"camera {camera}: frame {frame} differs from a recomputation (relative error {error:.3g})")

@@ -98,7 +98,8 @@ class PretrainConfig:
     align_layer: int | None = _option(None, "Align hidden_states[K] at the image tokens: the output of LLaMA block K "
                                       "(the last block's is after the final norm). Default: the last.",
                                       "--align-layer", metavar="K")
-    actions: ActionMode | None = _option(None, "latent: UniVLA's four <ACT_k> tokens per frame, codes from "
+    actions: ActionMode | None = _option(None, "latent: UniVLA's four <ACT_k> tokens per frame, codes from the "
+                                         "store's latent actions (featcache extract --teacher univla-lam) or from "
                                          "--action-column; bins: OpenVLA's 256 bins of a continuous column. "
                                          "Default: latent with --action-column, bins without.", "--actions")
     action_column: str | None = _option(None, "Dataset column of the actions: four codes 0..15 per frame (latent), "
@@ -192,8 +193,6 @@ class PretrainConfig:
             # A random 7B student is never what GLaD trains, and building one costs minutes: refuse it up front.
             raise ConfigError("--preset univla-7b starts from UniVLA's checkpoint: give --init-from DIR (the released "
                               "qwbu/univla-7b folder) and --tokenizer PATH (LLaMA-2's tokenizer folder)")
-        if self.action_mode == "latent" and self.action_column is None:
-            raise ConfigError("--actions latent reads each frame's four codes from --action-column COLUMN")
         if self.shard_size is not None and (self.strategy != "hsdp" or self.shard_size < 1):
             raise ConfigError(f"--shard-size is the hsdp shard group, 1 or more, got {self.shard_size} with "
                               f"--strategy {self.strategy}")

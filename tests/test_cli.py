@@ -42,9 +42,10 @@ def cli_store(sample_dataset, tmp_path_factory):
 
 
 def test_extract_prints_the_summary(cli_store):
-    printed = json.loads(invoke("inspect", str(cli_store)).output)
-    assert printed["status"]["complete"] is True
-    assert printed["provenance"]["teacher"]["name"] == "vggt-tiny"
+    printed = json.loads(invoke("inspect", str(cli_store)).output)["arrays"]
+    assert list(printed) == ["features"]
+    assert printed["features"]["status"]["complete"] is True
+    assert printed["features"]["provenance"]["teacher"]["name"] == "vggt-tiny"
 
 
 def test_inspect_draws_a_png(cli_store, tmp_path):
@@ -58,7 +59,8 @@ def test_verify_passes_a_good_store_and_recomputes(cli_store):
     result = invoke("verify", str(cli_store), "--recompute", "3")
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)
-    assert report["ok"] and report["recomputed"] == 3 and report["shards_checked"] == 6
+    assert report["ok"] and list(report["arrays"]) == ["features"]
+    assert report["arrays"]["features"]["recomputed"] == 3 and report["arrays"]["features"]["shards_checked"] == 6
 
 
 def test_verify_fails_a_corrupted_store(cli_store, tmp_path):

@@ -80,7 +80,7 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
         source, info = dataset.spec, dataset.info  # pinned to the commit it opened
         if info.num_frames == 0:
             raise BadInputError(f"dataset {info.root} has no frames")
-        existing = open_existing_store(spec.store)
+        existing = open_existing_store(spec.store, teacher.array)
         if existing is not None and not rebuild:
             wanted = wanted_provenance(info, teacher, store_layout(info, teacher, options))
             differences = existing.provenance.identity_differences(wanted)
@@ -123,11 +123,11 @@ def _update(spec: JobSpec, source, teacher, options, info, result: JobResult) ->
     target = _extract(source, teacher, options, info, result)
     if target is None:
         return
-    report = _verify(spec, target, result)
+    report = _verify(spec, target, teacher.array, result)
     damaged = sum(len(shards) for shards in report.damaged.values()) if report else 0
     if damaged and damaged == len(report.problems):
         # Shards whose bytes no longer match their records: forget them, compute them again, verify again.
-        writer = StoreWriter(target)
+        writer = StoreWriter(target, teacher.array)
         for camera, shards in report.damaged.items():
             for shard in shards:
                 writer.invalidate(camera, shard)
@@ -135,28 +135,29 @@ def _update(spec: JobSpec, source, teacher, options, info, result: JobResult) ->
         log.warning("run: recomputing shards whose bytes fail their checksums: %s", report.damaged)
         if _extract(source, teacher, replace(options, overwrite=target != Path(spec.store)), info, result) is None:
             return
-        report = _verify(spec, target, result)
+        report = _verify(spec, target, teacher.array, result)
     if report is not None and not report.ok:
         result.problems = list(report.problems)
         return
-    result.published = asdict(StoreWriter(target).publish())
+    result.published = asdict(StoreWriter(target, teacher.array).publish())
     if target != Path(spec.store):
-        swap_in(target, spec.store)
+        swap_in(target, spec.store, teacher.array)
     log.info("run: published %s: %d frames", Path(spec.store), result.published["num_frames"])
 
 
-def _verify(spec: JobSpec, target: Path, result: JobResult):
-    """Verify every shard of ``target`` without a verification record at the spec's level; record those that pass."""
+def _verify(spec: JobSpec, target: Path, array: str, result: JobResult):
+    """Verify every shard of ``target``'s ``array`` without a verification record at the spec's level; record
+    those that pass."""
     level = spec.verify.level
     if level == "none":
         return None
-    store = open_existing_store(target)
+    store = open_existing_store(target, array)
     todo = unverified_shards(store, level)
     recompute = spec.verify.recompute if level == "recompute" else 0
-    report = verify_store(target, recompute=recompute, device=spec.extract.device, shards=todo)
+    report = verify_store(target, recompute=recompute, device=spec.extract.device, shards=todo, array=array)
     result.verify = report.to_dict()
     if report.ok:
-        writer = StoreWriter(target)
+        writer = StoreWriter(target, array)
         for record in report.passed:
             writer.mark_verified(record, level)
     return report

@@ -6,11 +6,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from featcache.store.layout import StoreLayout
+from featcache.store.layout import FEATURES, StoreLayout
 
 if TYPE_CHECKING:
     from featcache.sources.base import SourceSpec
-    from featcache.teachers.registry import TeacherSpec
+    from featcache.teachers.base import TeacherRecipe
 
 __all__ = ["ExtractJob", "ShardReceipt", "ShardUnit", "plan_units"]
 
@@ -24,11 +24,12 @@ class ShardUnit:
     start: int
     stop: int
     kept: int = 0
+    array: str = FEATURES
 
     @property
     def key(self) -> str:
         """A deterministic dask key: the same work gets the same name across runs."""
-        return f"featcache-shard-{self.camera}-{self.shard:08d}"
+        return f"featcache-{self.array}-{self.camera}-{self.shard:08d}"
 
     @property
     def first_new(self) -> int:
@@ -55,7 +56,7 @@ def plan_units(layout: StoreLayout, written: Mapping[str, Mapping[int, tuple[int
             if covered == (start, stop):
                 continue
             kept = covered[1] - start if covered and covered[0] == start and covered[1] < stop else 0
-            units.append(ShardUnit(camera, shard, start, stop, kept))
+            units.append(ShardUnit(camera, shard, start, stop, kept, layout.array))
     return units
 
 
@@ -65,7 +66,7 @@ class ExtractJob:
 
     source: SourceSpec
     dataset_fingerprint: str
-    teacher: TeacherSpec
+    teacher: TeacherRecipe
     store: str  # where this run writes: the store, or the replacement being built beside it
     batch_size: int = 8
     device: str = "cpu"

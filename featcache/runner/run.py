@@ -34,7 +34,7 @@ from featcache.store import (
 from featcache.store.writer import now
 
 if TYPE_CHECKING:
-    from featcache.teachers.registry import TeacherSpec
+    from featcache.teachers.base import TeacherRecipe
 
 __all__ = ["ExtractOptions", "ExtractSummary", "ExtractFailed", "extract", "wanted_provenance"]
 
@@ -76,7 +76,7 @@ class ExtractFailed(FeatcacheError):
         super().__init__(f"{first}{more}")
 
 
-def wanted_provenance(info: DatasetInfo, teacher: TeacherSpec, layout: StoreLayout) -> Provenance:
+def wanted_provenance(info: DatasetInfo, teacher: TeacherRecipe, layout: StoreLayout) -> Provenance:
     """The provenance a store of ``info`` made by ``teacher`` has; ``published`` stays empty until it is complete."""
     return Provenance(
         teacher=TeacherIdentity.from_dict(teacher.provenance()),
@@ -87,14 +87,16 @@ def wanted_provenance(info: DatasetInfo, teacher: TeacherSpec, layout: StoreLayo
     )
 
 
-def store_layout(info: DatasetInfo, teacher: TeacherSpec, options: ExtractOptions) -> StoreLayout:
+def store_layout(info: DatasetInfo, teacher: TeacherRecipe, options: ExtractOptions) -> StoreLayout:
+    """The layout of the array ``teacher`` fills."""
     return StoreLayout(
         cameras=info.cameras,
         num_frames=info.num_frames,
-        num_patches=teacher.num_patches,
-        feature_dim=teacher.feature_dim,
+        row_shape=teacher.row_shape,
         frames_per_shard=options.frames_per_shard,
+        dtype=teacher.dtype,
         compressor=options.compressor,
+        array=teacher.array,
     )
 
 
@@ -114,19 +116,12 @@ def _executor(options: ExtractOptions) -> Executor:
     )
 
 
-def _check_grid(teacher: TeacherSpec, info: DatasetInfo) -> None:
-    """Refuse a --grid larger than the teacher's patch grid before any work: pooling would repeat tokens."""
-    from featcache.teachers.vggt.teacher import check_grid, patch_grid
-
-    for camera in info.cameras:
-        check_grid(teacher.target.grid, patch_grid(teacher.config, info.frame_shapes[camera]))
-
-
 def extract(
-    source: SourceSpec, teacher: TeacherSpec, options: ExtractOptions, dataset_info: DatasetInfo | None = None
+    source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions, dataset_info: DatasetInfo | None = None
 ) -> ExtractSummary:
-    """Compute every shard not yet in the store at ``options.out``; a rerun skips finished shards. Holds the store's
-    lock throughout (``LockHeldError`` where another process writes it). ``dataset_info``: the source's metadata,
+    """Compute every shard of ``teacher``'s array (VGGT's ``features``, or the LAM's ``latent_actions``) not yet in
+    the store at ``options.out``; a rerun skips finished shards, and the store's other array is left as it is. Holds
+    the store's lock throughout (``LockHeldError`` where another process writes it). ``dataset_info``: the source's metadata,
     where the caller has already opened ``source`` (pinned to its commit)."""
     began = time.perf_counter()
     executor = _executor(options)
@@ -138,7 +133,7 @@ def extract(
     info = dataset_info
     if info.num_frames == 0:
         raise BadInputError(f"dataset {info.root} has no frames")
-    _check_grid(teacher, info)
+    teacher.check_frames(info.frame_shapes)
     layout = store_layout(info, teacher, options)
     summary = ExtractSummary(store=str(options.out), frames_total=layout.num_frames * len(layout.cameras))
     with StoreLock(options.out):
@@ -216,7 +211,7 @@ def _finish(prepared: PreparedStore, summary: ExtractSummary, publish: bool) -> 
         writer.publish()
         summary.published = True
         if prepared.replacing:
-            swap_in(prepared.path, prepared.final)
+            swap_in(prepared.path, prepared.final, writer.array)
             summary.written_to = str(prepared.final)
     summary.complete = writer.store.layout_complete()
 

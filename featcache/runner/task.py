@@ -1,4 +1,5 @@
-"""One task, run in a worker process (or in-process): decode a shard's frames, run the teacher, write the shard."""
+"""One task, run in a worker process (or in-process): decode a shard's frames, run the teacher, write the shard of
+the teacher's array."""
 
 from __future__ import annotations
 
@@ -11,13 +12,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from featcache.compute import frame_windows, teacher_targets
 from featcache.errors import SourceError
 from featcache.runner.plan import ExtractJob, ShardReceipt, ShardUnit
 from featcache.sources.base import SourceSpec, segments
 from featcache.sources.lerobot import LeRobotSource, open_source
 from featcache.store.writer import StoreWriter
-from featcache.teachers.registry import TeacherSpec, load_teacher
+from featcache.teachers.base import TeacherRecipe
+from featcache.teachers.registry import load_teacher
 
 __all__ = ["compute_shard", "gpu_of_worker", "run_unit"]
 
@@ -41,7 +42,7 @@ def _source(spec: SourceSpec, dataset_fingerprint: str) -> LeRobotSource:
         return _open_source(spec, dataset_fingerprint)
 
 
-def _teacher(spec: TeacherSpec, device: str):
+def _teacher(spec: TeacherRecipe, device: str):
     with _LOADING:
         return load_teacher(spec, device), _DEVICE_LOCKS.setdefault(device, threading.Lock())
 
@@ -67,32 +68,32 @@ def _device(requested: str) -> str:
 
 def _decode_segments(
     job: ExtractJob, source: LeRobotSource, unit: ShardUnit
-) -> tuple[list[tuple[int, np.ndarray]], list[dict[str, Any]]]:
-    """Windows of each episode run in the shard's new rows, as ``(offset in shard, windows)``; with
-    ``skip-episode``, the episodes that cannot be decoded instead, with their errors."""
+) -> tuple[list[tuple[int, int, Any]], list[dict[str, Any]]]:
+    """The teacher's inputs for each episode run in the shard's new rows, as ``(offset in shard, rows, inputs)``;
+    with ``skip-episode``, the episodes that cannot be decoded instead, with their errors."""
     decoded, quarantined = [], []
     for segment in segments(source.info.episodes, unit.first_new, unit.stop):
-        begin = segment.episode.start + segment.first
+        begin, end = segment.episode.start + segment.first, segment.episode.start + segment.stop
         try:
-            windows = frame_windows(source, unit.camera, begin, segment.episode.start + segment.stop, job.teacher.target.window)
+            inputs = job.teacher.decode(source, unit.camera, begin, end)
         except SourceError as err:
             if job.on_error != "skip-episode":
                 raise
             quarantined.append({"episode": segment.episode.index, "error": str(err)})
             continue
-        decoded.append((begin - unit.start, windows))
+        decoded.append((begin - unit.start, end - begin, inputs))
     return decoded, quarantined
 
 
 def compute_shard(job: ExtractJob, unit: ShardUnit, writer: StoreWriter) -> tuple[np.ndarray, list[dict[str, Any]]]:
-    """The shard's rows ``[frames, Np, D]`` in float16 (rows kept from before the store grew copied from the
-    verified shard, rows of quarantined episodes NaN), and the quarantined episodes (kept ones included)."""
+    """The shard's rows ``[frames, *row_shape]`` (rows kept from before the store grew copied from the verified
+    shard, rows of quarantined episodes the fill value), and the quarantined episodes (kept ones included)."""
     if job.torch_threads and torch.get_num_threads() != job.torch_threads:
         torch.set_num_threads(job.torch_threads)
     source = _source(job.source, job.dataset_fingerprint)
     teacher, device_lock = _teacher(job.teacher, _device(job.device))
     layout = writer.layout
-    rows = np.full((unit.stop - unit.start, layout.num_patches, layout.feature_dim), np.nan, dtype=np.float16)
+    rows = np.full((unit.stop - unit.start, *layout.row_shape), layout.fill_value, dtype=layout.dtype)
     quarantined: list[dict[str, Any]] = []
     if unit.kept:
         rows[: unit.kept] = writer.recorded_rows(unit.camera, unit.shard, unit.first_new)
@@ -100,19 +101,19 @@ def compute_shard(job: ExtractJob, unit: ShardUnit, writer: StoreWriter) -> tupl
     decoded, newly_quarantined = _decode_segments(job, source, unit)
     quarantined += newly_quarantined
     if decoded:
-        frames = np.concatenate([np.arange(len(w)) + unit.start + offset for offset, w in decoded])
-        windows = np.concatenate([w for _, w in decoded])
-        targets = teacher_targets(teacher, windows, job.batch_size, frames, unit.camera, device_lock)
+        frames = np.concatenate([np.arange(count) + unit.start + offset for offset, count, _ in decoded])
+        inputs = job.teacher.join([part for _, _, part in decoded])
+        computed = job.teacher.compute(teacher, inputs, job.batch_size, frames, unit.camera, device_lock)
         position = 0
-        for offset, windows in decoded:
-            rows[offset : offset + len(windows)] = targets[position : position + len(windows)]
-            position += len(windows)
+        for offset, count, _ in decoded:
+            rows[offset : offset + count] = computed[position : position + count]
+            position += count
     return rows, quarantined
 
 
 def run_unit(job: ExtractJob, unit: ShardUnit) -> ShardReceipt:
     began = time.perf_counter()
-    writer = StoreWriter(job.store)
+    writer = StoreWriter(job.store, job.teacher.array)
     rows, quarantined = compute_shard(job, unit, writer)
     record = writer.write_shard(unit.camera, unit.shard, rows, quarantined)
     return ShardReceipt(unit.camera, unit.shard, unit.frames, time.perf_counter() - began, record.checksum, quarantined)

@@ -17,6 +17,7 @@ __all__ = [
     "FORMAT_VERSION",
     "PROVENANCE_ATTR",
     "FEATURES",
+    "LATENT_ACTIONS",
     "EPISODE_INDEX",
     "FRAME_INDEX",
     "StoreLayout",
@@ -25,10 +26,14 @@ __all__ = [
 ]
 
 FORMAT_NAME = "glad-featcache"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 PROVENANCE_ATTR = "featcache"
+# The arrays a store may hold, each per camera and each with its own teacher, provenance and records: VGGT's pooled
+# features, and UniVLA's latent-action codes. Version 3 stores may hold both; versions 1 and 2 hold only features.
 FEATURES = "features"
+LATENT_ACTIONS = "latent_actions"
+ARRAYS = (FEATURES, LATENT_ACTIONS)
 EPISODE_INDEX = "episode_index"
 FRAME_INDEX = "frame_index"
 # Version 2 keeps each array's bookkeeping inside the array's own folder, where Zarr never lists, so zarr tools and
@@ -41,15 +46,22 @@ INDEX_CHUNK = 65536
 
 @dataclass(frozen=True)
 class StoreLayout:
+    """One array of a store: ``[num_frames, *row_shape]`` per camera, sharded ``frames_per_shard`` rows a file."""
+
     cameras: tuple[str, ...]
     num_frames: int
-    num_patches: int
-    feature_dim: int
+    row_shape: tuple[int, ...]
     frames_per_shard: int = 64
     dtype: str = "float16"
     compressor: str = "none"
+    array: str = FEATURES
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "row_shape", tuple(int(n) for n in self.row_shape))
+        if self.array not in ARRAYS:
+            raise StoreError(f"unknown store array {self.array!r}; a store holds {', '.join(ARRAYS)}")
+        if not self.row_shape or min(self.row_shape) < 1:
+            raise StoreError(f"row shape {self.row_shape} of {self.array} must be one or more positive sizes")
         if not self.cameras:
             raise StoreError("a store needs at least one camera")
         for camera in self.cameras:
@@ -59,6 +71,28 @@ class StoreLayout:
             raise StoreError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
         if self.compressor not in COMPRESSORS:
             raise StoreError(f"unknown compressor {self.compressor!r}; choose from {', '.join(COMPRESSORS)}")
+
+    @property
+    def num_patches(self) -> int:
+        return self._feature_rows()[0]
+
+    @property
+    def feature_dim(self) -> int:
+        return self._feature_rows()[1]
+
+    def _feature_rows(self) -> tuple[int, int]:
+        if len(self.row_shape) != 2:
+            raise StoreError(f"the {self.array} array's rows are {list(self.row_shape)}, not [patches, channels]")
+        return self.row_shape[0], self.row_shape[1]
+
+    @property
+    def fill_value(self) -> float | int:
+        """What rows never written hold: NaN for features; for codes, a value no code takes."""
+        return float("nan") if self.dtype.startswith("float") else 255
+
+    @property
+    def dimension_names(self) -> tuple[str, ...]:
+        return ("frame", "patch", "channel") if self.array == FEATURES else ("frame", "code")
 
     @property
     def num_shards(self) -> int:
@@ -74,16 +108,20 @@ class StoreLayout:
     def shard_of(self, frame: int) -> int:
         return frame // self.frames_per_shard
 
-    def features_path(self, camera: str) -> str:
-        return f"{camera}/{FEATURES}"
+    def array_path(self, camera: str) -> str:
+        return f"{camera}/{self.array}"
+
+    def chunk_key(self, shard: int) -> str:
+        """A shard's key inside its array (default chunk key encoding, '/' separator)."""
+        return "c/" + "/".join([str(shard)] + ["0"] * len(self.row_shape))
 
     def shard_key(self, camera: str, shard: int) -> str:
-        """The Zarr store key of a features shard (default chunk key encoding, '/' separator)."""
-        return f"{camera}/{FEATURES}/c/{shard}/0/0"
+        """The Zarr store key of a shard file."""
+        return f"{self.array_path(camera)}/{self.chunk_key(shard)}"
 
     def records_dir(self, camera: str, version: int = FORMAT_VERSION) -> str:
         """The folder of a camera's shard completion records."""
-        return f"{RECORDS_DIR_V1}/{camera}" if version == 1 else f"{camera}/{FEATURES}/{RECORDS}"
+        return f"{RECORDS_DIR_V1}/{camera}" if version == 1 else f"{self.array_path(camera)}/{RECORDS}"
 
     def record_path(self, camera: str, shard: int, version: int = FORMAT_VERSION) -> str:
         return f"{self.records_dir(camera, version)}/{shard:08d}.json"
@@ -94,13 +132,16 @@ class StoreLayout:
 
     def verified_path(self, camera: str, shard: int) -> str:
         """Proof that a shard's recorded bytes passed verification (``featcache run`` publishes only those)."""
-        return f"{camera}/{FEATURES}/{VERIFIED}/{shard:08d}.json"
+        return f"{self.array_path(camera)}/{VERIFIED}/{shard:08d}.json"
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self) | {"cameras": list(self.cameras)}
+        return asdict(self) | {"cameras": list(self.cameras), "row_shape": list(self.row_shape)}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> StoreLayout:
+        data = dict(data)
+        if "row_shape" not in data:  # versions 1 and 2 named the two sizes of a features row
+            data["row_shape"] = (data.pop("num_patches"), data.pop("feature_dim"))
         return cls(**(data | {"cameras": tuple(data["cameras"])}))
 
 

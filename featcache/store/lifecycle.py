@@ -17,15 +17,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import zarr
 
-from featcache.errors import DatasetChangedError, StoreError, StoreMismatchError
+from featcache.errors import DatasetChangedError, MissingArrayError, StoreError, StoreMismatchError
 from featcache.options import VERIFY_LEVELS
-from featcache.store.layout import lock_path, rebuild_path
+from featcache.store.layout import FEATURES, PROVENANCE_ATTR, lock_path, rebuild_path
 from featcache.store.lock import StoreLock
-from featcache.store.provenance import Provenance
-from featcache.store.reader import FeatureStore, open_store
+from featcache.store.provenance import Provenance, store_attribute
+from featcache.store.reader import FeatureStore, open_store, read_provenance
 from featcache.store.records import TEMP_SUFFIX, fsync_path
-from featcache.store.writer import PARTIAL_SUFFIX, StoreWriter, build_store, storage_error
+from featcache.store.writer import PARTIAL_SUFFIX, StoreWriter, add_array, build_store, storage_error
 
 __all__ = [
     "PreparedStore",
@@ -46,13 +47,16 @@ def _require_lock(path: Path) -> None:
         raise StoreError(f"store {path}: writers must hold its lock ({lock_path(path)}); take it with StoreLock")
 
 
-def open_existing_store(path: str | Path) -> FeatureStore | None:
-    """The store at ``path``; ``None`` where nothing is there; an error where something else is."""
+def open_existing_store(path: str | Path, array: str = FEATURES) -> FeatureStore | None:
+    """The ``array`` of the store at ``path``; ``None`` where nothing is there, or a store without that array; an
+    error where something else is."""
     path = Path(path)
     if not path.exists():
         return None
     try:
-        return open_store(path)
+        return open_store(path, array=array)
+    except MissingArrayError:
+        return None
     except StoreError as err:
         raise StoreMismatchError(f"{path} exists and is not a featcache store ({err}); choose another --out") from None
 
@@ -68,8 +72,14 @@ def clean_leftovers(path: str | Path) -> int:
     stagings = list(path.parent.glob(f".{path.name}.*{STAGING_SUFFIX}"))
     for staging in stagings:
         shutil.rmtree(staging, ignore_errors=True)
-    if (path / "zarr.json").is_file() and open_existing_store(path).provenance.format_version >= 2:
-        StoreWriter(path).recover()
+    if (path / "zarr.json").is_file():
+        try:
+            _, arrays = read_provenance(path)
+        except StoreError as err:
+            raise StoreMismatchError(f"{path} exists and is not a featcache store ({err}); choose another --out") from None
+        for name, provenance in arrays.items():
+            if provenance.format_version >= 2:
+                StoreWriter(path, name).recover()
     return len(leftovers) + len(stagings)
 
 
@@ -90,7 +100,7 @@ def create_store(
         except OSError as err:
             shutil.rmtree(staging, ignore_errors=True)
             raise storage_error("create store", path, err) from err
-        return StoreWriter(path)
+        return StoreWriter(path, provenance.layout.array)
 
 
 @dataclass
@@ -115,10 +125,31 @@ def _check_dataset(store: FeatureStore, wanted: Provenance, fingerprint_of: Call
         )
 
 
+def _check_other_arrays(path: Path, wanted: Provenance, fingerprint_of: Callable[[int], str], strict: bool) -> None:
+    """A store's arrays are of one dataset: refuse a dataset that is not the same as, or grown from, the one each
+    other array was made from. Not ``strict``: an earlier state of it, still in that array's history, will do."""
+    name = wanted.layout.array
+    _, arrays = read_provenance(path)
+    for other, provenance in arrays.items():
+        recorded = provenance.dataset
+        if other == name:
+            continue
+        if wanted.dataset.num_episodes >= recorded.num_episodes:
+            same = fingerprint_of(recorded.num_episodes) == recorded.fingerprint
+        else:
+            same = not strict and wanted.dataset.version in recorded.history
+        if not same:
+            raise DatasetChangedError(
+                f"dataset {wanted.dataset.root} ({wanted.dataset.num_episodes} episodes) is not the one the {other} "
+                f"array of store {path} was made from ({recorded.num_episodes} episodes, fingerprint "
+                f"{recorded.fingerprint[:19]}…): a store's arrays are of one dataset; choose another --out"
+            )
+
+
 def _resumable_rebuild(target: Path, wanted: Provenance, fingerprint_of: Callable[[int], str]) -> FeatureStore | None:
     """A replacement left by a rebuild that was cut short, if it is one for ``wanted``; anything else there goes."""
     try:
-        staged = open_existing_store(target)
+        staged = open_existing_store(target, wanted.layout.array)
         if staged is not None and not staged.provenance.identity_differences(wanted):
             _check_dataset(staged, wanted, fingerprint_of, "")
             return staged
@@ -135,14 +166,18 @@ def prepare_store(
     fingerprint_of: Callable[[int], str],
     rebuild: bool = False,
 ) -> PreparedStore:
-    """Create, resume or grow the store at ``path`` for ``wanted``; with ``rebuild``, the same for a replacement
-    beside it (resumed if a rebuild was cut short), which ``swap_in`` puts in place once it is complete.
+    """Create, resume or grow the array ``wanted`` describes in the store at ``path`` (adding it to a store that
+    holds only the other array); with ``rebuild``, the same for a replacement beside it (resumed if a rebuild was
+    cut short), which ``swap_in`` puts in place, with the store's other array, once it is complete.
 
-    A store made with other settings is refused naming each field; so is a dataset whose first episodes changed.
+    An array made with other settings is refused naming each field; so is a dataset whose first episodes changed,
+    or one that is not the dataset of the store's other array.
     """
     path = Path(path)
     _require_lock(path)
-    existing = open_existing_store(path)
+    existing = open_existing_store(path, wanted.layout.array)
+    if path.exists():
+        _check_other_arrays(path, wanted, fingerprint_of, strict=rebuild)
     target = rebuild_path(path) if rebuild and existing is not None else path
     if target != path:
         existing = _resumable_rebuild(target, wanted, fingerprint_of)
@@ -156,10 +191,13 @@ def prepare_store(
         # A replacement being resumed was checked by _resumable_rebuild already.
         _check_dataset(existing, wanted, fingerprint_of, "recompute the store with --overwrite (featcache extract) or "
                        "--rebuild (featcache run)")  # fmt: skip
-    if existing is None:
+    if existing is None and not target.exists():
         return PreparedStore(create_store(target, wanted, *frame_indices), target, path)
     clean_leftovers(target)
-    writer = StoreWriter(target)
+    if existing is None:
+        add_array(target, wanted, *frame_indices)
+        return PreparedStore(StoreWriter(target, wanted.layout.array), target, path)
+    writer = StoreWriter(target, wanted.layout.array)
     prepared = PreparedStore(writer, target, path)
     if wanted.dataset.num_episodes > existing.provenance.dataset.num_episodes:
         prepared.grew_from_frames = writer.layout.num_frames
@@ -205,14 +243,43 @@ def _exchange(a: Path, b: Path) -> bool:
     raise storage_error("swap in", b, OSError(code, os.strerror(code)))
 
 
-def swap_in(built: str | Path, path: str | Path) -> None:
-    """Put a complete replacement in place of the store at ``path``, then delete the old store.
+def _link_or_copy(source: str, destination: str) -> None:
+    try:
+        os.link(source, destination)
+    except OSError:  # a filesystem without hard links
+        shutil.copy2(source, destination)
+
+
+def _carry_other_arrays(built: Path, path: Path, array: str) -> None:
+    """Give the replacement of ``array`` every other array of the store at ``path``, as it is now: its files
+    hard-linked (its shard files are never written in place, only replaced by rename), its provenance copied."""
+    _, old = read_provenance(path)
+    root, new = read_provenance(built)
+    carried = {name: provenance for name, provenance in old.items() if name != array}
+    if not carried:
+        return
+    try:
+        for name, provenance in carried.items():
+            for camera in provenance.layout.cameras:
+                destination = built / provenance.layout.array_path(camera)
+                shutil.rmtree(destination, ignore_errors=True)
+                shutil.copytree(path / provenance.layout.array_path(camera), destination, copy_function=_link_or_copy)
+        zarr.open_group(zarr.storage.LocalStore(built), mode="r+").attrs[PROVENANCE_ATTR] = store_attribute(new | carried)
+        fsync_path(built / "zarr.json")
+    except OSError as err:
+        raise storage_error("carry the other arrays into", built, err) from err
+
+
+def swap_in(built: str | Path, path: str | Path, array: str = FEATURES) -> None:
+    """Put a complete replacement of the store's ``array`` in place of the store at ``path`` (with the store's other
+    array carried over unchanged), then delete the old store.
 
     One atomic exchange where the filesystem offers it: a reader opening ``path`` finds the old store or the new one,
     never neither. Elsewhere, two renames, with a moment between them when ``path`` is absent.
     """
     built, path = Path(built), Path(path)
     _require_lock(path)
+    _carry_other_arrays(built, path, array)
     if _exchange(built, path):
         old = built
     else:

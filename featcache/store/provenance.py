@@ -1,7 +1,10 @@
 """A store's provenance, typed: parsed once when a store is opened, compared by one ``identity()``.
 
-The root attribute ``featcache`` holds ``Provenance.to_dict()`` (docs/store-format.md). Version 1 stores are read
-as they are; what version 1 lacked (``store_id``) is ``None``.
+Each array of a store (``features``, ``latent_actions``) has its own ``Provenance``: its teacher, the dataset state
+it was made from, its layout, its publication and quarantine. The root attribute ``featcache`` holds them as
+``{"format", "format_version", "arrays": {name: Provenance.to_dict()}}`` (docs/store-format.md). Version 1 and 2
+stores held one provenance, of their features, as the attribute itself; they are read as they are, and what version
+1 lacked (``store_id``) is ``None``.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from featcache.errors import StoreError
-from featcache.store.layout import FORMAT_NAME, FORMAT_VERSION, READABLE_VERSIONS, StoreLayout
+from featcache.store.layout import ARRAYS, FEATURES, FORMAT_NAME, FORMAT_VERSION, READABLE_VERSIONS, StoreLayout
 
 __all__ = [
     "DatasetState",
@@ -21,6 +24,8 @@ __all__ = [
     "QuarantineEntry",
     "TeacherIdentity",
     "merge_quarantine",
+    "parse_store_attribute",
+    "store_attribute",
 ]
 
 # Fields of ``TeacherIdentity`` and ``StoreLayout`` that decide what every row holds. Where a weights file moved,
@@ -29,7 +34,7 @@ __all__ = [
 _TEACHER_IDENTITY = (
     "name", "config", "weights_sha256", "random_init_seed", "preprocessing", "layer", "grid", "window", "precision",
 )  # fmt: skip
-_LAYOUT_IDENTITY = ("cameras", "num_patches", "feature_dim", "dtype", "frames_per_shard", "compressor")
+_LAYOUT_IDENTITY = ("array", "cameras", "row_shape", "dtype", "frames_per_shard", "compressor")
 
 
 def _plain(value: Any) -> Any:
@@ -41,9 +46,9 @@ def _plain(value: Any) -> Any:
 class TeacherIdentity:
     name: str
     config: dict[str, Any]
-    layer: int
-    grid: tuple[int, int]
-    window: int
+    layer: int | None  # VGGT's aggregator layer; None for the latent action model
+    grid: tuple[int, int] | None  # the pooled patch grid; None for the latent action model
+    window: int  # VGGT: frames per window ending at the target; LAM: the pair (t, t + window - 1)
     preprocessing: str
     weights: str | None = None  # where the weights were loaded from: informative only
     weights_sha256: str | None = None
@@ -58,10 +63,12 @@ class TeacherIdentity:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TeacherIdentity:
         known = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
-        return cls(**(known | {"grid": tuple(data["grid"])}))
+        grid = data.get("grid")
+        return cls(**(known | {"grid": tuple(grid) if grid is not None else None, "layer": data.get("layer")}))
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self) | {"grid": list(self.grid), "real_teacher": self.real_teacher}
+        grid = list(self.grid) if self.grid is not None else None
+        return asdict(self) | {"grid": grid, "real_teacher": self.real_teacher}
 
 
 @dataclass(frozen=True)
@@ -198,3 +205,24 @@ class Provenance:
         """``"field: store has X, asked for Y"`` for each identity field that differs."""
         mine, theirs = self.identity(), wanted.identity()
         return [f"{name}: store has {mine[name]!r}, asked for {theirs[name]!r}" for name in mine if mine[name] != theirs[name]]
+
+
+def parse_store_attribute(data: Any, where: str = "store") -> dict[str, Provenance]:
+    """The provenance of each array of a store, from its root ``featcache`` attribute (any readable version)."""
+    if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
+        raise StoreError(f"{where} is a Zarr store but not a featcache store")
+    if "arrays" not in data:  # versions 1 and 2: the attribute is the features' provenance
+        return {FEATURES: Provenance.from_dict(data, where)}
+    arrays = data["arrays"]
+    if not isinstance(arrays, dict) or not arrays or not set(arrays) <= set(ARRAYS):
+        raise StoreError(f"{where}: its provenance is damaged (arrays {sorted(arrays) if isinstance(arrays, dict) else arrays!r})")
+    return {name: Provenance.from_dict(entry, f"{where} ({name})") for name, entry in arrays.items()}
+
+
+def store_attribute(arrays: dict[str, Provenance]) -> dict[str, Any]:
+    """The root ``featcache`` attribute of a store holding ``arrays``: always the current version."""
+    return {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "arrays": {name: replace(p, format_version=FORMAT_VERSION).to_dict() for name, p in sorted(arrays.items())},
+    }

@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 import zarr
 
-from featcache.errors import MissingRowsError, StoreError
+from featcache.errors import MissingArrayError, MissingRowsError, StoreError
 from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, PROVENANCE_ATTR, StoreLayout
-from featcache.store.provenance import Provenance, Published, QuarantineEntry
+from featcache.store.provenance import Provenance, Published, QuarantineEntry, parse_store_attribute
 from featcache.store.records import ShardRecord, VerifiedRecord, checksum_fd, read_record, read_verified
 from featcache.store.shards import ShardCodec, ShardFile, ShardFiles, direct_layout
 
@@ -41,24 +41,32 @@ def _listed(values: Sequence[int]) -> str:
     return ", ".join(str(v) for v in values[:_MAX_LISTED]) + more
 
 
-def read_provenance(path: Path) -> tuple[zarr.Group, Provenance]:
+def read_provenance(path: Path) -> tuple[zarr.Group, dict[str, Provenance]]:
+    """The store's root group and the provenance of each array it holds."""
     if not (path / "zarr.json").is_file():
         raise StoreError(f"{path} is not a Zarr v3 store (no zarr.json)")
     try:
         root = zarr.open_group(zarr.storage.LocalStore(path, read_only=True), mode="r")
     except Exception as err:  # zarr raises several kinds for a broken hierarchy
         raise StoreError(f"cannot open store {path}: {err}") from err
-    return root, Provenance.from_dict(root.attrs.get(PROVENANCE_ATTR), where=str(path))
+    return root, parse_store_attribute(root.attrs.get(PROVENANCE_ATTR), where=str(path))
 
 
 class FeatureStore:
-    """A read-only view of a feature store. ``targets`` serves only published rows of shards recorded complete,
-    outside quarantined episodes, from shard files checked against their records (unless told not to)."""
+    """A read-only view of one array of a store (``features``, the default, or ``latent_actions``). ``targets``
+    serves only published rows of shards recorded complete, outside quarantined episodes, from shard files checked
+    against their records (unless told not to). Each array is published, grown and quarantined on its own."""
 
-    def __init__(self, path: str | Path, verify_checksums: bool = True) -> None:
+    def __init__(self, path: str | Path, verify_checksums: bool = True, array: str = FEATURES) -> None:
         self.path = Path(path)
         self.verify_checksums = verify_checksums
-        self._root, self.provenance = read_provenance(self.path)
+        self._root, self.arrays = read_provenance(self.path)
+        if array not in self.arrays:
+            raise MissingArrayError(
+                f"store {self.path} holds no {array} array (it holds {', '.join(sorted(self.arrays))})"
+                + ("; extract them with --teacher univla-lam" if array != FEATURES else "")
+            )
+        self.provenance = self.arrays[array]
         self.layout: StoreLayout = self.provenance.layout
         self._arrays: dict[str, zarr.Array] = {}
         self._done: dict[str, set[int]] = {}
@@ -103,8 +111,8 @@ class FeatureStore:
         return self._arrays[key]
 
     def features(self, camera: str) -> zarr.Array:
-        """The raw features array: rows of unfinished shards hold NaN. Prefer ``targets``."""
-        return self._array(camera, FEATURES)
+        """The raw array: rows of unfinished shards hold the fill value (NaN for features). Prefer ``targets``."""
+        return self._array(camera, self.layout.array)
 
     def episode_index(self, camera: str | None = None) -> np.ndarray:
         return self._array(camera or self.cameras[0], EPISODE_INDEX)[:]
@@ -228,7 +236,7 @@ class FeatureStore:
 
     def codec(self, camera: str) -> ShardCodec:
         if camera not in self._codecs:
-            metadata = (self.path / self.layout.features_path(camera) / "zarr.json").read_bytes()
+            metadata = (self.path / self.layout.array_path(camera) / "zarr.json").read_bytes()
             self._codecs[camera] = ShardCodec(metadata, self.layout)
         return self._codecs[camera]
 
@@ -269,10 +277,11 @@ class FeatureStore:
     def targets(
         self, camera: str, indices: Sequence[int] | np.ndarray, out: np.ndarray | None = None
     ) -> np.ndarray:
-        """Teacher targets ``[k, Np, D]`` for global frame ``indices``; raises for any row not served.
+        """Rows ``[k, *row_shape]`` (teacher targets ``[k, Np, D]``, or codes ``[k, 4]``) for global frame
+        ``indices``; raises for any row not served.
 
         Served rows are those of the published state, in shards recorded complete, outside quarantined episodes.
-        ``out``: a C-contiguous ``[k, Np, D]`` array of the store's dtype to fill (a reused or pinned buffer).
+        ``out``: a C-contiguous ``[k, *row_shape]`` array of the array's dtype to fill (a reused or pinned buffer).
         """
         self._camera(camera)
         rows = np.asarray(indices, dtype=np.int64).reshape(-1)
@@ -297,7 +306,7 @@ class FeatureStore:
         for shard in shards.tolist():
             self._shard(camera, shard)  # opened (and verified) first: its record may name quarantined episodes
         self._refuse_quarantined(camera, rows)
-        shape = (len(rows), self.layout.num_patches, self.layout.feature_dim)
+        shape = (len(rows), *self.layout.row_shape)
         if out is None:
             out = np.empty(shape, dtype=self.layout.dtype)
         elif out.shape != shape or out.dtype != np.dtype(self.layout.dtype) or not out.flags.c_contiguous:
@@ -340,6 +349,7 @@ class FeatureStore:
         provenance = self.provenance.to_dict()
         return {
             "path": str(self.path),
+            "array": self.layout.array,
             "complete": self.is_complete,
             "published": provenance["published"],
             "quarantine": provenance["quarantine"],
@@ -356,10 +366,14 @@ class FeatureStore:
 
     def __repr__(self) -> str:
         done = self.completeness()
-        return f"FeatureStore({str(self.path)!r}, frames={self.num_frames}, shards {done.shards_done}/{done.shards_total})"
+        return (
+            f"FeatureStore({str(self.path)!r}, array={self.layout.array}, frames={self.num_frames}, "
+            f"shards {done.shards_done}/{done.shards_total})"
+        )
 
 
-def open_store(path: str | Path, verify_checksums: bool = True) -> FeatureStore:
-    """Open a feature store for reading. Each shard file is checked against its record's sha256 once, when first
-    read (``verify_checksums=False`` skips that, for trusted storage; docs/store-format.md gives its cost)."""
-    return FeatureStore(path, verify_checksums=verify_checksums)
+def open_store(path: str | Path, verify_checksums: bool = True, array: str = FEATURES) -> FeatureStore:
+    """Open one array of a store for reading (``features``, or ``latent_actions``). Each shard file is checked
+    against its record's sha256 once, when first read (``verify_checksums=False`` skips that, for trusted storage;
+    docs/store-format.md gives its cost)."""
+    return FeatureStore(path, verify_checksums=verify_checksums, array=array)

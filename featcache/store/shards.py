@@ -24,7 +24,7 @@ from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec
 from zarr.core.buffer import default_buffer_prototype
 
 from featcache.errors import StoreError
-from featcache.store.layout import FEATURES, StoreLayout
+from featcache.store.layout import StoreLayout
 
 __all__ = ["ShardCodec", "ShardFile", "direct_layout"]
 
@@ -46,7 +46,7 @@ def direct_layout(array: zarr.Array, layout: StoreLayout) -> bool:
         return False
     sharding = codecs[0]
     return (
-        tuple(sharding.chunk_shape) == (1, layout.num_patches, layout.feature_dim)
+        tuple(sharding.chunk_shape) == (1, *layout.row_shape)
         and len(sharding.codecs) == 1
         and isinstance(sharding.codecs[0], BytesCodec)
         and _name(sharding.codecs[0].endian) == "little"
@@ -57,7 +57,7 @@ def direct_layout(array: zarr.Array, layout: StoreLayout) -> bool:
 
 
 class ShardCodec:
-    """Zarr's own encoding of one shard of a features array, in memory: the writer hashes a shard's bytes before
+    """Zarr's own encoding of one shard of an array, in memory: the writer hashes a shard's bytes before
     they replace anything, and a reader decodes exactly the bytes it verified."""
 
     def __init__(self, array_metadata: bytes, layout: StoreLayout) -> None:
@@ -65,13 +65,14 @@ class ShardCodec:
         self._metadata = array_metadata
 
     def _array(self, contents: dict) -> zarr.Array:
-        contents[f"{FEATURES}/{_METADATA}"] = default_buffer_prototype().buffer.from_bytes(self._metadata)
+        name = self.layout.array
+        contents[f"{name}/{_METADATA}"] = default_buffer_prototype().buffer.from_bytes(self._metadata)
         store = zarr.storage.MemoryStore(contents)
         # A shard of quarantined rows only is all fill value; it must still exist to be checksummed and served.
-        return zarr.open_array(store, path=FEATURES, mode="r+", config={"write_empty_chunks": True})
+        return zarr.open_array(store, path=name, mode="r+", config={"write_empty_chunks": True})
 
     def _key(self, shard: int) -> str:
-        return f"{FEATURES}/c/{shard}/0/0"
+        return f"{self.layout.array}/{self.layout.chunk_key(shard)}"
 
     def encode(self, shard: int, rows: np.ndarray) -> bytes:
         contents: dict = {}

@@ -21,8 +21,15 @@ import zarr.codecs
 
 from featcache.errors import StoreError
 from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, INDEX_CHUNK, PROVENANCE_ATTR, StoreLayout
-from featcache.store.provenance import DatasetState, Provenance, Published, QuarantineEntry, merge_quarantine
-from featcache.store.reader import FeatureStore
+from featcache.store.provenance import (
+    DatasetState,
+    Provenance,
+    Published,
+    QuarantineEntry,
+    merge_quarantine,
+    store_attribute,
+)
+from featcache.store.reader import FeatureStore, read_provenance
 from featcache.store.records import (
     TEMP_SUFFIX,
     ShardRecord,
@@ -32,7 +39,7 @@ from featcache.store.records import (
     write_json_atomic,
 )
 
-__all__ = ["StoreWriter", "PARTIAL_SUFFIX", "build_store", "now"]
+__all__ = ["StoreWriter", "PARTIAL_SUFFIX", "add_array", "build_store", "now"]
 
 PARTIAL_SUFFIX = ".partial"
 
@@ -57,32 +64,67 @@ def _local(path: Path) -> zarr.storage.LocalStore:
     return zarr.storage.LocalStore(path)
 
 
-def build_store(path: Path, provenance: Provenance, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
-    """Lay out a new store's arrays at ``path`` (a fresh folder), its provenance last: a folder without it is not a
-    store. ``featcache.store.lifecycle.create_store`` builds beside the final name and renames."""
-    layout = provenance.layout
+def _lay_out(root: zarr.Group, layout: StoreLayout, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
+    """Create ``layout``'s array for each camera (replacing one a killed writer left without provenance), and the
+    cameras' frame index arrays where they are missing or shorter: other arrays' rows keep theirs."""
     if len(episode_index) != layout.num_frames or len(frame_index) != len(episode_index):
         raise StoreError("episode_index and frame_index must have one entry per frame")
-    root = zarr.open_group(_local(path), mode="w", zarr_format=3)
     for camera in layout.cameras:
-        group = root.create_group(camera)
+        group = root.require_group(camera)
         group.create_array(
-            FEATURES,
-            shape=(layout.num_frames, layout.num_patches, layout.feature_dim),
-            chunks=(1, layout.num_patches, layout.feature_dim),
-            shards=(layout.frames_per_shard, layout.num_patches, layout.feature_dim),
+            layout.array,
+            shape=(layout.num_frames, *layout.row_shape),
+            chunks=(1, *layout.row_shape),
+            shards=(layout.frames_per_shard, *layout.row_shape),
             dtype=layout.dtype,
-            fill_value=np.nan,
+            fill_value=layout.fill_value,
             compressors=_compressors(layout.compressor),
-            dimension_names=("frame", "patch", "channel"),
+            dimension_names=layout.dimension_names,
+            overwrite=True,
         )
-        for name, values in ((EPISODE_INDEX, episode_index), (FRAME_INDEX, frame_index)):
-            array = group.create_array(
-                name, shape=(layout.num_frames,), chunks=(INDEX_CHUNK,), dtype="int64", fill_value=-1,
-                dimension_names=("frame",),
-            )  # fmt: skip
-            array[:] = values
-    root.attrs[PROVENANCE_ATTR] = replace(provenance, store_id=uuid.uuid4().hex).to_dict()
+        _extend_index(group, episode_index, frame_index)
+
+
+def _extend_index(group: zarr.Group, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
+    """The camera's ``episode_index`` and ``frame_index`` at least as long as these; entries there stay (a store's
+    arrays are of one dataset, checked by fingerprint, so those entries are the same)."""
+    new = len(episode_index)
+    for name, values in ((EPISODE_INDEX, episode_index), (FRAME_INDEX, frame_index)):
+        if name not in group:
+            group.create_array(
+                name, shape=(new,), chunks=(INDEX_CHUNK,), dtype="int64", fill_value=-1, dimension_names=("frame",)
+            )[:] = values
+            continue
+        array = group[name]
+        old = array.shape[0]
+        if new > old:
+            array.resize((new,))
+            array[old:new] = values[old:new]
+
+
+def build_store(path: Path, provenance: Provenance, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
+    """Lay out a new store holding one array at ``path`` (a fresh folder), its provenance last: a folder without it
+    is not a store. ``featcache.store.lifecycle.create_store`` builds beside the final name and renames."""
+    root = zarr.open_group(_local(path), mode="w", zarr_format=3)
+    _lay_out(root, provenance.layout, episode_index, frame_index)
+    root.attrs[PROVENANCE_ATTR] = store_attribute({provenance.layout.array: replace(provenance, store_id=uuid.uuid4().hex)})
+
+
+def add_array(path: Path, provenance: Provenance, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
+    """Add ``provenance``'s array to an existing store (under its lock), its provenance last: the arrays already
+    there are not touched; an add cut short leaves an array no provenance names, laid out afresh by the next."""
+    name = provenance.layout.array
+    _, arrays = read_provenance(path)
+    if name in arrays:
+        raise StoreError(f"store {path} already holds a {name} array")
+    try:
+        root = zarr.open_group(_local(path), mode="r+")
+        _lay_out(root, provenance.layout, episode_index, frame_index)
+        arrays[name] = replace(provenance, store_id=uuid.uuid4().hex)
+        root.attrs[PROVENANCE_ATTR] = store_attribute(arrays)
+        fsync_path(path / "zarr.json")
+    except OSError as err:
+        raise storage_error(f"add the {name} array to", path, err) from err
 
 
 def _replace_into_place(temp: Path, path: Path) -> None:
@@ -97,10 +139,13 @@ class StoreWriter:
     holding the store's lock (``featcache.store.lifecycle``).
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, array: str = FEATURES) -> None:
         self.path = Path(path)
-        self.store = FeatureStore(self.path, verify_checksums=True)
-        if self.store.provenance.format_version != Provenance.__dataclass_fields__["format_version"].default:
+        self.array = array
+        self.store = FeatureStore(self.path, verify_checksums=True, array=array)
+        # Version 2 differs from 3 only in its root attribute, which the first change rewrites; version 1 kept
+        # its records elsewhere.
+        if self.store.provenance.format_version < 2:
             raise StoreError(
                 f"store {self.path} has format version {self.store.provenance.format_version}: readable, but this "
                 "featcache writes only the current version; rebuild it (--overwrite, or featcache run --rebuild)"
@@ -125,12 +170,15 @@ class StoreWriter:
             raise StoreError(f"store {self.path} is not writable: {err.strerror or err}") from err
 
     def _set_provenance(self, provenance: Provenance) -> None:
+        """Replace this array's provenance; every other array's stays as it is on disk."""
+        _, arrays = read_provenance(self.path)
         try:
-            zarr.open_group(_local(self.path), mode="r+").attrs[PROVENANCE_ATTR] = provenance.to_dict()
+            attribute = store_attribute(arrays | {self.array: provenance})
+            zarr.open_group(_local(self.path), mode="r+").attrs[PROVENANCE_ATTR] = attribute
             fsync_path(self.path / "zarr.json")
         except OSError as err:
             raise storage_error("update the provenance of", self.path, err) from err
-        self.store = FeatureStore(self.path, verify_checksums=True)
+        self.store = FeatureStore(self.path, verify_checksums=True, array=self.array)
 
     def recorded_rows(self, camera: str, shard: int, stop: int) -> np.ndarray:
         """Rows of a recorded shard up to global frame ``stop``, from its file checked against its record: what a
@@ -143,16 +191,16 @@ class StoreWriter:
     def write_shard(
         self, camera: str, shard: int, features: np.ndarray, quarantined: list[dict] = ()
     ) -> ShardRecord:
-        """Write a shard's ``[frames, Np, D]`` features, make them durable, then record the shard complete.
+        """Write a shard's rows ``[frames, *row_shape]``, make them durable, then record the shard complete.
 
-        ``quarantined``: ``{"episode", "error"}`` of episodes whose rows here are left unwritten (NaN) on purpose.
+        ``quarantined``: ``{"episode", "error"}`` of episodes whose rows here are left unwritten (fill) on purpose.
         """
         if camera not in self.layout.cameras:
             raise StoreError(f"store {self.path} has no camera {camera!r}")
         start, stop = self.layout.shard_range(shard)
-        expected = (stop - start, self.layout.num_patches, self.layout.feature_dim)
+        expected = (stop - start, *self.layout.row_shape)
         if features.shape != expected:
-            raise StoreError(f"shard {shard} of {camera}: features shape {features.shape}, expected {expected}")
+            raise StoreError(f"shard {shard} of {camera}: {self.array} shape {features.shape}, expected {expected}")
         shard_file = self.path / self.layout.shard_key(camera, shard)
         temp = shard_file.with_name(f"{shard_file.name}.{os.getpid()}-{threading.get_ident()}{PARTIAL_SUFFIX}")
         data = self.store.codec(camera).encode(shard, features)
@@ -206,20 +254,18 @@ class StoreWriter:
         write_json_atomic(self.path / self.layout.verified_path(record.camera, record.shard), verified.to_dict())
 
     def grow(self, provenance: Provenance, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
-        """Extend every array to ``provenance``'s frame count; rows already there stay as they are. What readers
-        are served (``published``) and the quarantine are carried over."""
+        """Extend this array (and the frame indices, where shorter) to ``provenance``'s frame count; rows already
+        there stay as they are, and so does every other array. What readers are served (``published``) and the
+        quarantine are carried over."""
         old, new = self.layout.num_frames, provenance.layout.num_frames
         if new < old:
             raise StoreError(f"store {self.path} cannot shrink from {old} to {new} frames")
         try:
             for camera in self.layout.cameras:
                 group = zarr.open_group(_local(self.path), path=camera, mode="r+")
-                features = group[FEATURES]
-                features.resize((new, *features.shape[1:]))
-                for name, values in ((EPISODE_INDEX, episode_index), (FRAME_INDEX, frame_index)):
-                    array = group[name]
-                    array.resize((new,))
-                    array[old:new] = values[old:new]
+                rows = group[self.array]
+                rows.resize((new, *rows.shape[1:]))
+                _extend_index(group, episode_index, frame_index)
         except OSError as err:
             raise storage_error("grow", self.path, err) from err
         # The layout is announced last: a run killed before this line simply grows the store again.

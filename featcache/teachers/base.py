@@ -1,13 +1,66 @@
-"""What the runner needs of a teacher."""
+"""What the runner needs of a teacher: its recipe (``TeacherRecipe``, picklable, sent with every task) and, for
+VGGT, the loaded model's two steps (``Teacher``)."""
 
 from __future__ import annotations
 
-from typing import Protocol
+from contextlib import AbstractContextManager
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
-__all__ = ["Teacher"]
+__all__ = ["Teacher", "TeacherRecipe", "pinned_provenance"]
+
+
+def pinned_provenance(spec: Any) -> dict[str, Any]:
+    """What pins any teacher's rows: its name, config and weights (by sha256, or a random-init seed)."""
+    return {
+        "name": spec.name,
+        "config": spec.config.to_dict(),
+        "weights": spec.weights,
+        "weights_sha256": spec.weights_sha256,
+        "random_init_seed": spec.random_init_seed,
+        "real_teacher": spec.random_init_seed is None,
+    }
+
+
+class TeacherRecipe(Protocol):
+    """A teacher pinned by its settings and weights (``TeacherSpec``: VGGT features; ``LAMSpec``: latent actions)."""
+
+    array: str  # the store array it fills
+    dtype: str
+    precision: str | None
+
+    @property
+    def row_shape(self) -> tuple[int, ...]: ...
+
+    def for_device(self, device: str) -> TeacherRecipe:
+        """This recipe with its device-dependent settings decided."""
+        ...
+
+    def provenance(self) -> dict[str, Any]: ...
+
+    def check_frames(self, frame_shapes: dict[str, tuple[int, int]]) -> None:
+        """Refuse, before any work, frames this teacher cannot make rows of."""
+        ...
+
+    def decode(self, source: Any, camera: str, start: int, stop: int) -> Any:
+        """What rows ``[start, stop)`` (global frames) are computed from, decoded from ``source``."""
+        ...
+
+    def join(self, parts: list[Any]) -> Any:
+        """``decode``'s outputs for several runs of frames, as one."""
+        ...
+
+    def build(self, device: str) -> Any:
+        """The model, loaded on ``device``."""
+        ...
+
+    def compute(
+        self, model: Any, inputs: Any, batch_size: int, frames: np.ndarray, camera: str, device_lock: AbstractContextManager
+    ) -> np.ndarray:
+        """Rows ``[N, *row_shape]`` of ``dtype``, checked valid; only device work runs under ``device_lock``."""
+        ...
 
 
 class Teacher(Protocol):

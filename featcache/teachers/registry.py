@@ -1,15 +1,29 @@
-"""Teacher presets and the picklable spec from which each worker builds its own teacher."""
+"""Teacher presets and the picklable spec from which each worker builds its own teacher.
+
+Two kinds of teacher fill a store, each its own array: VGGT (``TeacherSpec``: pooled features) and UniVLA's latent
+action model (``LAMSpec``: four codes per frame). The runner sees one interface (``featcache.teachers.base.
+TeacherRecipe``): the rows' shape and dtype, which frames a row needs (``decode``), and the rows of them
+(``compute``).
+"""
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
+import numpy as np
 import torch
 
 from featcache.errors import TeacherError
+from featcache.store.layout import FEATURES
+from featcache.teachers.base import pinned_provenance
+from featcache.teachers import lam
+from featcache.teachers.lam.spec import CUSTOM as LAM_CUSTOM
+from featcache.teachers.lam.spec import DEFAULT_WINDOW as LAM_WINDOW
+from featcache.teachers.lam.spec import LAMSpec
 from featcache.teachers.vggt import (
     PRECISIONS,
     PREPROCESSING,
@@ -24,7 +38,7 @@ from featcache.teachers.vggt import (
 )
 from featcache.teachers.vggt.weights import checkpoint_path
 
-__all__ = ["TeacherSpec", "resolve_teacher", "build_teacher", "load_teacher"]
+__all__ = ["LAMSpec", "TeacherSpec", "build_teacher", "load_teacher", "resolve_teacher", "spec_from_provenance"]
 
 CUSTOM = "vggt-custom"
 
@@ -41,6 +55,44 @@ class TeacherSpec:
     # a store's identity: rows of two precisions differ by up to ~0.5 % (docs/teacher.md).
     precision: str | None = None
     compile: bool = False  # torch.compile each block: the same values, faster after the first batch
+
+    array: ClassVar[str] = FEATURES
+    dtype: ClassVar[str] = "float16"
+
+    @property
+    def row_shape(self) -> tuple[int, int]:
+        return self.num_patches, self.feature_dim
+
+    def check_frames(self, frame_shapes: dict[str, tuple[int, int]]) -> None:
+        """Refuse a --grid larger than a camera's patch grid before any work: pooling would repeat tokens."""
+        from featcache.teachers.vggt.teacher import check_grid, patch_grid
+
+        for shape in frame_shapes.values():
+            check_grid(self.target.grid, patch_grid(self.config, shape))
+
+    def decode(self, source, camera: str, start: int, stop: int) -> np.ndarray:
+        from featcache.compute import frame_windows
+
+        return frame_windows(source, camera, start, stop, self.target.window)
+
+    def join(self, parts: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(parts)
+
+    def build(self, device: str | torch.device = "cpu") -> VGGTTeacher:
+        return build_teacher(self, device)
+
+    def compute(
+        self,
+        teacher: VGGTTeacher,
+        inputs: np.ndarray,
+        batch_size: int,
+        frames: np.ndarray,
+        camera: str,
+        device_lock: AbstractContextManager = nullcontext(),
+    ) -> np.ndarray:
+        from featcache.compute import teacher_targets
+
+        return teacher_targets(teacher, inputs, batch_size, frames, camera, device_lock)
 
     def for_device(self, device: str) -> TeacherSpec:
         """This spec with its precision decided for ``device``."""
@@ -68,13 +120,7 @@ class TeacherSpec:
         )
 
     def provenance(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "config": self.config.to_dict(),
-            "weights": self.weights,
-            "weights_sha256": self.weights_sha256,
-            "random_init_seed": self.random_init_seed,
-            "real_teacher": self.random_init_seed is None,
+        return pinned_provenance(self) | {
             "preprocessing": PREPROCESSING,
             "layer": self.target.layer,
             "grid": list(self.target.grid),
@@ -94,8 +140,21 @@ def resolve_teacher(
     window: int = 1,
     precision: str | None = None,
     compile: bool = False,
-) -> TeacherSpec:
+    lam_window: int | None = None,
+) -> TeacherSpec | LAMSpec:
     """Check the options and pin the weights by checksum, once, before any work is planned."""
+    if name in lam.PRESETS or name == LAM_CUSTOM:
+        vggt_only = {"--layer": layer != -1, "--grid": tuple(grid) != (16, 16), "--window": window != 1,
+                     "--compile": compile, "--precision": precision not in (None, "fp32")}  # fmt: skip
+        given = [flag for flag, used in vggt_only.items() if used]
+        if given:
+            raise TeacherError(
+                f"{', '.join(given)} apply to VGGT teachers; the latent action model pairs frames by --lam-window "
+                "and runs in fp32 (its codes are nearest-codebook choices)"
+            )
+        return _resolve_lam(name, config_path, weights, random_init, seed, LAM_WINDOW if lam_window is None else lam_window)
+    if lam_window is not None:
+        raise TeacherError(f"--lam-window applies to the latent action model (--teacher univla-lam), not {name}")
     if precision is not None and precision not in PRECISIONS:
         raise TeacherError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     return replace(_resolve(name, config_path, weights, random_init, seed, layer, grid, window), precision=precision,
@@ -112,18 +171,50 @@ def _resolve(name, config_path, weights, random_init, seed, layer, grid, window)
     target = TargetSpec(layer=layer, grid=tuple(grid), window=window)
     if not -config.depth <= layer < config.depth:
         raise TeacherError(f"--layer {layer} out of range for a teacher of depth {config.depth}")
-    if random_init:
-        if weights is not None:
-            raise TeacherError("--random-init and --teacher-weights exclude each other")
+    if _random_weights(random_init, weights, "PATH (or a hub id such as facebook/VGGT-1B)"):
         return TeacherSpec(name, config, target, random_init_seed=seed)
-    if weights is None:
-        raise TeacherError("give --teacher-weights PATH (or a hub id such as facebook/VGGT-1B), or --random-init")
     # The checkpoint is pinned by its file: a hub id's model.safetensors is downloaded here, once, into the hub cache.
     # Only its header is read (to refuse a checkpoint that does not fit) and its bytes hashed; the workers load that
     # same cached file, so they never ask the hub, and build_teacher checks they loaded what was hashed here.
     path = checkpoint_path(weights)
     check_weights(path, config)
     return TeacherSpec(name, config, target, weights=str(path), weights_sha256=file_sha256(path))
+
+
+def _random_weights(random_init: bool, weights: str | None, what: str) -> bool:
+    """True for --random-init; refuses both or neither of it and --teacher-weights (``what``: the weights asked for)."""
+    if random_init and weights is not None:
+        raise TeacherError("--random-init and --teacher-weights exclude each other")
+    if not random_init and weights is None:
+        raise TeacherError(f"give --teacher-weights {what}, or --random-init")
+    return random_init
+
+
+def _resolve_lam(name, config_path, weights, random_init, seed, window) -> LAMSpec:
+    if config_path is not None:
+        import json
+
+        try:
+            config, name = lam.LAMConfig.from_dict(json.loads(Path(config_path).read_text())), LAM_CUSTOM
+        except (OSError, ValueError) as err:
+            raise TeacherError(f"cannot read LAM config {config_path}: {err}") from None
+    elif name in lam.PRESETS:
+        config = lam.PRESETS[name]
+    else:
+        raise TeacherError(f"--teacher {LAM_CUSTOM} needs --teacher-config JSON (LAM config fields)")
+    if _random_weights(random_init, weights, "lam-stage-2.ckpt (a local file, or a hub id such as "
+                       "qwbu/univla-latent-action-model)"):  # fmt: skip
+        return LAMSpec(name, config, window, random_init_seed=seed)
+    path = checkpoint_path(weights, lam.HUB_CHECKPOINT_FILE)
+    lam.check_lam_weights(path, config)
+    return LAMSpec(name, config, window, weights=str(path), weights_sha256=file_sha256(path))
+
+
+def spec_from_provenance(data: dict[str, Any]) -> TeacherSpec | LAMSpec:
+    """The spec an array's ``teacher`` provenance was made with, to recompute its rows."""
+    if data["name"] in lam.PRESETS or data["name"] == LAM_CUSTOM:
+        return LAMSpec.from_provenance(data)
+    return TeacherSpec.from_provenance(data)
 
 
 def build_teacher(spec: TeacherSpec, device: str | torch.device = "cpu") -> VGGTTeacher:
@@ -140,6 +231,6 @@ def build_teacher(spec: TeacherSpec, device: str | torch.device = "cpu") -> VGGT
 
 
 @lru_cache(maxsize=2)
-def load_teacher(spec: TeacherSpec, device: str) -> VGGTTeacher:
+def load_teacher(spec: TeacherSpec | LAMSpec, device: str):
     """One teacher per process and device: workers load it on their first task, never receive it."""
-    return build_teacher(spec, device)
+    return spec.build(device)

@@ -7,11 +7,19 @@ from glad_train.data.actions import (
     CodeSource,
     ColumnCodes,
     LatentActions,
+    StoreCodes,
 )
 from glad_train.data.augment import Box, Jitter, UniVLAAugment, crop_targets, eval_crop_box, photometric, resized_crop
 from glad_train.data.dataset import GladDataset, PairedSpec, action_bounds
 from glad_train.data.loader import Collate, EpochBatchSampler, make_loader
-from glad_train.data.pairing import PairedData, check_rows_written, frames_of, open_paired, split_episodes
+from glad_train.data.pairing import (
+    PairedData,
+    check_rows_written,
+    frames_of,
+    open_latent_actions,
+    open_paired,
+    split_episodes,
+)
 from glad_train.data.targets import TargetReader
 from glad_train.data.tokens import (
     ACT_TOKENS,
@@ -36,6 +44,7 @@ __all__ = [
     "CodeSource",
     "Collate",
     "ColumnCodes",
+    "StoreCodes",
     "Crop",
     "EpochBatchSampler",
     "GladDataset",
@@ -55,6 +64,7 @@ __all__ = [
     "frames_of",
     "load_tokenizer",
     "make_loader",
+    "open_latent_actions",
     "open_paired",
     "photometric",
     "prompt_for",

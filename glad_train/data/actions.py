@@ -1,8 +1,8 @@
 """A frame's action tokens: UniVLA's latent actions, or OpenVLA's bins of a continuous action.
 
 ``--actions latent``: four codes 0..15 per frame, each the token ``<ACT_code>``. Where the codes come from is a
-``CodeSource``: a dataset column (``ColumnCodes``, ``--action-column``) is one; the store's latent-action codes
-will be another. ``--actions bins``: each dimension of a continuous column cut into 256 uniform bins between its
+``CodeSource``: the store's ``latent_actions`` array (``StoreCodes``, cached by ``featcache extract --teacher
+univla-lam``), or a dataset column (``ColumnCodes``, ``--action-column``). ``--actions bins``: each dimension of a continuous column cut into 256 uniform bins between its
 1st and 99th percentile, bin ``k`` being token ``bins_start + k`` (the 256 ids before ``<PAD>``).
 
 Both are small frozen dataclasses: DataLoader workers receive them pickled.
@@ -12,14 +12,25 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any, Protocol
 
 import numpy as np
 
+from featcache.store import FeatureStore, open_store
+from featcache.store.layout import LATENT_ACTIONS
 from glad_train.data.tokens import NUM_BINS
 from glad_train.errors import ConfigError
 
-__all__ = ["CODES_PER_FRAME", "ActionTokens", "BinnedActions", "CodeSource", "ColumnCodes", "LatentActions"]
+__all__ = [
+    "CODES_PER_FRAME",
+    "ActionTokens",
+    "BinnedActions",
+    "CodeSource",
+    "ColumnCodes",
+    "LatentActions",
+    "StoreCodes",
+]
 
 CODES_PER_FRAME = 4  # UniVLA's latent action model gives four codes per frame
 
@@ -52,6 +63,25 @@ class ColumnCodes:
 
     def codes(self, index: int, row: Mapping[str, Any]) -> np.ndarray:
         return _column(row, self.column)
+
+
+@lru_cache(maxsize=4)
+def _codes_of(cache: str, verify_checksums: bool) -> FeatureStore:
+    # Once per process: each DataLoader worker opens the store on its first sample, with its own descriptors.
+    return open_store(cache, verify_checksums=verify_checksums, array=LATENT_ACTIONS)
+
+
+@dataclass(frozen=True)
+class StoreCodes:
+    """Codes cached in a store's ``latent_actions`` array: served only as the store serves any row (published,
+    recorded, checksummed, not quarantined)."""
+
+    cache: str
+    camera: str
+    verify_checksums: bool = True
+
+    def codes(self, index: int, row: Mapping[str, Any]) -> np.ndarray:
+        return _codes_of(self.cache, self.verify_checksums).targets(self.camera, [index])[0]
 
 
 @dataclass(frozen=True)

@@ -7,12 +7,20 @@ from pathlib import Path
 
 import numpy as np
 
-from featcache.errors import MissingRowsError
+from featcache.errors import MissingArrayError, MissingRowsError
 from featcache.sources import DatasetInfo, SourceSpec, open_source
 from featcache.store import FeatureStore, open_store
+from featcache.store.layout import LATENT_ACTIONS
 from glad_train.errors import ConfigError, DataMismatchError
 
-__all__ = ["PairedData", "open_paired", "split_episodes", "frames_of", "check_rows_written"]
+__all__ = [
+    "PairedData",
+    "check_rows_written",
+    "frames_of",
+    "open_latent_actions",
+    "open_paired",
+    "split_episodes",
+]
 
 
 @dataclass(frozen=True)
@@ -129,16 +137,51 @@ def frames_of(info: DatasetInfo, episodes: list[int]) -> np.ndarray:
     return np.concatenate(spans).astype(np.int64) if spans else np.zeros(0, dtype=np.int64)
 
 
-def check_rows_written(paired: PairedData, frames: np.ndarray) -> None:
-    """Raise ``MissingRowsError`` now, not mid-run, when a frame's target is not in the store."""
-    store, layout = paired.store, paired.store.layout
+def check_rows_written(paired: PairedData, frames: np.ndarray, store: FeatureStore | None = None) -> None:
+    """Raise ``MissingRowsError`` now, not mid-run, when a frame's row is not in ``store`` (default: the
+    features)."""
+    store = store or paired.store
+    layout = store.layout
     needed = set(np.unique(frames // layout.frames_per_shard).tolist())
     missing = sorted(needed - store.done_shards(paired.camera, refresh=True))
     if missing:
         rows = int(np.isin(frames // layout.frames_per_shard, missing).sum())
+        what = "target" if layout.array != LATENT_ACTIONS else "latent action"
         raise MissingRowsError(
-            f"store {paired.cache}: camera {paired.camera}: {rows} frames of the training data have no target yet "
+            f"store {paired.cache}: camera {paired.camera}: {rows} frames of the training data have no {what} yet "
             f"(shards {', '.join(map(str, missing[:8]))}{' …' if len(missing) > 8 else ''}); finish the extraction "
             "with `featcache extract` (it resumes)"
         )
+
+
+def open_latent_actions(paired: PairedData, verify_checksums: bool = True) -> FeatureStore:
+    """The store's latent-action codes, checked to cover the episodes and camera the features are trained on.
+
+    Raises ``ConfigError`` for a store without them, ``DataMismatchError`` where they were made from another state
+    of the dataset or lack the camera, ``MissingRowsError`` where they are not published yet.
+    """
+    try:
+        codes = open_store(paired.cache, verify_checksums=verify_checksums, array=LATENT_ACTIONS)
+    except MissingArrayError:
+        raise ConfigError(
+            f"store {paired.cache} holds no latent actions: extract them into it with `featcache extract --teacher "
+            f"univla-lam --teacher-weights lam-stage-2.ckpt --out {paired.cache}`, or give --action-column COLUMN"
+        ) from None
+    if codes.published is None:
+        raise MissingRowsError(
+            f"store {paired.cache}: its latent actions have never been completed; finish them with `featcache "
+            "extract --teacher univla-lam` (it resumes)"
+        )
+    if paired.camera not in codes.cameras:
+        raise DataMismatchError(
+            f"store {paired.cache} has latent actions of {', '.join(codes.cameras)}, not of camera {paired.camera!r}"
+        )
+    # The store's arrays are of one dataset (its writer refuses any other): only their extent can differ.
+    episodes = len(paired.info.episodes)
+    if codes.published.num_episodes < episodes:
+        raise DataMismatchError(
+            f"store {paired.cache}: its latent actions cover {codes.published.num_episodes} episodes of the dataset "
+            f"and its features {episodes}; bring them up to date with `featcache extract --teacher univla-lam`"
+        )
+    return codes
 

@@ -30,7 +30,6 @@ from typing import Any
 import numpy as np
 import timm
 import torch
-from PIL import Image
 from safetensors import safe_open
 from safetensors.torch import save_file
 from timm.models.vision_transformer import LayerScale, VisionTransformer
@@ -39,6 +38,7 @@ from transformers import LlamaConfig, LlamaForCausalLM
 from transformers.modeling_outputs import ModelOutput
 from transformers.models.llama.modeling_llama import LlamaRotaryEmbedding
 
+from featcache.images import resize_lanczos
 from glad_train.errors import CheckpointError, ConfigError
 
 __all__ = [
@@ -399,9 +399,7 @@ def save_univla_state(config: Mapping[str, Any], state: Mapping[str, torch.Tenso
 def resize_frame(frame: np.ndarray) -> np.ndarray:
     """One ``[H, W, 3]`` uint8 frame to 224x224 with Pillow's LANCZOS (a=3, antialiased), aspect ratio ignored
     (``resize-naive``); how far that is from UniVLA's TensorFlow resize: see :func:`pixel_values`."""
-    if frame.shape[:2] == (IMAGE_SIZE, IMAGE_SIZE):
-        return frame
-    return np.asarray(Image.fromarray(frame).resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.LANCZOS))
+    return resize_lanczos(frame, IMAGE_SIZE)
 
 
 def _resize(images: torch.Tensor) -> torch.Tensor:

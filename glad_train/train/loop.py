@@ -11,13 +11,14 @@ import shutil
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import torch
 from tqdm import tqdm
 
+from featcache.store import FeatureStore
 from glad_train.config import PretrainConfig
 from glad_train.data import (
     ActionTokens,
@@ -28,6 +29,7 @@ from glad_train.data import (
     GladDataset,
     LatentActions,
     PairedSpec,
+    StoreCodes,
     StudentView,
     TargetReader,
     UniVLAAugment,
@@ -37,6 +39,7 @@ from glad_train.data import (
     frames_of,
     load_tokenizer,
     make_loader,
+    open_latent_actions,
     open_paired,
     split_episodes,
     teacher_crop,
@@ -147,16 +150,20 @@ class PretrainRecipe:
                 f"--grid {rows}x{cols}"
             )
         self.tokenizer = load_tokenizer(cfg.tokenizer)
-        self.actions = self._actions(checkpoint)
+        self.actions, codes = self._actions(checkpoint)
+        if codes is not None:
+            left_out = {q.episode for q in codes.quarantine if q.camera == paired.camera}
+            self.paired = paired = replace(paired, quarantined=paired.quarantined | left_out)
         view = StudentView(teacher_crop(*paired.frame_shape, paired.preprocessing))
         spec = PairedSpec(paired.root, paired.cache, paired.camera, view, cfg.verify_checksums)
         train_eps, val_eps = map(paired.usable, split_episodes(len(paired.info.episodes), cfg.val_episodes))
         if paired.quarantined:
-            log.warning("leaving out quarantined episodes %s (no targets for %s)", sorted(paired.quarantined),
-                        paired.camera)
+            log.warning("leaving out quarantined episodes %s (no targets or latent actions for %s)",
+                        sorted(paired.quarantined), paired.camera)
         train_frames, val_frames = frames_of(paired.info, train_eps), frames_of(paired.info, val_eps)
-        check_rows_written(paired, train_frames)
-        check_rows_written(paired, val_frames)
+        for store in (paired.store, codes) if codes is not None else (paired.store,):
+            check_rows_written(paired, train_frames, store)
+            check_rows_written(paired, val_frames, store)
         collate = Collate(self.tokenizer.pad_id)
         pin = self.env.device.type == "cuda"
         augment = UniVLAAugment(cfg.seed) if cfg.image_aug == "univla" else None
@@ -178,15 +185,22 @@ class PretrainRecipe:
         if checkpoint is not None:
             check_resumable(checkpoint, cfg, self.env.world_size, self.tokenizer.fingerprint, self.split)
 
-    def _actions(self, checkpoint: dict[str, Any] | None) -> ActionTokens:
+    def _actions(self, checkpoint: dict[str, Any] | None) -> tuple[ActionTokens, FeatureStore | None]:
+        """The action tokens, and the store's latent actions where the codes come from there."""
         cfg = self.config
         if cfg.action_mode == "latent":
-            assert cfg.action_column is not None  # PretrainConfig refuses latent actions without a source
-            return LatentActions(ColumnCodes(cfg.action_column), self.tokenizer.act_ids)
+            if cfg.action_column is not None:
+                return LatentActions(ColumnCodes(cfg.action_column), self.tokenizer.act_ids), None
+            codes = open_latent_actions(self.paired, cfg.verify_checksums)
+            teacher = codes.provenance.teacher
+            log.info("latent actions from store %s: %s, window %d%s", cfg.cache, teacher.name, teacher.window,
+                     "" if teacher.real_teacher else " (random weights: not a real latent action model)")
+            source = StoreCodes(self.paired.cache, self.paired.camera, cfg.verify_checksums)
+            return LatentActions(source, self.tokenizer.act_ids), codes
         column = cfg.action_column or "action"
         # A resumed run keeps its bins even if the dataset's statistics moved since (the dataset grew).
         low, high = checkpoint["action_bounds"] if checkpoint is not None else action_bounds(self.paired.root, column)
-        return BinnedActions(column, self.tokenizer.bins_start, tuple(low), tuple(high))
+        return BinnedActions(column, self.tokenizer.bins_start, tuple(low), tuple(high)), None
 
     def _setup_model(self) -> None:
         cfg = self.config

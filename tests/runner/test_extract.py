@@ -55,7 +55,7 @@ def test_every_row_is_the_teacher_on_that_frame_decoded_independently(sample_dat
 
 def test_provenance_records_teacher_dataset_and_layout(reference_store, tiny_teacher):
     provenance = open_store(reference_store).provenance
-    assert provenance.format_version == 2 and len(provenance.store_id) == 32
+    assert provenance.format_version == 3 and len(provenance.store_id) == 32
     assert provenance.teacher.name == "vggt-tiny"
     assert provenance.teacher.real_teacher is False and provenance.teacher.random_init_seed == 1
     assert provenance.teacher.grid == (4, 4) and provenance.teacher.layer == -1

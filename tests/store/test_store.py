@@ -27,7 +27,7 @@ from featcache.store import (
 )
 from featcache.store.layout import PROVENANCE_ATTR, rebuild_path
 
-LAYOUT = StoreLayout(cameras=("cam.top", "cam.wrist"), num_frames=10, num_patches=4, feature_dim=6, frames_per_shard=4)
+LAYOUT = StoreLayout(cameras=("cam.top", "cam.wrist"), num_frames=10, row_shape=(4, 6), frames_per_shard=4)
 
 
 def provenance(layout: StoreLayout = LAYOUT, episodes: int = 1, **teacher) -> Provenance:
@@ -227,10 +227,32 @@ def test_a_store_replaced_under_a_reader_is_refused_not_mixed(writer, tmp_path):
     assert open_store(writer.path).provenance.store_id == other.provenance.store_id
 
 
+def _single_array_attribute(root: zarr.Group, version: int) -> dict:
+    """The root attribute as versions 1 and 2 wrote it: the features' provenance itself, its layout's row sizes
+    named."""
+    features = dict(root.attrs[PROVENANCE_ATTR]["arrays"]["features"]) | {"format_version": version}
+    layout = dict(features["layout"])
+    del layout["array"]
+    layout["num_patches"], layout["feature_dim"] = layout.pop("row_shape")
+    return features | {"layout": layout}
+
+
+def test_format_version_2_stores_are_read_and_become_version_3_when_written(writer):
+    published(writer)
+    root = zarr.open_group(writer.path, mode="r+")
+    root.attrs[PROVENANCE_ATTR] = _single_array_attribute(root, 2)
+    store = open_store(writer.path)
+    assert store.provenance.format_version == 2 and store.targets("cam.wrist", [7])[0, 0, 0] == 7
+    writer_module.StoreWriter(writer.path).publish()
+    attribute = zarr.open_group(writer.path, mode="r").attrs[PROVENANCE_ATTR]
+    assert attribute["format_version"] == 3 and list(attribute["arrays"]) == ["features"]
+    assert open_store(writer.path).targets("cam.wrist", [7])[0, 0, 0] == 7
+
+
 def test_format_version_1_stores_are_read_but_not_written(writer):
     published(writer)
     root = zarr.open_group(writer.path, mode="r+")
-    v1 = dict(root.attrs[PROVENANCE_ATTR]) | {"format_version": 1}
+    v1 = _single_array_attribute(root, 1)
     del v1["store_id"]
     for camera in LAYOUT.cameras:
         for record in (writer.path / LAYOUT.records_dir(camera)).glob("*.json"):
@@ -255,7 +277,7 @@ def test_open_store_refuses_other_folders(tmp_path):
 
 @pytest.mark.parametrize("compressor", ["none", "zstd", "blosc"])
 def test_direct_and_zarr_reads_agree_for_every_codec(tmp_path, compressor):
-    layout = StoreLayout(cameras=("cam.top",), num_frames=10, num_patches=4, feature_dim=6, frames_per_shard=4,
+    layout = StoreLayout(cameras=("cam.top",), num_frames=10, row_shape=(4, 6), frames_per_shard=4,
                          compressor=compressor)  # fmt: skip
     writer = create_store(tmp_path / "s.zarr", provenance(layout), np.zeros(10, np.int64), np.arange(10))
     values = np.random.default_rng(0).standard_normal((10, 4, 6)).astype(np.float16)

@@ -163,8 +163,6 @@ def test_config_checks_values():
         PretrainConfig(cache="x", optim_preset="fast")
     with pytest.raises(ConfigError, match="--preset univla-7b starts from UniVLA's checkpoint: give --init-from"):
         PretrainConfig(cache="x", preset="univla-7b", tokenizer="llama2")
-    with pytest.raises(ConfigError, match="--actions latent reads each frame's four codes from --action-column"):
-        PretrainConfig(cache="x", actions="latent")
     with pytest.raises(ConfigError, match="--shard-size is the hsdp shard group"):
         PretrainConfig(cache="x", strategy="fsdp", shard_size=2)
     assert PretrainConfig(cache="x", action_column="codes").action_mode == "latent"

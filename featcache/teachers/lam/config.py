@@ -61,4 +61,6 @@ class LAMConfig:
 PRESETS: dict[str, LAMConfig] = {
     # UniVLA's released task-centric latent action model (qwbu/univla-latent-action-model, lam-stage-2.ckpt).
     "univla-lam": LAMConfig(),
+    # The reference's small shape (lam_tiny_ref_a): demos and tests, with --random-init.
+    "univla-lam-tiny": LAMConfig(model_dim=64, latent_dim=16, enc_blocks=2, dec_blocks=1, num_heads=4, dino_depth=1),
 }

@@ -22,7 +22,7 @@ from featcache.errors import TeacherError
 from featcache.teachers.dinov2 import DinoV2ViT, imagenet_normalize
 from featcache.teachers.lam.config import LAMConfig
 
-__all__ = ["FRAME_SIZE", "LatentActionModel", "LatentActions", "NUM_CODES"]
+__all__ = ["FRAME_SIZE", "LatentActionModel", "LatentActions", "NUM_CODES", "random_lam"]
 
 NUM_CODES = 4  # latent-action codes per frame pair (UniVLA's ``num_codes``)
 FRAME_SIZE = 224  # UniVLA feeds the model 224x224 frames
@@ -167,6 +167,20 @@ class LatentActionModel(nn.Module):
         self.to_codebook = nn.Linear(config.model_dim, config.latent_dim)
         self.vq_action = VectorQuantizer(config.num_latents, config.latent_dim)
 
+    def frame_patches(self, frames: torch.Tensor) -> torch.Tensor:
+        """``[N, 3, 224, 224]`` RGB in [0, 1] → ``[N, 256, 768]`` DINOv2 patch tokens, one frame at a time: a frame
+        shared by two pairs is encoded once (``featcache.teachers.lam.spec``)."""
+        return self.dino_encoder(imagenet_normalize(frames))
+
+    def encode_pairs(self, patches: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[B, 2, 256, 768]`` patch tokens of frame pairs → (``emb`` ``[B, 4, latent_dim]``, codes ``[B, 4]``)."""
+        batch = patches.shape[0]
+        queries = (self.action_latent_controllable, self.action_latent)
+        tokens = torch.cat([q.expand(batch, 2, -1, -1) for q in queries] + [patches], dim=2)
+        encoded = self.encoder(tokens)
+        emb = self.to_codebook(encoded[:, 1, :NUM_CODES])
+        return emb, self.vq_action(emb)
+
     def vq_encode(self, videos: torch.Tensor) -> LatentActions:
         """``[B, 2, 3, 224, 224]`` RGB in [0, 1] (frame t, then frame t+k) → the pair's latent action.
 
@@ -175,10 +189,22 @@ class LatentActionModel(nn.Module):
         if videos.ndim != 5 or tuple(videos.shape[1:]) != (2, 3, FRAME_SIZE, FRAME_SIZE):
             raise TeacherError(f"expected frame pairs [B, 2, 3, {FRAME_SIZE}, {FRAME_SIZE}], got {list(videos.shape)}")
         batch = videos.shape[0]
-        frames = imagenet_normalize(videos.reshape(batch * 2, 3, FRAME_SIZE, FRAME_SIZE))
-        patches = self.dino_encoder(frames).reshape(batch, 2, -1, DINO_DIM)
-        queries = (self.action_latent_controllable, self.action_latent)
-        tokens = torch.cat([q.expand(batch, 2, -1, -1) for q in queries] + [patches], dim=2)
-        encoded = self.encoder(tokens)
-        emb = self.to_codebook(encoded[:, 1, :NUM_CODES])
-        return LatentActions(patches=patches, emb=emb, indices=self.vq_action(emb))
+        patches = self.frame_patches(videos.reshape(batch * 2, 3, FRAME_SIZE, FRAME_SIZE)).reshape(batch, 2, -1, DINO_DIM)
+        emb, indices = self.encode_pairs(patches)
+        return LatentActions(patches=patches, emb=emb, indices=indices)
+
+
+def random_lam(config: LAMConfig, seed: int) -> LatentActionModel:
+    """A latent action model of random weights (demos and tests: recorded as not a real teacher), the same for a
+    seed in every process; eval mode and frozen like a loaded one."""
+    generator = torch.Generator().manual_seed(seed)
+    model = LatentActionModel(config)
+    with torch.no_grad():
+        for name, parameter in model.named_parameters():
+            if "norm" in name and name.endswith("weight"):
+                parameter.fill_(1.0)
+            elif name == "vq_action.codebook.weight":  # spread like the vectors it quantises
+                parameter.normal_(0.0, 0.05, generator=generator)
+            else:
+                parameter.normal_(0.0, 0.02, generator=generator)
+    return model.eval().requires_grad_(False)

@@ -12,8 +12,9 @@ from featcache.teachers.fit import fit_problems
 from featcache.teachers.lam.config import LAMConfig
 from featcache.teachers.lam.model import LatentActionModel
 
-__all__ = ["DROPPED_PREFIXES", "PREFIX", "load_lam", "read_checkpoint"]
+__all__ = ["DROPPED_PREFIXES", "HUB_CHECKPOINT_FILE", "PREFIX", "check_lam_weights", "load_lam", "read_checkpoint"]
 
+HUB_CHECKPOINT_FILE = "lam-stage-2.ckpt"  # qwbu/univla-latent-action-model
 PREFIX = "lam."  # the Lightning module holds the model as ``self.lam``
 # Checkpoint tensors that labelling does not use: accepted whatever their shapes, and dropped.
 DROPPED_PREFIXES: tuple[str, ...] = (
@@ -53,6 +54,14 @@ def _check_fits(model: LatentActionModel, state: Mapping[str, torch.Tensor], sou
     if problems:
         raise WeightsMismatchError(f"{source} does not fit the LAM config: " + "; ".join(problems))
     return {k[len(PREFIX) :]: v for k, v in kept.items()}
+
+
+def check_lam_weights(path: str | Path, config: LAMConfig) -> None:
+    """Refuse, by tensor name, a checkpoint that does not fit ``config``, before any work is planned (memory-mapped:
+    nothing is loaded)."""
+    with torch.device("meta"):
+        model = LatentActionModel(config)
+    _check_fits(model, read_checkpoint(path), str(path))
 
 
 def load_lam(checkpoint: str | Path | Mapping[str, torch.Tensor], config: LAMConfig) -> LatentActionModel:
