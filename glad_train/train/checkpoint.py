@@ -220,11 +220,12 @@ def load_training_state(path: str | Path, model: nn.Module, optimizer: torch.opt
 
 
 def check_resumable(saved: dict[str, Any], config: PretrainConfig, world_size: int, tokenizer: str,
-                    split: dict[str, Any]) -> None:
+                    split: dict[str, Any], latent_actions: dict[str, Any] | None = None) -> None:
     """Refuse to resume a checkpoint written with settings that change what is computed.
 
     ``saved``: the checkpoint's ``load_checkpoint``; ``tokenizer``: this run's tokenizer fingerprint; ``split``:
-    this run's episodes and frames.
+    this run's episodes and frames; ``latent_actions``: the identity of the store's latent action model, where the
+    codes come from the store.
     """
     was, wanted = saved["config"], config.to_dict()
     if was.get("image_aug") is None:  # a checkpoint from before --image-aug trained with its preset's default
@@ -240,5 +241,10 @@ def check_resumable(saved: dict[str, Any], config: PretrainConfig, world_size: i
                            f"trained with ({was.get('tokenizer') or 'the built-in one'}): its vocabulary differs")
     if saved["split"] != split:
         differences.append(f"episodes: checkpoint {saved['split']}, now {split}")
+    if saved.get("latent_actions") != latent_actions:
+        was_codes, now_codes = saved.get("latent_actions") or {}, latent_actions or {}
+        changed = sorted(k for k in set(was_codes) | set(now_codes) if was_codes.get(k) != now_codes.get(k))
+        differences.append(f"latent actions: the store's were made by another latent action model since the "
+                           f"checkpoint ({', '.join(changed)})")
     if differences:
         raise CheckpointError("cannot resume with other settings than the checkpoint's: " + "; ".join(differences))

@@ -151,6 +151,10 @@ class PretrainRecipe:
             )
         self.tokenizer = load_tokenizer(cfg.tokenizer)
         self.actions, codes = self._actions(checkpoint)
+        # What made the cached codes: a resume refuses codes rebuilt since by another model or window.
+        self.codes_identity = None if codes is None else {
+            name: value for name, value in codes.provenance.identity().items() if name.startswith("teacher.")
+        }
         if codes is not None:
             left_out = {q.episode for q in codes.quarantine if q.camera == paired.camera}
             self.paired = paired = replace(paired, quarantined=paired.quarantined | left_out)
@@ -183,7 +187,8 @@ class PretrainRecipe:
         self.split = {"train_episodes": train_eps, "val_episodes": val_eps,
                       "train_frames": len(train_frames), "val_frames": len(val_frames)}
         if checkpoint is not None:
-            check_resumable(checkpoint, cfg, self.env.world_size, self.tokenizer.fingerprint, self.split)
+            check_resumable(checkpoint, cfg, self.env.world_size, self.tokenizer.fingerprint, self.split,
+                            self.codes_identity)
 
     def _actions(self, checkpoint: dict[str, Any] | None) -> tuple[ActionTokens, FeatureStore | None]:
         """The action tokens, and the store's latent actions where the codes come from there."""
@@ -362,6 +367,7 @@ class PretrainRecipe:
             "tokenizer": self.tokenizer.fingerprint,
             "action_bounds": bounds,
             "split": self.split,
+            "latent_actions": self.codes_identity,
             "scheduler": self.scheduler.state_dict(),
             "state": self.state.to_dict(),
             "rng": capture_rng(),

@@ -257,3 +257,19 @@ def test_a_job_spec_keeps_the_latent_actions_current(both_store, sample_dataset,
     spec.write_text(spec.read_text().replace("lam_window = 3", "lam_window = 4"))
     with pytest.raises(Exception, match="teacher.window: store has 3, asked for 4"):
         run_job(load_job_spec(spec))
+
+
+def test_an_undecodable_episode_is_quarantined_in_the_latent_actions(sample_dataset, lam_config_file, tmp_path):
+    from featcache.errors import MissingRowsError
+    from tests.reliability.test_bad_input import corrupt_images_of_episode
+
+    dataset = Path(shutil.copytree(sample_dataset, tmp_path / "ds"))
+    corrupt_images_of_episode(dataset, episode=2)  # wrist frames 8..14
+    out = tmp_path / "s.zarr"
+    summary = run(dataset, lam(lam_config_file), out, on_error="skip-episode")
+    assert summary.published and [(q["camera"], q["episode"]) for q in summary.quarantined] == [(WRIST, 2)]
+    codes = open_store(out, array="latent_actions")
+    with pytest.raises(MissingRowsError, match="episode 2 is quarantined"):
+        codes.targets(WRIST, [9])
+    assert codes.targets(WRIST, [7, 15]).max() < 16 and codes.targets(TOP, [9]).max() < 16
+    assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0

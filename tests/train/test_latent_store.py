@@ -3,6 +3,7 @@ and a store without them refused with a message that says how to make them."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from click.testing import CliRunner
 from glad_train import pretrain
 from glad_train.cli import main
 from glad_train.errors import ConfigError
-from glad_train.train import read_metrics
+from glad_train.train import load_checkpoint, read_metrics
 from tests.train.conftest import CODES_COLUMN, TOP, WRIST, frame_codes, tiny_config
 
 
@@ -86,3 +87,30 @@ def test_latent_actions_need_no_column():
     assert PretrainConfig(cache="x", actions="latent").action_column is None
     with pytest.raises(ConfigError, match="--steps"):
         PretrainConfig(cache="x", actions="latent", steps=0)
+
+
+def test_a_resume_refuses_codes_rebuilt_by_another_window(train_store, codes_dataset, tmp_path):
+    from glad_train.errors import CheckpointError
+
+    store = Path(shutil.copytree(train_store, tmp_path / "s.zarr"))
+    add_codes(store, codes_dataset, frame_codes)
+    config = dict(root=str(codes_dataset), actions="latent")
+    pretrain(tiny_config(store, tmp_path / "run", steps=1, **config))
+    resumed = pretrain(tiny_config(store, tmp_path / "run", steps=2, resume="latest", **config))
+    assert resumed.history[-1]["step"] == 2
+    attribute = json.loads((store / "zarr.json").read_text())
+    attribute["attributes"]["featcache"]["arrays"]["latent_actions"]["teacher"]["window"] = 5
+    (store / "zarr.json").write_text(json.dumps(attribute))
+    with pytest.raises(CheckpointError, match=r"latent actions: .* \(teacher.window\)"):
+        pretrain(tiny_config(store, tmp_path / "run", steps=3, resume="latest", **config))
+
+
+def test_episodes_quarantined_in_the_codes_are_left_out(train_store, codes_dataset, tmp_path):
+    from featcache.store import QuarantineEntry, StoreLock, StoreWriter
+
+    store = Path(shutil.copytree(train_store, tmp_path / "s.zarr"))
+    add_codes(store, codes_dataset, frame_codes)
+    with StoreLock(store):
+        StoreWriter(store, "latent_actions").add_quarantine([QuarantineEntry(TOP, 1, "test")])
+    result = pretrain(tiny_config(store, tmp_path / "run", steps=1, root=str(codes_dataset), actions="latent"))
+    assert load_checkpoint(result.checkpoint)["split"]["train_episodes"] == [0, 2, 3]
