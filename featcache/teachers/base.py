@@ -4,10 +4,12 @@ VGGT, the loaded model's two steps (``Teacher``)."""
 from __future__ import annotations
 
 from contextlib import AbstractContextManager
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # recipes are resolved and checked without torch
+    import torch
 
 __all__ = ["Teacher", "TeacherRecipe", "pinned_provenance"]
 

@@ -12,31 +12,26 @@ from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
-import torch
 
+from featcache.crop import PREPROCESSING
 from featcache.errors import TeacherError
+from featcache.options import PRECISIONS
 from featcache.store.layout import FEATURES
 from featcache.teachers.base import pinned_provenance
-from featcache.teachers import lam
+from featcache.teachers.checkpoints import checkpoint_path, file_sha256
+from featcache.teachers.lam.config import HUB_CHECKPOINT_FILE as LAM_CHECKPOINT_FILE
+from featcache.teachers.lam.config import PRESETS as LAM_PRESETS
+from featcache.teachers.lam.config import LAMConfig
 from featcache.teachers.lam.spec import CUSTOM as LAM_CUSTOM
 from featcache.teachers.lam.spec import DEFAULT_WINDOW as LAM_WINDOW
 from featcache.teachers.lam.spec import LAMSpec
-from featcache.teachers.vggt import (
-    PRECISIONS,
-    PREPROCESSING,
-    PRESETS,
-    TargetSpec,
-    VGGTConfig,
-    VGGTTeacher,
-    check_weights,
-    file_sha256,
-    load_aggregator,
-    random_aggregator,
-)
-from featcache.teachers.vggt.weights import checkpoint_path
+from featcache.teachers.vggt.config import PRESETS, TargetSpec, VGGTConfig
+
+if TYPE_CHECKING:  # resolving a teacher imports no torch: only building one does
+    from featcache.teachers.vggt.teacher import VGGTTeacher
 
 __all__ = ["LAMSpec", "TeacherSpec", "build_teacher", "load_teacher", "resolve_teacher", "spec_from_provenance"]
 
@@ -78,7 +73,7 @@ class TeacherSpec:
     def join(self, parts: list[np.ndarray]) -> np.ndarray:
         return np.concatenate(parts)
 
-    def build(self, device: str | torch.device = "cpu") -> VGGTTeacher:
+    def build(self, device: str = "cpu") -> VGGTTeacher:
         return build_teacher(self, device)
 
     def compute(
@@ -143,7 +138,7 @@ def resolve_teacher(
     lam_window: int | None = None,
 ) -> TeacherSpec | LAMSpec:
     """Check the options and pin the weights by checksum, once, before any work is planned."""
-    if name in lam.PRESETS or name == LAM_CUSTOM:
+    if name in LAM_PRESETS or name == LAM_CUSTOM:
         vggt_only = {"--layer": layer != -1, "--grid": tuple(grid) != (16, 16), "--window": window != 1,
                      "--compile": compile, "--precision": precision not in (None, "fp32")}  # fmt: skip
         given = [flag for flag, used in vggt_only.items() if used]
@@ -176,6 +171,8 @@ def _resolve(name, config_path, weights, random_init, seed, layer, grid, window)
     # The checkpoint is pinned by its file: a hub id's model.safetensors is downloaded here, once, into the hub cache.
     # Only its header is read (to refuse a checkpoint that does not fit) and its bytes hashed; the workers load that
     # same cached file, so they never ask the hub, and build_teacher checks they loaded what was hashed here.
+    from featcache.teachers.vggt.weights import check_weights
+
     path = checkpoint_path(weights)
     check_weights(path, config)
     return TeacherSpec(name, config, target, weights=str(path), weights_sha256=file_sha256(path))
@@ -195,29 +192,34 @@ def _resolve_lam(name, config_path, weights, random_init, seed, window) -> LAMSp
         import json
 
         try:
-            config, name = lam.LAMConfig.from_dict(json.loads(Path(config_path).read_text())), LAM_CUSTOM
+            config, name = LAMConfig.from_dict(json.loads(Path(config_path).read_text())), LAM_CUSTOM
         except (OSError, ValueError) as err:
             raise TeacherError(f"cannot read LAM config {config_path}: {err}") from None
-    elif name in lam.PRESETS:
-        config = lam.PRESETS[name]
+    elif name in LAM_PRESETS:
+        config = LAM_PRESETS[name]
     else:
         raise TeacherError(f"--teacher {LAM_CUSTOM} needs --teacher-config JSON (LAM config fields)")
     if _random_weights(random_init, weights, "lam-stage-2.ckpt (a local file, or a hub id such as "
                        "qwbu/univla-latent-action-model)"):  # fmt: skip
         return LAMSpec(name, config, window, random_init_seed=seed)
-    path = checkpoint_path(weights, lam.HUB_CHECKPOINT_FILE)
-    lam.check_lam_weights(path, config)
+    path = checkpoint_path(weights, LAM_CHECKPOINT_FILE)
+    from featcache.teachers.lam.weights import check_lam_weights
+
+    check_lam_weights(path, config)
     return LAMSpec(name, config, window, weights=str(path), weights_sha256=file_sha256(path))
 
 
 def spec_from_provenance(data: dict[str, Any]) -> TeacherSpec | LAMSpec:
     """The spec an array's ``teacher`` provenance was made with, to recompute its rows."""
-    if data["name"] in lam.PRESETS or data["name"] == LAM_CUSTOM:
+    if data["name"] in LAM_PRESETS or data["name"] == LAM_CUSTOM:
         return LAMSpec.from_provenance(data)
     return TeacherSpec.from_provenance(data)
 
 
-def build_teacher(spec: TeacherSpec, device: str | torch.device = "cpu") -> VGGTTeacher:
+def build_teacher(spec: TeacherSpec, device: str = "cpu") -> VGGTTeacher:
+    from featcache.teachers.vggt.teacher import VGGTTeacher
+    from featcache.teachers.vggt.weights import load_aggregator, random_aggregator
+
     if spec.random_init_seed is not None:
         aggregator = random_aggregator(spec.config, seed=spec.random_init_seed)
     else:

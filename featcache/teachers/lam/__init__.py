@@ -1,26 +1,21 @@
 """UniVLA's latent action model: labels frame pairs with the four codes that become UniVLA's ``<ACT_k>`` tokens."""
 
-from featcache.teachers.lam.config import PRESETS, LAMConfig
-from featcache.teachers.lam.model import FRAME_SIZE, NUM_CODES, LatentActionModel, LatentActions, random_lam
-from featcache.teachers.lam.weights import (
-    DROPPED_PREFIXES,
-    HUB_CHECKPOINT_FILE,
-    check_lam_weights,
-    load_lam,
-    read_checkpoint,
-)
+from featcache.lazy import lazy_exports
 
-__all__ = [
-    "DROPPED_PREFIXES",
-    "FRAME_SIZE",
-    "HUB_CHECKPOINT_FILE",
-    "LAMConfig",
-    "LatentActionModel",
-    "LatentActions",
-    "NUM_CODES",
-    "PRESETS",
-    "check_lam_weights",
-    "load_lam",
-    "random_lam",
-    "read_checkpoint",
-]
+# Each name from its submodule, on first use: the torch-free ones (configs) import no torch.
+_EXPORTS = {
+    "LAMConfig": "config",
+    "PRESETS": "config",
+    "FRAME_SIZE": "config",
+    "NUM_CODES": "config",
+    "LatentActionModel": "model",
+    "LatentActions": "model",
+    "random_lam": "model",
+    "DROPPED_PREFIXES": "weights",
+    "HUB_CHECKPOINT_FILE": "config",
+    "check_lam_weights": "weights",
+    "load_lam": "weights",
+    "read_checkpoint": "weights",
+}
+
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -7,7 +7,11 @@ from typing import Any
 
 from featcache.errors import TeacherError
 
-__all__ = ["LAMConfig", "PRESETS"]
+__all__ = ["FRAME_SIZE", "HUB_CHECKPOINT_FILE", "LAMConfig", "NUM_CODES", "PRESETS"]
+
+NUM_CODES = 4  # latent-action codes per frame pair (UniVLA's ``num_codes``)
+FRAME_SIZE = 224  # UniVLA feeds the model 224x224 frames
+HUB_CHECKPOINT_FILE = "lam-stage-2.ckpt"  # qwbu/univla-latent-action-model
 
 
 @dataclass(frozen=True)

@@ -20,12 +20,10 @@ from torch import nn
 
 from featcache.errors import TeacherError
 from featcache.teachers.dinov2 import DinoV2ViT, imagenet_normalize
-from featcache.teachers.lam.config import LAMConfig
+from featcache.teachers.lam.config import FRAME_SIZE, NUM_CODES, LAMConfig
 
 __all__ = ["FRAME_SIZE", "LatentActionModel", "LatentActions", "NUM_CODES", "random_lam"]
 
-NUM_CODES = 4  # latent-action codes per frame pair (UniVLA's ``num_codes``)
-FRAME_SIZE = 224  # UniVLA feeds the model 224x224 frames
 DINO_DIM = 768  # dinov2_vitb14_reg
 DINO_HEADS = 12
 DINO_IMG_SIZE = 518  # the size its position embedding was trained at

@@ -10,20 +10,20 @@ from __future__ import annotations
 
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
-import torch
 
-from featcache.compute import refuse_non_finite
 from featcache.errors import TeacherError
 from featcache.images import resize_lanczos
 from featcache.sources.base import FrameSource, segments
 from featcache.store.layout import LATENT_ACTIONS
 from featcache.teachers.base import pinned_provenance
-from featcache.teachers.lam.config import LAMConfig
-from featcache.teachers.lam.model import FRAME_SIZE, NUM_CODES, LatentActionModel, random_lam
-from featcache.teachers.lam.weights import load_lam
+from featcache.teachers.checkpoints import file_sha256
+from featcache.teachers.lam.config import FRAME_SIZE, NUM_CODES, LAMConfig
+
+if TYPE_CHECKING:  # the spec is resolved and sent to workers without torch; the model is built there
+    from featcache.teachers.lam.model import LatentActionModel
 
 __all__ = ["CUSTOM", "DEFAULT_WINDOW", "FramePairs", "LAMSpec", "PREPROCESSING", "frame_pairs"]
 
@@ -122,8 +122,9 @@ class LAMSpec:
     def join(self, parts: list[FramePairs]) -> FramePairs:
         return FramePairs.join(parts)
 
-    def build(self, device: str | torch.device = "cpu") -> LatentActionModel:
-        from featcache.teachers.vggt.weights import file_sha256
+    def build(self, device: str = "cpu") -> LatentActionModel:
+        from featcache.teachers.lam.model import random_lam
+        from featcache.teachers.lam.weights import load_lam
 
         if self.random_init_seed is not None:
             model = random_lam(self.config, self.random_init_seed)
@@ -144,6 +145,10 @@ class LAMSpec:
     ) -> np.ndarray:
         """Codes ``[N, 4]`` uint8 of ``inputs``' pairs: DINOv2 over each frame once, then the encoder over the pairs,
         ``batch_size`` at a time. ``frames``: the global frame index of each row, for the error naming bad ones."""
+        import torch
+
+        from featcache.compute import refuse_non_finite
+
         device = next(model.parameters()).device
         codes, finite = [], []
         with torch.inference_mode():

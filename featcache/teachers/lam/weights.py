@@ -9,12 +9,11 @@ import torch
 
 from featcache.errors import TeacherError, WeightsMismatchError
 from featcache.teachers.fit import fit_problems
-from featcache.teachers.lam.config import LAMConfig
+from featcache.teachers.lam.config import HUB_CHECKPOINT_FILE, LAMConfig
 from featcache.teachers.lam.model import LatentActionModel
 
 __all__ = ["DROPPED_PREFIXES", "HUB_CHECKPOINT_FILE", "PREFIX", "check_lam_weights", "load_lam", "read_checkpoint"]
 
-HUB_CHECKPOINT_FILE = "lam-stage-2.ckpt"  # qwbu/univla-latent-action-model
 PREFIX = "lam."  # the Lightning module holds the model as ``self.lam``
 # Checkpoint tensors that labelling does not use: accepted whatever their shapes, and dropped.
 DROPPED_PREFIXES: tuple[str, ...] = (

@@ -1,44 +1,32 @@
 """VGGT as the teacher: the aggregator of facebookresearch/vggt, weights-compatible with ``facebook/VGGT-1B``."""
 
-from featcache.teachers.vggt.aggregator import Aggregator
-from featcache.teachers.vggt.config import PRESETS, PatchEmbedConfig, VGGTConfig
-from featcache.teachers.vggt.memory import activation_bytes_per_frame, auto_batch_size
-from featcache.teachers.vggt.preprocess import PREPROCESSING, crop_size, preprocess_frame, preprocess_frames
-from featcache.teachers.vggt.teacher import (
-    PRECISIONS,
-    Precision,
-    TargetSpec,
-    VGGTTeacher,
-    check_grid,
-    default_precision,
-    patch_grid,
-    pool_patch_tokens,
-    window_positions,
-)
-from featcache.teachers.vggt.weights import check_weights, file_sha256, load_aggregator, random_aggregator
+from featcache.lazy import lazy_exports
 
-__all__ = [
-    "Aggregator",
-    "PRECISIONS",
-    "PRESETS",
-    "PREPROCESSING",
-    "PatchEmbedConfig",
-    "Precision",
-    "TargetSpec",
-    "VGGTConfig",
-    "VGGTTeacher",
-    "activation_bytes_per_frame",
-    "auto_batch_size",
-    "check_grid",
-    "check_weights",
-    "crop_size",
-    "default_precision",
-    "file_sha256",
-    "load_aggregator",
-    "patch_grid",
-    "pool_patch_tokens",
-    "preprocess_frame",
-    "preprocess_frames",
-    "random_aggregator",
-    "window_positions",
-]
+# Each name from its submodule, on first use: the torch-free ones (configs) import no torch.
+_EXPORTS = {
+    "Aggregator": "aggregator",
+    "PRESETS": "config",
+    "PatchEmbedConfig": "config",
+    "TargetSpec": "config",
+    "VGGTConfig": "config",
+    "activation_bytes_per_frame": "memory",
+    "auto_batch_size": "memory",
+    "PREPROCESSING": "preprocess",
+    "crop_size": "preprocess",
+    "preprocess_frame": "preprocess",
+    "preprocess_frames": "preprocess",
+    "PRECISIONS": "teacher",
+    "Precision": "teacher",
+    "VGGTTeacher": "teacher",
+    "check_grid": "teacher",
+    "default_precision": "teacher",
+    "patch_grid": "teacher",
+    "pool_patch_tokens": "teacher",
+    "window_positions": "teacher",
+    "check_weights": "weights",
+    "file_sha256": "weights",
+    "load_aggregator": "weights",
+    "random_aggregator": "weights",
+}
+
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -9,7 +9,7 @@ from typing import Any
 
 from featcache.errors import TeacherError
 
-__all__ = ["PatchEmbedConfig", "VGGTConfig", "PRESETS"]
+__all__ = ["PRESETS", "PatchEmbedConfig", "TargetSpec", "VGGTConfig"]
 
 
 @dataclass(frozen=True)
@@ -108,3 +108,26 @@ PRESETS: dict[str, VGGTConfig] = {
     # The reference's small shape: for demos and tests with --random-init, fast on a CPU.
     "vggt-tiny": VGGTConfig(embed_dim=64, depth=2, num_heads=2, patch_embed=PatchEmbedConfig(64, 2, 2, 4.0)),
 }
+
+
+@dataclass(frozen=True)
+class TargetSpec:
+    """Which features make a frame's target.
+
+    ``layer``: index into the aggregator's per-layer outputs (-1 = last). ``grid``: the student's patch grid
+    (rows, cols); Np = rows*cols. ``window``: frames fed together, ending at the target frame.
+    """
+
+    layer: int = -1
+    grid: tuple[int, int] = (16, 16)
+    window: int = 1
+
+    def __post_init__(self) -> None:
+        if self.window < 1:
+            raise TeacherError(f"window must be >= 1, got {self.window}")
+        if len(self.grid) != 2 or min(self.grid) < 1:
+            raise TeacherError(f"grid must be two positive sizes, got {self.grid}")
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid[0] * self.grid[1]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from contextlib import AbstractContextManager, nullcontext
-from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -16,7 +15,7 @@ from featcache.errors import TeacherError
 from featcache.options import PRECISIONS as OPTION_PRECISIONS
 from featcache.teachers.dinov2 import Block
 from featcache.teachers.vggt.aggregator import Aggregator
-from featcache.teachers.vggt.config import VGGTConfig
+from featcache.teachers.vggt.config import TargetSpec, VGGTConfig
 from featcache.teachers.vggt.preprocess import PREPROCESSING, resize_frames, to_unit_range
 
 __all__ = [
@@ -36,29 +35,6 @@ __all__ = [
 # bf16: bfloat16 weights and activations, RoPE angles in float32 (half the weight memory, no per-pass weight casts).
 Precision = Literal["fp32", "bf16-autocast", "bf16"]
 PRECISIONS: tuple[Precision, ...] = OPTION_PRECISIONS  # the --precision choices; typed here
-
-
-@dataclass(frozen=True)
-class TargetSpec:
-    """Which features make a frame's target.
-
-    ``layer``: index into the aggregator's per-layer outputs (-1 = last). ``grid``: the student's patch grid
-    (rows, cols); Np = rows*cols. ``window``: frames fed together, ending at the target frame.
-    """
-
-    layer: int = -1
-    grid: tuple[int, int] = (16, 16)
-    window: int = 1
-
-    def __post_init__(self) -> None:
-        if self.window < 1:
-            raise TeacherError(f"window must be >= 1, got {self.window}")
-        if len(self.grid) != 2 or min(self.grid) < 1:
-            raise TeacherError(f"grid must be two positive sizes, got {self.grid}")
-
-    @property
-    def num_patches(self) -> int:
-        return self.grid[0] * self.grid[1]
 
 
 def window_positions(positions: Sequence[int], window: int) -> np.ndarray:
