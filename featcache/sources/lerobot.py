@@ -1,11 +1,12 @@
-"""LeRobot v3.0 datasets, read through lerobot's own metadata classes. The only module that imports lerobot."""
+"""LeRobot v3.0 datasets: metadata read with pyarrow (``featcache.sources.metadata``), frames decoded with PyAV;
+hub datasets pinned and downloaded through lerobot's own code. The only module that imports lerobot, and only for the
+hub."""
 
 from __future__ import annotations
 
 import json
 import re
 from dataclasses import replace
-from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ import pyarrow.parquet as pq
 from featcache.errors import SourceError
 from featcache.sources.base import DatasetInfo, Episode, SourceSpec
 from featcache.sources.decode import decode_png, decode_video_run
+from featcache.sources.metadata import DatasetMetadata
 from featcache.spec import fingerprint
 
 __all__ = ["LeRobotSource", "open_source", "episode_fingerprint"]
@@ -81,6 +83,16 @@ def _pin_revision(repo_id: str, revision: str | None) -> str:
         raise _failure(err, repo_id, wanted) from err
 
 
+def _hub_metadata(repo_id: str, revision: str | None) -> Path:
+    """The folder of a hub dataset's metadata at ``revision``, downloaded by lerobot into its cache (once)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    try:
+        return Path(LeRobotDatasetMetadata(repo_id, revision=revision).root)
+    except Exception as err:  # lerobot and the hub raise many kinds; the user needs one line
+        raise _failure(err, repo_id, revision) from err
+
+
 def _version_tag(repo_id: str, version: str) -> str:
     """The repo's tag for codebase ``version``, as lerobot picks it (the newest compatible one)."""
     from lerobot.datasets.utils import get_safe_version
@@ -137,21 +149,16 @@ class LeRobotSource:
     """
 
     def __init__(self, spec: SourceSpec) -> None:
-        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
         if spec.root is None and spec.repo_id is None:
             raise SourceError("give a dataset: --dataset NAME, --root DIR or --repo-id ID")
         root = Path(spec.root).expanduser().resolve() if spec.root else None
-        if root is not None:
-            _check_layout(root)
         repo_id = spec.repo_id or f"local/{root.name}"
-        if root is None and not _has_local_copy(repo_id):
-            spec = replace(spec, revision=_pin_revision(repo_id, spec.revision))
-        try:
-            self.meta = LeRobotDatasetMetadata(repo_id, root=root, revision=spec.revision)
-        except Exception as err:  # lerobot and the hub raise many kinds; the user needs one line
-            raise _failure(err, root or repo_id, spec.revision) from err
-        self.root = Path(self.meta.root)
+        if root is None:
+            if not _has_local_copy(repo_id):
+                spec = replace(spec, revision=_pin_revision(repo_id, spec.revision))
+            root = _hub_metadata(repo_id, spec.revision)
+        self.meta = DatasetMetadata.read(root, _check_layout(root))
+        self.root = root
         self.spec = spec
         self.info = self._describe(repo_id, spec)
 
@@ -167,7 +174,7 @@ class LeRobotSource:
         if not cameras:
             raise SourceError(f"{self.root} has no camera features")
         episodes, fingerprints, expected_start = [], [], 0
-        for row in self._episode_rows:
+        for row in self.meta.episodes:
             episode = Episode(
                 index=int(row["episode_index"]),
                 start=int(row["dataset_from_index"]),
@@ -189,8 +196,8 @@ class LeRobotSource:
             repo_id=repo_id,
             root=str(self.root),
             revision=spec.revision,
-            codebase_version=str(meta.info.codebase_version),
-            fps=float(meta.fps),
+            codebase_version=meta.codebase_version,
+            fps=meta.fps,
             cameras=cameras,
             camera_storage={c: "video" if c in meta.video_keys else "image" for c in cameras},
             frame_shapes={c: _height_width(meta.features[c]) for c in cameras},
@@ -202,18 +209,10 @@ class LeRobotSource:
     def _header_fingerprint_data(self) -> dict[str, Any]:
         features = self.meta.features
         return {
-            "codebase_version": str(self.meta.info.codebase_version),
-            "fps": float(self.meta.fps),
+            "codebase_version": self.meta.codebase_version,
+            "fps": self.meta.fps,
             "cameras": {c: features[c] for c in self.meta.camera_keys},
         }
-
-    @cached_property
-    def _episode_rows(self) -> list[dict[str, Any]]:
-        if self.meta.episodes is None:
-            return []
-        columns = [c for c in self.meta.episodes.column_names if not c.startswith("stats/")]
-        table = self.meta.episodes.select_columns(columns).to_pandas()
-        return table.sort_values("episode_index").to_dict("records")
 
     def fetch(self) -> None:
         """Download a hub dataset's data and videos into lerobot's cache (``HF_LEROBOT_HOME/hub``) through lerobot's
@@ -236,8 +235,8 @@ class LeRobotSource:
             raise SourceError(f"episode {episode.index} has {episode.length} frames; asked for [{first}, {stop})")
         what = f"episode {episode.index}, camera {camera}"
         if self.info.camera_storage[camera] == "video":
-            path = self.root / self.meta.get_video_file_path(episode.index, camera)
-            row = self._episode_rows[episode.index]
+            path = self.root / self.meta.video_file(episode.index, camera)
+            row = self.meta.episodes[episode.index]
             start_time = float(row[f"videos/{camera}/from_timestamp"]) + first / self.info.fps
             frames = decode_video_run(path, start_time, self.info.fps, stop - first, what, first, episode.length)
         else:
@@ -251,7 +250,7 @@ class LeRobotSource:
         return frames
 
     def _image_frames(self, camera: str, episode: Episode, first: int, stop: int, what: str) -> np.ndarray:
-        path = self.root / self.meta.get_data_file_path(episode.index)
+        path = self.root / self.meta.data_file(episode.index)
         try:
             table = pq.read_table(
                 path,

@@ -74,6 +74,21 @@ def test_a_second_run_is_a_no_op(sample_dir):
     assert second.status == "up-to-date" and second.exit_code == 0 and second.extract is None
 
 
+def test_a_run_with_nothing_to_do_imports_neither_torch_nor_lerobot(sample_dir):
+    import subprocess
+    import sys
+
+    spec = spec_file(sample_dir)
+    assert run_job(load_job_spec(spec)).status == "updated"
+    code = (
+        "import sys; from featcache.jobs import load_job_spec, run_job; "
+        f"result = run_job(load_job_spec({str(spec)!r})); "
+        "print(result.status, 'torch' in sys.modules, 'lerobot' in sys.modules)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["up-to-date", "False", "False"]  # what made it take 5 s: docs/benchmarks.md
+
+
 def test_added_episodes_are_appended_and_old_rows_stay_byte_identical(sample_dir):
     spec = load_job_spec(spec_file(sample_dir))
     run_job(spec)
