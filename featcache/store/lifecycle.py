@@ -21,7 +21,7 @@ import zarr
 
 from featcache.errors import DatasetChangedError, MissingArrayError, StoreError, StoreMismatchError
 from featcache.options import VERIFY_LEVELS
-from featcache.store.layout import FEATURES, PROVENANCE_ATTR, lock_path, rebuild_path
+from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, PROVENANCE_ATTR, lock_path, rebuild_path
 from featcache.store.lock import StoreLock
 from featcache.store.provenance import Provenance, store_attribute
 from featcache.store.reader import FeatureStore, open_store, read_provenance
@@ -261,6 +261,11 @@ def _carry_other_arrays(built: Path, path: Path, array: str) -> None:
     try:
         for name, provenance in carried.items():
             for camera in provenance.layout.cameras:
+                if not (built / camera / "zarr.json").is_file():  # a camera only the carried array has
+                    (built / camera).mkdir()
+                    shutil.copy2(path / camera / "zarr.json", built / camera / "zarr.json")
+                    for index in (EPISODE_INDEX, FRAME_INDEX):
+                        shutil.copytree(path / camera / index, built / camera / index, copy_function=_link_or_copy)
                 destination = built / provenance.layout.array_path(camera)
                 shutil.rmtree(destination, ignore_errors=True)
                 shutil.copytree(path / provenance.layout.array_path(camera), destination, copy_function=_link_or_copy)

@@ -273,3 +273,21 @@ def test_an_undecodable_episode_is_quarantined_in_the_latent_actions(sample_data
         codes.targets(WRIST, [9])
     assert codes.targets(WRIST, [7, 15]).max() < 16 and codes.targets(TOP, [9]).max() < 16
     assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
+
+
+def test_rebuilding_codes_of_one_camera_keeps_the_features_of_every_camera(sample_dataset, tiny_teacher,
+                                                                           lam_config_file, tmp_path):  # fmt: skip
+    out = tmp_path / "s.zarr"
+    run(sample_dataset, tiny_teacher, out)
+    one_camera = SourceSpec(root=str(sample_dataset), cameras=(TOP,))
+    options = ExtractOptions(out=str(out), frames_per_shard=4, progress=False)
+    extract(one_camera, lam(lam_config_file), options)
+    before = open_store(out).targets(WRIST, np.arange(19))
+    rebuilt = extract(one_camera, lam(lam_config_file, window=4), ExtractOptions(**(vars(options) | {"overwrite": True})))
+    assert rebuilt.published and open_store(out, array="latent_actions").cameras == (TOP,)
+    np.testing.assert_array_equal(open_store(out).targets(WRIST, np.arange(19)), before)
+    np.testing.assert_array_equal(open_store(out).episode_index(WRIST), [0] * 5 + [1] * 3 + [2] * 7 + [3] * 4)
+    import zarr
+
+    assert sorted(zarr.open_group(out, mode="r")[WRIST].array_keys()) == ["episode_index", "features", "frame_index"]
+    assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
