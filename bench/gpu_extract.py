@@ -1,4 +1,5 @@
-"""The GPU run in one script (issue 11, part 5): the teacher alone, then `featcache extract --device cuda` against it.
+"""The GPU run in one script (issue 11, part 5): the teacher alone, then `featcache extract --device cuda` against it,
+then UniVLA's latent action model on the card (issue 16).
 
     python bench/gpu_extract.py             # on a CUDA machine; about 3 minutes on an H100
     python bench/gpu_extract.py --dry-run   # the same steps on the CPU with the tiny teacher, in seconds
@@ -9,6 +10,8 @@
    --teacher vggt-1b --random-init --device cuda --workers 0`` over each. The difference between the two runs gives
    the marginal rate, free of start-up (imports, the 909 M-parameter random init, CUDA's first kernels), and that
    is set against the teacher alone at the same batch size and the precision extract runs it at.
+3. The latent action model (released size, random weights, fp32) over frame pairs at window 10, DINOv2 shared per
+   frame as the extraction runs it: frames/s per batch size.
 Everything is printed as Markdown tables under the card's name (``torch.cuda.get_device_name``).
 """
 
@@ -99,6 +102,31 @@ def end_to_end_stage(args: argparse.Namespace, device: torch.device, workdir: Pa
     print(f"end to end / teacher alone: **{ratio:.2f}** ({verdict}, target >= {TARGET_RATIO}){dry}\n")
 
 
+def lam_stage(args: argparse.Namespace, device: torch.device) -> None:
+    import numpy as np
+
+    from _common import table
+    from featcache.teachers.lam.spec import FramePairs
+    from featcache.teachers.registry import resolve_teacher
+
+    spec = resolve_teacher("univla-lam-tiny" if args.dry_run else "univla-lam", random_init=True)
+    model = spec.build(str(device))
+    frames = 8 if args.dry_run else 128
+    pixels = np.random.default_rng(0).integers(0, 256, (frames, 224, 224, 3), dtype=np.uint8)
+    t = np.arange(frames)
+    pairs = FramePairs(pixels, np.stack([t, np.minimum(t + spec.window - 1, frames - 1)], axis=1))
+    rows = []
+    for batch in (2,) if args.dry_run else (16, 32, 64):
+        spec.compute(model, pairs, batch, t, "bench")  # warm-up
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        began = time.perf_counter()
+        spec.compute(model, pairs, batch, t, "bench")  # ends with the codes copied back: synchronised
+        rows.append([batch, frames, frames / (time.perf_counter() - began)])
+    print(f"## Latent actions: {spec.name} (random weights, fp32), {frames} frames, pairs at window {spec.window}\n")
+    table(["batch", "frames", "frames/s"], rows)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_arguments(parser)
@@ -120,6 +148,7 @@ def main() -> int:
         torch.cuda.empty_cache()  # the sweep's memory back before extract's own process takes the card
     with tempfile.TemporaryDirectory(prefix="gpu-extract-") as workdir:
         end_to_end_stage(args, device, Path(workdir))
+    lam_stage(args, device)
     print(f"total {time.perf_counter() - began:.0f} s")
     return 0
 
