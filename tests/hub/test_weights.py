@@ -3,6 +3,7 @@ model on the client; the workers load that cached file and never ask the hub."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -73,3 +74,21 @@ def test_a_changed_cached_file_is_refused_by_the_worker(hub, repos, tmp_path):
     blob.write_bytes(changed)
     with pytest.raises(TeacherError, match="changed since the run started"):
         build_teacher(spec)
+
+
+def test_latent_action_model_weights_by_hub_id(hub, reference_dir, tmp_path):
+    """``--teacher univla-lam --teacher-weights ORG/REPO`` downloads the repo's ``lam-stage-2.ckpt`` once, checks it
+    fits and pins it by sha256; a second resolution finds it in the cache."""
+    from featcache.teachers.lam.config import LAMConfig
+
+    ckpt = reference_dir / "lam_tiny_ref_a" / "lam_tiny_ref_a.ckpt"
+    config = tmp_path / "lam.json"
+    config.write_text(json.dumps(json.loads((reference_dir / "lam_tiny_ref_a" / "lam_tiny_ref_a.json").read_text())
+                                 ["config"]))  # fmt: skip
+    commit = hub.publish("model", "lab/lam-tiny", {"lam-stage-2.ckpt": ckpt.read_bytes(), "README.md": b"lam"})
+    spec = resolve_teacher("univla-lam", config_path=config, weights="lab/lam-tiny")
+    assert hub.downloads("lab/lam-tiny") == ["lam-stage-2.ckpt"]
+    assert Path(spec.weights).name == "lam-stage-2.ckpt" and commit in spec.weights
+    assert spec.weights_sha256 == file_sha256(ckpt) and spec.config == LAMConfig.from_dict(json.loads(config.read_text()))
+    assert resolve_teacher("univla-lam", config_path=config, weights="lab/lam-tiny") == spec
+    assert hub.downloads("lab/lam-tiny") == ["lam-stage-2.ckpt"]
