@@ -5,7 +5,7 @@ Side by side in one run, on the same frames: ``shared`` (the extraction's path: 
 encoder per pair) against ``per pair`` (UniVLA's ``vq_encode`` per pair, DINOv2 twice per frame), model only; then
 the whole extraction (decode, resize, model, write) over a generated dataset, in-process with the default threads.
 
-Usage: python bench/lam_speed.py [--frames 24] [--rounds 2]
+Usage: python bench/lam_speed.py [--frames 16] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ WINDOW = 10
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--frames", type=int, default=24, help="Frames of the generated dataset (two episodes).")
+    parser.add_argument("--frames", type=int, default=16, help="Frames of the generated dataset (two episodes).")
     parser.add_argument("--rounds", type=int, default=2)
     args = parser.parse_args()
     machine_header("Latent actions on the CPU: UniVLA's LAM (288 M parameters, random weights)")
