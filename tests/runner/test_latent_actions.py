@@ -291,3 +291,10 @@ def test_rebuilding_codes_of_one_camera_keeps_the_features_of_every_camera(sampl
 
     assert sorted(zarr.open_group(out, mode="r")[WRIST].array_keys()) == ["episode_index", "features", "frame_index"]
     assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
+
+
+def test_a_dask_worker_makes_the_same_codes(both_store, sample_dataset, lam_config_file, tmp_path):
+    out = tmp_path / "s.zarr"
+    summary = run(sample_dataset, lam(lam_config_file), out, workers=1)
+    assert summary.complete and summary.shards_done == 10
+    assert shard_files(out, "latent_actions") == shard_files(both_store, "latent_actions")
