@@ -17,16 +17,22 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import zarr
 
 from featcache.errors import DatasetChangedError, MissingArrayError, StoreError, StoreMismatchError
 from featcache.options import VERIFY_LEVELS
-from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, PROVENANCE_ATTR, lock_path, rebuild_path
+from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, lock_path, rebuild_path
 from featcache.store.lock import StoreLock
-from featcache.store.provenance import Provenance, store_attribute
+from featcache.store.provenance import Provenance
 from featcache.store.reader import FeatureStore, open_store, read_provenance
 from featcache.store.records import TEMP_SUFFIX, fsync_path
-from featcache.store.writer import PARTIAL_SUFFIX, StoreWriter, add_array, build_store, storage_error
+from featcache.store.writer import (
+    PARTIAL_SUFFIX,
+    StoreWriter,
+    add_array,
+    build_store,
+    storage_error,
+    write_store_attribute,
+)
 
 __all__ = [
     "PreparedStore",
@@ -58,7 +64,11 @@ def open_existing_store(path: str | Path, array: str = FEATURES) -> FeatureStore
     except MissingArrayError:
         return None
     except StoreError as err:
-        raise StoreMismatchError(f"{path} exists and is not a featcache store ({err}); choose another --out") from None
+        raise _not_a_store(path, err) from None
+
+
+def _not_a_store(path: Path, err: StoreError) -> StoreMismatchError:
+    return StoreMismatchError(f"{path} exists and is not a featcache store ({err}); choose another --out")
 
 
 def clean_leftovers(path: str | Path) -> int:
@@ -76,7 +86,7 @@ def clean_leftovers(path: str | Path) -> int:
         try:
             _, arrays = read_provenance(path)
         except StoreError as err:
-            raise StoreMismatchError(f"{path} exists and is not a featcache store ({err}); choose another --out") from None
+            raise _not_a_store(path, err) from None
         for name, provenance in arrays.items():
             if provenance.format_version >= 2:
                 StoreWriter(path, name).recover()
@@ -254,7 +264,7 @@ def _carry_other_arrays(built: Path, path: Path, array: str) -> None:
     """Give the replacement of ``array`` every other array of the store at ``path``, as it is now: its files
     hard-linked (its shard files are never written in place, only replaced by rename), its provenance copied."""
     _, old = read_provenance(path)
-    root, new = read_provenance(built)
+    _, new = read_provenance(built)
     carried = {name: provenance for name, provenance in old.items() if name != array}
     if not carried:
         return
@@ -269,8 +279,7 @@ def _carry_other_arrays(built: Path, path: Path, array: str) -> None:
                 destination = built / provenance.layout.array_path(camera)
                 shutil.rmtree(destination, ignore_errors=True)
                 shutil.copytree(path / provenance.layout.array_path(camera), destination, copy_function=_link_or_copy)
-        zarr.open_group(zarr.storage.LocalStore(built), mode="r+").attrs[PROVENANCE_ATTR] = store_attribute(new | carried)
-        fsync_path(built / "zarr.json")
+        write_store_attribute(built, new | carried)
     except OSError as err:
         raise storage_error("carry the other arrays into", built, err) from err
 

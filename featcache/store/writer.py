@@ -39,7 +39,7 @@ from featcache.store.records import (
     write_json_atomic,
 )
 
-__all__ = ["StoreWriter", "PARTIAL_SUFFIX", "add_array", "build_store", "now"]
+__all__ = ["StoreWriter", "PARTIAL_SUFFIX", "add_array", "build_store", "now", "write_store_attribute"]
 
 PARTIAL_SUFFIX = ".partial"
 
@@ -110,6 +110,13 @@ def build_store(path: Path, provenance: Provenance, episode_index: np.ndarray, f
     root.attrs[PROVENANCE_ATTR] = store_attribute({provenance.layout.array: replace(provenance, store_id=uuid.uuid4().hex)})
 
 
+def write_store_attribute(path: Path, arrays: dict[str, Provenance]) -> None:
+    """Make the root attribute of the store at ``path`` the provenance of ``arrays``, durably (zarr replaces
+    ``zarr.json`` by rename; it is then flushed). Callers turn an ``OSError`` into their own ``StoreError``."""
+    zarr.open_group(_local(path), mode="r+").attrs[PROVENANCE_ATTR] = store_attribute(arrays)
+    fsync_path(path / "zarr.json")
+
+
 def add_array(path: Path, provenance: Provenance, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
     """Add ``provenance``'s array to an existing store (under its lock), its provenance last: the arrays already
     there are not touched; an add cut short leaves an array no provenance names, laid out afresh by the next."""
@@ -118,11 +125,8 @@ def add_array(path: Path, provenance: Provenance, episode_index: np.ndarray, fra
     if name in arrays:
         raise StoreError(f"store {path} already holds a {name} array")
     try:
-        root = zarr.open_group(_local(path), mode="r+")
-        _lay_out(root, provenance.layout, episode_index, frame_index)
-        arrays[name] = replace(provenance, store_id=uuid.uuid4().hex)
-        root.attrs[PROVENANCE_ATTR] = store_attribute(arrays)
-        fsync_path(path / "zarr.json")
+        _lay_out(zarr.open_group(_local(path), mode="r+"), provenance.layout, episode_index, frame_index)
+        write_store_attribute(path, arrays | {name: replace(provenance, store_id=uuid.uuid4().hex)})
     except OSError as err:
         raise storage_error(f"add the {name} array to", path, err) from err
 
@@ -173,9 +177,7 @@ class StoreWriter:
         """Replace this array's provenance; every other array's stays as it is on disk."""
         _, arrays = read_provenance(self.path)
         try:
-            attribute = store_attribute(arrays | {self.array: provenance})
-            zarr.open_group(_local(self.path), mode="r+").attrs[PROVENANCE_ATTR] = attribute
-            fsync_path(self.path / "zarr.json")
+            write_store_attribute(self.path, arrays | {self.array: provenance})
         except OSError as err:
             raise storage_error("update the provenance of", self.path, err) from err
         self.store = FeatureStore(self.path, verify_checksums=True, array=self.array)

@@ -3,15 +3,35 @@ VGGT, the loaded model's two steps (``Teacher``)."""
 
 from __future__ import annotations
 
+import json
 from contextlib import AbstractContextManager
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from featcache.errors import TeacherError
+
 if TYPE_CHECKING:  # recipes are resolved and checked without torch
     import torch
 
-__all__ = ["Teacher", "TeacherRecipe", "pinned_provenance"]
+__all__ = ["Teacher", "TeacherRecipe", "pinned_provenance", "read_config_json"]
+
+
+def read_config_json(path: str | Path) -> dict[str, Any]:
+    """A teacher config file's object; one that wraps it as ``{"config": {...}}`` (the reference files) works too."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise TeacherError(f"teacher config not found: {path}") from None
+    except json.JSONDecodeError as err:
+        raise TeacherError(f"teacher config {path} is not valid JSON: {err}") from None
+    if isinstance(data, dict) and isinstance(data.get("config"), dict):
+        data = data["config"]
+    if not isinstance(data, dict):
+        raise TeacherError(f"teacher config {path} must hold a JSON object")
+    return data
 
 
 def pinned_provenance(spec: Any) -> dict[str, Any]:

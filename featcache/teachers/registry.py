@@ -189,12 +189,7 @@ def _random_weights(random_init: bool, weights: str | None, what: str) -> bool:
 
 def _resolve_lam(name, config_path, weights, random_init, seed, window) -> LAMSpec:
     if config_path is not None:
-        import json
-
-        try:
-            config, name = LAMConfig.from_dict(json.loads(Path(config_path).read_text())), LAM_CUSTOM
-        except (OSError, ValueError) as err:
-            raise TeacherError(f"cannot read LAM config {config_path}: {err}") from None
+        config, name = LAMConfig.from_json(config_path), LAM_CUSTOM
     elif name in LAM_PRESETS:
         config = LAM_PRESETS[name]
     else:

@@ -165,7 +165,7 @@ class PretrainRecipe:
             log.warning("leaving out quarantined episodes %s (no targets or latent actions for %s)",
                         sorted(paired.quarantined), paired.camera)
         train_frames, val_frames = frames_of(paired.info, train_eps), frames_of(paired.info, val_eps)
-        for store in (paired.store, codes) if codes is not None else (paired.store,):
+        for store in [s for s in (paired.store, codes) if s is not None]:
             check_rows_written(paired, train_frames, store)
             check_rows_written(paired, val_frames, store)
         collate = Collate(self.tokenizer.pad_id)

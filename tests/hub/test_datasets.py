@@ -5,6 +5,7 @@ a line saying what to download, which works."""
 from __future__ import annotations
 
 import shlex
+from pathlib import Path
 
 import numpy as np
 
@@ -79,14 +80,19 @@ def test_revision_pins_the_commit_and_the_store_records_it(hub, repos, newer_rel
     assert (refs / "main").read_text() == newer and (refs / "v3.0").read_text() == tagged
 
 
+def _extracts_asking_the_hub_nothing(hub, repos, out: Path) -> None:
+    """An extract to ``out`` succeeds with no request to the hub, from the dataset's pinned commit."""
+    hub.requests.clear()
+    result = featcache(*extract_args(out))
+    assert result.exit_code == 0, result.output
+    assert hub.requests == []
+    assert open_store(out).provenance.dataset.revision == repos[DATASET]
+
+
 def test_offline_with_the_cache_filled_needs_no_hub(hub, repos, offline, tmp_path):
     assert featcache(*extract_args(tmp_path / "online.zarr")).exit_code == 0
     offline()
-    hub.requests.clear()
-    result = featcache(*extract_args(tmp_path / "offline.zarr"))
-    assert result.exit_code == 0, result.output
-    assert hub.requests == []
-    assert open_store(tmp_path / "offline.zarr").provenance.dataset.revision == repos[DATASET]
+    _extracts_asking_the_hub_nothing(hub, repos, tmp_path / "offline.zarr")
     np.testing.assert_array_equal(_features(tmp_path / "offline.zarr"), _features(tmp_path / "online.zarr"))
 
 
@@ -124,8 +130,4 @@ def test_offline_with_an_empty_cache_says_what_to_download(hub, repos, offline, 
     offline(False)
     _run_hf(_offered_command(dataset_missing))
     offline()
-    hub.requests.clear()
-    result = featcache(*extract_args(tmp_path / "s.zarr"))
-    assert result.exit_code == 0, result.output
-    assert hub.requests == []
-    assert open_store(tmp_path / "s.zarr").provenance.dataset.revision == repos[DATASET]
+    _extracts_asking_the_hub_nothing(hub, repos, tmp_path / "s.zarr")

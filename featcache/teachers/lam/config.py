@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 from typing import Any
 
 from featcache.errors import TeacherError
+from featcache.teachers.base import read_config_json
 
 __all__ = ["FRAME_SIZE", "HUB_CHECKPOINT_FILE", "LAMConfig", "NUM_CODES", "PRESETS"]
 
@@ -51,6 +53,11 @@ class LAMConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> LAMConfig:
+        """Read a config file (``featcache.teachers.base.read_config_json``)."""
+        return cls.from_dict(read_config_json(path))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> LAMConfig:

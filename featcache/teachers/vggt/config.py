@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from featcache.errors import TeacherError
+from featcache.teachers.base import read_config_json
 
 __all__ = ["PRESETS", "PatchEmbedConfig", "TargetSpec", "VGGTConfig"]
 
@@ -85,18 +85,8 @@ class VGGTConfig:
 
     @classmethod
     def from_json(cls, path: str | Path) -> VGGTConfig:
-        """Read a config object; a file that wraps it as ``{"config": {...}}`` (the reference files) works too."""
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise TeacherError(f"teacher config not found: {path}") from None
-        except json.JSONDecodeError as err:
-            raise TeacherError(f"teacher config {path} is not valid JSON: {err}") from None
-        if isinstance(data, dict) and isinstance(data.get("config"), dict):
-            data = data["config"]
-        if not isinstance(data, dict):
-            raise TeacherError(f"teacher config {path} must hold a JSON object")
+        """Read a config file (``featcache.teachers.base.read_config_json``)."""
+        data = read_config_json(path)
         try:
             return cls.from_dict(data)
         except TypeError as err:
