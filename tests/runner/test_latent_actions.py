@@ -298,3 +298,11 @@ def test_a_dask_worker_makes_the_same_codes(both_store, sample_dataset, lam_conf
     summary = run(sample_dataset, lam(lam_config_file), out, workers=1)
     assert summary.complete and summary.shards_done == 10
     assert shard_files(out, "latent_actions") == shard_files(both_store, "latent_actions")
+
+
+def test_a_lam_config_file_reads_as_a_vggt_one(reference_dir, tmp_path):
+    wrapped = reference_dir / "lam_tiny_ref_a" / "lam_tiny_ref_a.json"  # {"config": {...}, ...}
+    spec = resolve_teacher("univla-lam", config_path=wrapped, random_init=True)
+    assert spec.config == LAMConfig.from_dict(json.loads(wrapped.read_text())["config"]) and spec.name == "lam-custom"
+    with pytest.raises(TeacherError, match="teacher config not found: .*nope.json"):
+        resolve_teacher("univla-lam", config_path=tmp_path / "nope.json", random_init=True)
