@@ -169,7 +169,7 @@ BENCH_TEACHER = {
 def bench_teacher_spec(grid: tuple[int, int] = (16, 16)):
     from featcache.teachers.registry import resolve_teacher
 
-    return resolve_teacher(config_path=teacher_config_file("vggt-bench", BENCH_TEACHER), random_init=True, grid=grid)
+    return resolve_teacher(config=teacher_config_file("vggt-bench", BENCH_TEACHER), random_init=True, grid=grid)
 
 
 def vggt_flops_per_frame(config, tokens: int | None = None) -> float:

@@ -22,7 +22,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
 from _common import BENCH_DIR, CAMERA, machine_header, sample_dataset, table, verdict  # noqa: E402
 
 TARGET = 0.9
@@ -66,11 +65,11 @@ def run_extract(root: Path, spec, out: Path, threads: int | None) -> float:
 
 def stage_costs(root: Path, spec, frames: int = 64) -> dict[str, float]:
     """CPU milliseconds per frame of each stage, alone, in this thread."""
-    from featcache.compute import frame_windows
+    from featcache.options import ExtractOptions
     from featcache.runner.run import store_layout, wanted_provenance
     from featcache.sources import SourceSpec, open_source
     from featcache.store import create_store
-    from featcache.options import ExtractOptions
+    from featcache.teachers.vggt.frames import frame_windows
 
     source = open_source(SourceSpec(root=str(root)))
     teacher = SimulatedTeacher(spec, 0.0)

@@ -20,10 +20,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-
 from _common import BENCH_DIR, CAMERA, bench_teacher_spec, machine_header, median, sample_dataset, table  # noqa: E402
 
-COMPRESSORS = ("none", "zstd", "blosc")
+from featcache.arrays import COMPRESSORS  # noqa: E402
 
 
 def main() -> None:

@@ -11,9 +11,18 @@ from typing import Any
 import click
 
 from featcache import __version__
+from featcache.arrays import ARRAY_KINDS
 from featcache.errors import FeatcacheError
 from featcache.logs import configure_logging
-from featcache.options import ExtractOptions, SourceOptions, TeacherOptions, click_options, parse_grid
+from featcache.options import (
+    VERIFY_LEVELS,
+    ExtractOptions,
+    SourceOptions,
+    TeacherOptions,
+    VerifyOptions,
+    click_options,
+    parse_grid,
+)
 
 
 def _reported(command: Callable[..., Any]) -> Callable[..., Any]:
@@ -63,9 +72,10 @@ def extract(**params: Any) -> None:
     """
     from featcache.runner import ExtractFailed
     from featcache.runner import extract as run_extract
+    from featcache.teachers.registry import resolve_teacher
 
     options = ExtractOptions.from_params(params)
-    source, teacher = SourceOptions.from_params(params).resolve(), TeacherOptions.from_params(params).resolve()
+    source, teacher = SourceOptions.from_params(params).resolve(), resolve_teacher(TeacherOptions.from_params(params))
     try:
         summary = run_extract(source, teacher, options)
     except ExtractFailed as err:
@@ -88,15 +98,16 @@ def datasets() -> None:
 def _arrays_of(store: str, array: str | None) -> list[str]:
     """``array``, or every array the store holds."""
     from featcache.store import open_store
+    from featcache.store.provenance import known_arrays
     from featcache.store.reader import read_provenance
 
-    held = sorted(read_provenance(Path(store))[1])
+    held = sorted(known_arrays(read_provenance(Path(store))[1]))
     if array and array not in held:
         open_store(store, array=array)  # raises, naming the arrays it holds
     return [array] if array else held
 
 
-_ARRAY_OPTION = click.option("--array", type=click.Choice(["features", "latent_actions"]),
+_ARRAY_OPTION = click.option("--array", type=click.Choice(list(ARRAY_KINDS)),
                              help="One array of the store (default: every array it holds).")  # fmt: skip
 
 
@@ -124,17 +135,26 @@ def inspect(store: str, array: str | None, png: str | None, frames: int, camera:
 @main.command()
 @click.argument("store", type=click.Path())
 @_ARRAY_OPTION
-@click.option("--recompute", default=0, show_default=True, help="Re-run the teacher on K random frames and compare.")
+@click.option("--level", type=click.Choice(VERIFY_LEVELS[1:]), default=VerifyOptions.level, show_default=True,
+              help="checksums: every shard's bytes against its record, its rows valid; recompute: also --recompute "
+              "random frames recomputed with the teacher and compared.")  # fmt: skip
+@click.option("--recompute", type=click.IntRange(min=1), default=VerifyOptions.recompute, show_default=True,
+              help="Frames recomputed at --level recompute (giving it implies that level).")  # fmt: skip
 @click.option("--seed", default=0, show_default=True, help="Seed choosing the --recompute frames.")
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--root", type=click.Path(file_okay=False), help="The dataset's folder for --recompute, if it moved.")
+@click.pass_context
 @_reported
-def verify(store: str, array: str | None, recompute: int, seed: int, device: str, root: str | None) -> None:
+def verify(ctx: click.Context, store: str, array: str | None, level: str, recompute: int, seed: int, device: str,
+           root: str | None) -> None:  # fmt: skip
     """Check every shard of each array: recorded complete, bytes matching the checksum, rows valid (no NaN/Inf)."""
     from featcache.verify import verify_store
 
+    if ctx.get_parameter_source("recompute") is click.core.ParameterSource.COMMANDLINE:
+        level = "recompute"
+    frames = VerifyOptions(level=level, recompute=recompute).recompute_frames
     reports = [
-        verify_store(store, recompute=recompute, seed=seed, device=device, root=root, array=name)
+        verify_store(store, recompute=frames, seed=seed, device=device, root=root, array=name)
         for name in _arrays_of(store, array)
     ]
     ok = all(report.ok for report in reports)

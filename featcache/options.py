@@ -13,24 +13,25 @@ from typing import Any
 
 import click
 
+from featcache.arrays import COMPRESSORS
 from featcache.errors import BadInputError
+from featcache.store.layout import StoreLayout
+from featcache.store.records import VERIFY_LEVELS
+from featcache.teachers.vggt.config import PRECISIONS
 
 __all__ = [
+    "ON_ERROR",
+    "VERIFY_LEVELS",
     "ExtractOptions",
     "SourceOptions",
     "TeacherOptions",
     "VerifyOptions",
-    "ON_ERROR",
-    "COMPRESSORS",
-    "VERIFY_LEVELS",
     "click_options",
     "parse_grid",
 ]
 
 ON_ERROR = ("fail", "skip-episode")
-COMPRESSORS = ("none", "zstd", "blosc")
-VERIFY_LEVELS = ("none", "checksums", "recompute")
-PRECISIONS = ("fp32", "bf16-autocast", "bf16")  # the teacher's arithmetic (featcache.teachers.vggt.Precision)
+_LAYOUT_DEFAULTS = {f.name: f.default for f in fields(StoreLayout)}
 
 
 def parse_grid(value: str | tuple[int, int] | list[int]) -> tuple[int, int]:
@@ -126,21 +127,15 @@ class TeacherOptions(_Options):
     def __post_init__(self) -> None:
         object.__setattr__(self, "grid", parse_grid(self.grid))
 
-    def resolve(self):
-        from featcache.teachers.registry import resolve_teacher
-
-        return resolve_teacher(
-            self.name, self.config, self.weights, self.random_init, self.seed, self.layer, self.grid, self.window,
-            self.precision, self.compile, self.lam_window,
-        )  # fmt: skip
-
 
 @dataclass(frozen=True)
 class ExtractOptions(_Options):
     out: str = _option("", "The store to create or resume (a .zarr folder).", "--out", "store", key="path", path=True,
                        required=True)  # fmt: skip
-    frames_per_shard: int = _option(64, "Frames per shard (the write unit).", "--frames-per-shard", "store")
-    compressor: str = _option("none", "Codec of the features array.", "--compressor", "store", choices=COMPRESSORS)
+    frames_per_shard: int = _option(_LAYOUT_DEFAULTS["frames_per_shard"], "Frames per shard (the write unit).",
+                                    "--frames-per-shard", "store")  # fmt: skip
+    compressor: str = _option(_LAYOUT_DEFAULTS["compressor"], "Codec of the array extracted (none, zstd, blosc).",
+                              "--compressor", "store", choices=COMPRESSORS)  # fmt: skip
     batch_size: int = _option(8, "Windows per teacher forward pass.", "--batch-size", "cluster")
     workers: int | None = _option(
         None,
@@ -162,8 +157,14 @@ class ExtractOptions(_Options):
         "fail", "fail: stop at the first bad episode; skip-episode: quarantine it (recorded in the store) and go on.",
         "--on-error", "errors", choices=ON_ERROR,
     )  # fmt: skip
-    overwrite: bool = _option(False, "Replace a store made with other settings (built beside it, then swapped in).",
-                              "--overwrite", is_flag=True)  # fmt: skip
+    overwrite: bool = _option(
+        False,
+        "Replace an array made with other settings, or from episodes that changed (built beside the store, then "
+        "swapped in); an array made with these settings is resumed instead.",
+        "--overwrite", is_flag=True,
+    )  # fmt: skip
+    rebuild_identical: bool = _option(False, "With overwrite, rebuild an array made with these very settings too "
+                                      "(featcache run --rebuild).")  # fmt: skip
     summary_path: str | None = _option(None, "Also write the JSON summary here.", "--summary")
     progress: bool | None = _option(None, "A progress bar (default: on a terminal; log lines otherwise).")
     publish: bool = _option(True, "Publish the store for readers once it is complete.")
@@ -199,6 +200,14 @@ class VerifyOptions(_Options):
     def __post_init__(self) -> None:
         if self.level not in VERIFY_LEVELS:
             raise BadInputError(f"verify.level must be one of {', '.join(VERIFY_LEVELS)}, got {self.level!r}")
+        if self.level == "recompute" and (isinstance(self.recompute, bool) or not isinstance(self.recompute, int)
+                                          or self.recompute < 1):  # fmt: skip
+            raise BadInputError(f"verify.recompute must be a whole number >= 1 at level recompute, got {self.recompute!r}")
+
+    @property
+    def recompute_frames(self) -> int:
+        """Frames to recompute: ``recompute`` at level recompute, none below it."""
+        return self.recompute if self.level == "recompute" else 0
 
 
 def _click_option(f: Field) -> Callable:

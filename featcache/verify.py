@@ -1,5 +1,5 @@
-"""``featcache verify``: every shard of an array recorded, its bytes matching the record, its rows valid (features
-finite, codes written) outside quarantined episodes; optionally a few random frames recomputed with the teacher and
+"""``featcache verify``: every shard of an array recorded, its bytes matching the record, its rows valid (as the
+array's kind defines it: features finite, codes written) outside quarantined episodes; optionally a few random frames recomputed with the teacher and
 compared."""
 
 from __future__ import annotations
@@ -11,14 +11,11 @@ from typing import Any
 
 import numpy as np
 
+from featcache.arrays import FEATURES
 from featcache.errors import DatasetChangedError, StoreError
-from featcache.store import FeatureStore, ShardRecord, StoreLayout, open_store
-from featcache.store.layout import FEATURES
+from featcache.store import FeatureStore, ShardRecord, open_store
 
 __all__ = ["VerifyReport", "verify_store"]
-
-# Stored rows are float16: recomputed float32 values agree to its rounding, about 1e-3 relative.
-RECOMPUTE_TOLERANCE = 1e-2
 
 
 @dataclass
@@ -75,11 +72,10 @@ def verify_store(
             start, stop = record.start, record.stop
             quarantined = {q["episode"] for q in record.quarantined} | {e for c, e in left_out if c == camera}
             expected = ~np.isin(episode_of_row[start:stop], list(quarantined))
-            bad = _invalid_rows(rows, layout) & expected
+            bad = layout.kind.invalid_rows(rows) & expected
             if bad.any():
-                what = "NaN/Inf" if layout.array == FEATURES else "unwritten codes"
                 report.problems.append(
-                    f"camera {camera}: shard {shard} of {layout.array} holds {what} at frames "
+                    f"camera {camera}: shard {shard} of {layout.array} holds {layout.kind.invalid} at frames "
                     f"{(start + np.flatnonzero(bad)).tolist()[:8]}"
                 )
                 continue
@@ -87,22 +83,6 @@ def verify_store(
     if recompute and not report.problems and report.passed:
         _recompute(store, report, recompute, seed, device, root)
     return report
-
-
-def _invalid_rows(rows: np.ndarray, layout: StoreLayout) -> np.ndarray:
-    """Per row: True where any value is not finite (features), or is the fill value no code takes (codes)."""
-    axes = tuple(range(1, rows.ndim))
-    if np.issubdtype(rows.dtype, np.floating):
-        return ~np.isfinite(rows).all(axis=axes)
-    return (rows == layout.fill_value).any(axis=axes)
-
-
-def _difference(fresh: np.ndarray, stored: np.ndarray) -> float:
-    """Features: the largest error relative to the row's largest value. Codes: the fraction that differ."""
-    if not np.issubdtype(stored.dtype, np.floating):
-        return float(np.mean(fresh != stored))
-    fresh, stored = fresh.astype(np.float32), stored.astype(np.float32)
-    return float(np.abs(fresh - stored).max() / max(np.abs(fresh).max(), 1e-6))
 
 
 def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int, device: str, root: str | None) -> None:
@@ -133,9 +113,9 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
         fresh = teacher_spec.compute(teacher, inputs, 1, np.array([frame]), camera)[0]
         # From the verified shard bytes: rows of a store not yet published are checked before readers may see them.
         _, rows = store.recorded_rows(camera, record.shard)
-        error = _difference(fresh, rows[frame - record.start])
+        error = store.layout.kind.difference(fresh, rows[frame - record.start])
         worst = max(worst, error)
-        if error > RECOMPUTE_TOLERANCE:
+        if error > store.layout.kind.recompute_tolerance:
             report.problems.append(f"camera {camera}: frame {frame} differs from a recomputation (relative error {error:.3g})")
         report.recomputed += 1
     report.recompute_max_error = worst

@@ -1,4 +1,4 @@
-"""Shared fixtures: the reference data beside the repository, small teachers."""
+"""Shared fixtures: the reference data carried under tests/reference, small teachers."""
 
 from __future__ import annotations
 
@@ -7,16 +7,21 @@ from pathlib import Path
 
 import pytest
 
-REFERENCE_DIR = Path(
-    os.environ.get("FEATCACHE_REFERENCE_DIR", Path(__file__).resolve().parents[2] / "shared" / "reference")
-)
+# Byte-identical copies of the files of ../shared/reference that the tests read, so a clone tests itself
+# (tests/test_reference_copies.py keeps them equal where shared/ is beside the clone).
+REFERENCE_DIR = Path(__file__).resolve().parent / "reference"
 
 
 @pytest.fixture(scope="session")
 def reference_dir() -> Path:
-    if not REFERENCE_DIR.is_dir():
-        pytest.fail(f"reference data not found at {REFERENCE_DIR} (set FEATCACHE_REFERENCE_DIR)")
     return REFERENCE_DIR
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _checkpoint_digests_kept_apart(tmp_path_factory):
+    """The suite's memo of checkpoint digests (featcache.teachers.checkpoints) in a folder of its own, inherited by
+    the commands the tests start."""
+    os.environ["FEATCACHE_CACHE_DIR"] = str(tmp_path_factory.mktemp("featcache-cache"))
 
 
 @pytest.fixture(scope="session")

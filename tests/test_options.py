@@ -68,10 +68,14 @@ def test_a_bad_grid_is_named():
         parse_grid("0x4")
 
 
-def test_the_precision_choices_are_the_teachers():
-    from typing import get_args
+def test_every_precision_the_cli_offers_builds_a_teacher(tiny_teacher):
+    from click.testing import CliRunner
 
-    from featcache.options import PRECISIONS
-    from featcache.teachers.vggt.teacher import Precision
+    from featcache.teachers.vggt import VGGTTeacher
 
-    assert get_args(Precision) == PRECISIONS
+    result = CliRunner().invoke(main, ["extract", "--out", "x.zarr", "--precision", "fp16"])
+    offered = result.output.split("fp16' is not one of ")[1].split(".")[0]
+    choices = [c.strip(" '") for c in offered.split(",")]
+    assert result.exit_code == 2 and choices == ["fp32", "bf16-autocast", "bf16"]
+    for precision in choices:
+        assert VGGTTeacher(tiny_teacher.build().aggregator, tiny_teacher.target, precision=precision).precision == precision

@@ -18,6 +18,7 @@ from featcache.runner import ExtractFailed, extract
 from featcache.runner.run import store_layout, wanted_provenance
 from featcache.sources import open_source
 from featcache.store import StoreLock, StoreWriter, open_existing_store, swap_in, unverified_shards
+from featcache.teachers.registry import resolve_teacher
 from featcache.verify import verify_store
 
 __all__ = ["JobResult", "JobFailed", "run_job", "EXIT_CODES", "status_of"]
@@ -72,8 +73,8 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
     ``JobFailed`` (nothing new published; every finished shard kept) where shards or verification fail."""
     began = time.perf_counter()
     result = JobResult(spec=spec.path, store=spec.store)
-    source, teacher = spec.source.resolve(), spec.teacher.resolve().for_device(spec.extract.device)
-    options = replace(spec.extract, overwrite=rebuild, progress=progress, publish=False)
+    source, teacher = spec.source.resolve(), resolve_teacher(spec.teacher).for_device(spec.extract.device)
+    options = replace(spec.extract, overwrite=rebuild, rebuild_identical=rebuild, progress=progress, publish=False)
     with StoreLock(spec.store) as lock:
         result.took_over_lock_of = lock.took_over
         dataset = open_source(source)
@@ -153,8 +154,8 @@ def _verify(spec: JobSpec, target: Path, array: str, result: JobResult):
         return None
     store = open_existing_store(target, array)
     todo = unverified_shards(store, level)
-    recompute = spec.verify.recompute if level == "recompute" else 0
-    report = verify_store(target, recompute=recompute, device=spec.extract.device, shards=todo, array=array)
+    report = verify_store(target, recompute=spec.verify.recompute_frames, device=spec.extract.device, shards=todo,
+                          array=array)  # fmt: skip
     result.verify = report.to_dict()
     if report.ok:
         writer = StoreWriter(target, array)

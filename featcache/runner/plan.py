@@ -68,10 +68,10 @@ class ExtractJob:
     dataset_fingerprint: str
     teacher: TeacherRecipe
     store: str  # where this run writes: the store, or the replacement being built beside it
-    batch_size: int = 8
-    device: str = "cpu"
-    torch_threads: int | None = None
-    on_error: str = "fail"
+    batch_size: int  # these four as ExtractOptions gives them (the defaults are there)
+    device: str
+    torch_threads: int | None
+    on_error: str
 
 
 @dataclass(frozen=True)

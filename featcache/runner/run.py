@@ -36,7 +36,7 @@ from featcache.store.writer import now
 if TYPE_CHECKING:
     from featcache.teachers.base import TeacherRecipe
 
-__all__ = ["ExtractOptions", "ExtractSummary", "ExtractFailed", "extract", "wanted_provenance"]
+__all__ = ["ExtractFailed", "ExtractOptions", "ExtractSummary", "extract", "wanted_provenance"]
 
 log = logging.getLogger("featcache")
 LOG_EVERY_S = 30.0
@@ -94,7 +94,6 @@ def store_layout(info: DatasetInfo, teacher: TeacherRecipe, options: ExtractOpti
         num_frames=info.num_frames,
         row_shape=teacher.row_shape,
         frames_per_shard=options.frames_per_shard,
-        dtype=teacher.dtype,
         compressor=options.compressor,
         array=teacher.array,
     )
@@ -139,7 +138,7 @@ def extract(
     with StoreLock(options.out):
         prepared = prepare_store(
             options.out, wanted_provenance(info, teacher, layout), info.frame_indices(), info.fingerprint_of,
-            rebuild=options.overwrite,
+            rebuild=options.overwrite, rebuild_identical=options.rebuild_identical,
         )  # fmt: skip
         summary.grew_from_frames, summary.written_to = prepared.grew_from_frames, str(prepared.path)
         written = {
@@ -174,7 +173,7 @@ def extract(
 def _execute(executor: Executor, job: ExtractJob, units, summary: ExtractSummary, progress: bool | None, began: float):
     show_bar = sys.stderr.isatty() if progress is None else progress
     last_log = time.perf_counter()
-    stop_early = lambda: summary.shards_failed > 0  # noqa: E731 - fail fast: start nothing new after a failure
+    stop_early = lambda: summary.shards_failed > 0
     order = {(unit.camera, unit.shard): position for position, unit in enumerate(units)}
     failed: list[tuple[int, str]] = []
     with tqdm(total=sum(u.frames for u in units), unit="frame", disable=not show_bar, dynamic_ncols=True) as bar:

@@ -93,7 +93,7 @@ def compute_shard(job: ExtractJob, unit: ShardUnit, writer: StoreWriter) -> tupl
     source = _source(job.source, job.dataset_fingerprint)
     teacher, device_lock = _teacher(job.teacher, _device(job.device))
     layout = writer.layout
-    rows = np.full((unit.stop - unit.start, *layout.row_shape), layout.fill_value, dtype=layout.dtype)
+    rows = np.full((unit.stop - unit.start, *layout.row_shape), layout.kind.fill_value, dtype=layout.dtype)
     quarantined: list[dict[str, Any]] = []
     if unit.kept:
         rows[: unit.kept] = writer.recorded_rows(unit.camera, unit.shard, unit.first_new)

@@ -9,17 +9,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from featcache.arrays import COMPRESSORS, FEATURES, ArrayKind, array_kind
 from featcache.errors import StoreError
-from featcache.options import COMPRESSORS
 
 __all__ = [
+    "EPISODE_INDEX",
     "FORMAT_NAME",
     "FORMAT_VERSION",
-    "PROVENANCE_ATTR",
-    "FEATURES",
-    "LATENT_ACTIONS",
-    "EPISODE_INDEX",
     "FRAME_INDEX",
+    "PROVENANCE_ATTR",
     "StoreLayout",
     "lock_path",
     "rebuild_path",
@@ -29,11 +27,8 @@ FORMAT_NAME = "glad-featcache"
 FORMAT_VERSION = 3
 READABLE_VERSIONS = (1, 2, 3)
 PROVENANCE_ATTR = "featcache"
-# The arrays a store may hold, each per camera and each with its own teacher, provenance and records: VGGT's pooled
-# features, and UniVLA's latent-action codes. Version 3 stores may hold both; versions 1 and 2 hold only features.
-FEATURES = "features"
-LATENT_ACTIONS = "latent_actions"
-ARRAYS = (FEATURES, LATENT_ACTIONS)
+# A store holds arrays of the kinds of featcache.arrays, each per camera and each with its own teacher, provenance and
+# records. Version 3 stores may hold several; versions 1 and 2 hold only features.
 EPISODE_INDEX = "episode_index"
 FRAME_INDEX = "frame_index"
 # Version 2 keeps each array's bookkeeping inside the array's own folder, where Zarr never lists, so zarr tools and
@@ -52,16 +47,17 @@ class StoreLayout:
     num_frames: int
     row_shape: tuple[int, ...]
     frames_per_shard: int = 64
-    dtype: str = "float16"
+    dtype: str | None = None  # the kind's (featcache.arrays); recorded so the file says what its rows are
     compressor: str = "none"
     array: str = FEATURES
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "row_shape", tuple(int(n) for n in self.row_shape))
-        if self.array not in ARRAYS:
-            raise StoreError(f"unknown store array {self.array!r}; a store holds {', '.join(ARRAYS)}")
-        if not self.row_shape or min(self.row_shape) < 1:
-            raise StoreError(f"row shape {self.row_shape} of {self.array} must be one or more positive sizes")
+        self.kind.check_row_shape(self.row_shape)
+        if self.dtype is None:
+            object.__setattr__(self, "dtype", self.kind.dtype)
+        if self.dtype != self.kind.dtype:
+            raise StoreError(f"the {self.array} array holds {self.kind.dtype}, not {self.dtype}")
         if not self.cameras:
             raise StoreError("a store needs at least one camera")
         for camera in self.cameras:
@@ -71,6 +67,10 @@ class StoreLayout:
             raise StoreError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
         if self.compressor not in COMPRESSORS:
             raise StoreError(f"unknown compressor {self.compressor!r}; choose from {', '.join(COMPRESSORS)}")
+
+    @property
+    def kind(self) -> ArrayKind:
+        return array_kind(self.array)
 
     @property
     def num_patches(self) -> int:
@@ -84,15 +84,6 @@ class StoreLayout:
         if len(self.row_shape) != 2:
             raise StoreError(f"the {self.array} array's rows are {list(self.row_shape)}, not [patches, channels]")
         return self.row_shape[0], self.row_shape[1]
-
-    @property
-    def fill_value(self) -> float | int:
-        """What rows never written hold: NaN for features; for codes, a value no code takes."""
-        return float("nan") if self.dtype.startswith("float") else 255
-
-    @property
-    def dimension_names(self) -> tuple[str, ...]:
-        return ("frame", "patch", "channel") if self.array == FEATURES else ("frame", "code")
 
     @property
     def num_shards(self) -> int:

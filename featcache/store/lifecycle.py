@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
+from featcache.arrays import FEATURES
 from featcache.errors import DatasetChangedError, MissingArrayError, StoreError, StoreMismatchError
-from featcache.options import VERIFY_LEVELS
-from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, lock_path, rebuild_path
+from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, lock_path, rebuild_path
 from featcache.store.lock import StoreLock
-from featcache.store.provenance import Provenance
+from featcache.store.provenance import Provenance, known_arrays
 from featcache.store.reader import FeatureStore, open_store, read_provenance
-from featcache.store.records import TEMP_SUFFIX, fsync_path
+from featcache.store.records import TEMP_SUFFIX, VERIFY_LEVELS, fsync_path
 from featcache.store.writer import (
     PARTIAL_SUFFIX,
     StoreWriter,
@@ -36,7 +36,6 @@ from featcache.store.writer import (
 
 __all__ = [
     "PreparedStore",
-    "VERIFY_LEVELS",
     "clean_leftovers",
     "create_store",
     "open_existing_store",
@@ -87,7 +86,7 @@ def clean_leftovers(path: str | Path) -> int:
             _, arrays = read_provenance(path)
         except StoreError as err:
             raise _not_a_store(path, err) from None
-        for name, provenance in arrays.items():
+        for name, provenance in known_arrays(arrays).items():
             if provenance.format_version >= 2:
                 StoreWriter(path, name).recover()
     return len(leftovers) + len(stagings)
@@ -140,7 +139,7 @@ def _check_other_arrays(path: Path, wanted: Provenance, fingerprint_of: Callable
     other array was made from. Not ``strict``: an earlier state of it, still in that array's history, will do."""
     name = wanted.layout.array
     _, arrays = read_provenance(path)
-    for other, provenance in arrays.items():
+    for other, provenance in known_arrays(arrays).items():
         recorded = provenance.dataset
         if other == name:
             continue
@@ -154,6 +153,17 @@ def _check_other_arrays(path: Path, wanted: Provenance, fingerprint_of: Callable
                 f"array of store {path} was made from ({recorded.num_episodes} episodes, fingerprint "
                 f"{recorded.fingerprint[:19]}…): a store's arrays are of one dataset; choose another --out"
             )
+
+
+def _holds_these_rows(store: FeatureStore, wanted: Provenance, fingerprint_of: Callable[[int], str]) -> bool:
+    """Whether ``store``'s array is what ``wanted`` would make: the same identity, of the same (or a grown) dataset."""
+    if store.provenance.identity_differences(wanted):
+        return False
+    try:
+        _check_dataset(store, wanted, fingerprint_of, "")
+    except DatasetChangedError:
+        return False
+    return True
 
 
 def _resumable_rebuild(target: Path, wanted: Provenance, fingerprint_of: Callable[[int], str]) -> FeatureStore | None:
@@ -175,10 +185,12 @@ def prepare_store(
     frame_indices: tuple[np.ndarray, np.ndarray],
     fingerprint_of: Callable[[int], str],
     rebuild: bool = False,
+    rebuild_identical: bool = False,
 ) -> PreparedStore:
     """Create, resume or grow the array ``wanted`` describes in the store at ``path`` (adding it to a store that
     holds only the other array); with ``rebuild``, the same for a replacement beside it (resumed if a rebuild was
-    cut short), which ``swap_in`` puts in place, with the store's other array, once it is complete.
+    cut short; unless ``rebuild_identical``, only where the array there differs from ``wanted``), which ``swap_in``
+    puts in place, with the store's other array, once it is complete.
 
     An array made with other settings is refused naming each field; so is a dataset whose first episodes changed,
     or one that is not the dataset of the store's other array.
@@ -186,6 +198,8 @@ def prepare_store(
     path = Path(path)
     _require_lock(path)
     existing = open_existing_store(path, wanted.layout.array)
+    if rebuild and not rebuild_identical and existing is not None and _holds_these_rows(existing, wanted, fingerprint_of):
+        rebuild = False  # nothing to replace: the same settings, the same dataset; resumed and grown as it is
     if path.exists():
         _check_other_arrays(path, wanted, fingerprint_of, strict=rebuild)
     target = rebuild_path(path) if rebuild and existing is not None else path
@@ -269,16 +283,18 @@ def _carry_other_arrays(built: Path, path: Path, array: str) -> None:
     if not carried:
         return
     try:
-        for name, provenance in carried.items():
-            for camera in provenance.layout.cameras:
+        for name in carried:
+            # Every camera folder holding the array: an opaque array's layout is not known here, its folders are.
+            for camera in sorted(p.parent.parent.name for p in path.glob(f"*/{name}/zarr.json")):
                 if not (built / camera / "zarr.json").is_file():  # a camera only the carried array has
                     (built / camera).mkdir()
                     shutil.copy2(path / camera / "zarr.json", built / camera / "zarr.json")
                     for index in (EPISODE_INDEX, FRAME_INDEX):
                         shutil.copytree(path / camera / index, built / camera / index, copy_function=_link_or_copy)
-                destination = built / provenance.layout.array_path(camera)
-                shutil.rmtree(destination, ignore_errors=True)
-                shutil.copytree(path / provenance.layout.array_path(camera), destination, copy_function=_link_or_copy)
+                destination = built / camera / name
+                if destination.exists():
+                    shutil.rmtree(destination)
+                shutil.copytree(path / camera / name, destination, copy_function=_link_or_copy)
         write_store_attribute(built, new | carried)
     except OSError as err:
         raise storage_error("carry the other arrays into", built, err) from err

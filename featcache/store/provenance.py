@@ -13,16 +13,19 @@ import json
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.errors import StoreError
-from featcache.store.layout import ARRAYS, FEATURES, FORMAT_NAME, FORMAT_VERSION, READABLE_VERSIONS, StoreLayout
+from featcache.store.layout import FORMAT_NAME, FORMAT_VERSION, READABLE_VERSIONS, StoreLayout
 
 __all__ = [
     "DatasetState",
     "DatasetVersion",
+    "OpaqueArray",
     "Provenance",
     "Published",
     "QuarantineEntry",
     "TeacherIdentity",
+    "known_arrays",
     "merge_quarantine",
     "parse_store_attribute",
     "store_attribute",
@@ -30,10 +33,9 @@ __all__ = [
 
 # Fields of ``TeacherIdentity`` and ``StoreLayout`` that decide what every row holds. Where a weights file moved,
 # the dataset folder was renamed or the software is newer, the rows are still the same; the dataset's own content
-# is compared apart, by fingerprint, since a grown dataset extends its store.
-_TEACHER_IDENTITY = (
-    "name", "config", "weights_sha256", "random_init_seed", "preprocessing", "layer", "grid", "window", "precision",
-)  # fmt: skip
+# is compared apart, by fingerprint, since a grown dataset extends its store. Besides these, every parameter a
+# teacher records of itself (``TeacherIdentity.params``) is part of the identity.
+_TEACHER_IDENTITY = ("name", "config", "weights_sha256", "random_init_seed")
 _LAYOUT_IDENTITY = ("array", "cameras", "row_shape", "dtype", "frames_per_shard", "compressor")
 
 
@@ -44,16 +46,15 @@ def _plain(value: Any) -> Any:
 
 @dataclass(frozen=True)
 class TeacherIdentity:
+    """What made an array's rows: the teacher, its weights, and its own parameters (``params``: whatever its recipe
+    records, e.g. VGGT's layer, grid, window, preprocessing and precision; the LAM's window), kept as a whole."""
+
     name: str
     config: dict[str, Any]
-    layer: int | None  # VGGT's aggregator layer; None for the latent action model
-    grid: tuple[int, int] | None  # the pooled patch grid; None for the latent action model
-    window: int  # VGGT: frames per window ending at the target; LAM: the pair (t, t + window - 1)
-    preprocessing: str
     weights: str | None = None  # where the weights were loaded from: informative only
     weights_sha256: str | None = None
     random_init_seed: int | None = None
-    precision: str | None = None  # the forward pass's arithmetic (fp32, bf16-autocast, bf16); None before it was recorded
+    params: dict[str, Any] = field(default_factory=dict)
 
     @property
     def real_teacher(self) -> bool:
@@ -62,13 +63,22 @@ class TeacherIdentity:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TeacherIdentity:
-        known = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
-        grid = data.get("grid")
-        return cls(**(known | {"grid": tuple(grid) if grid is not None else None, "layer": data.get("layer")}))
+        """From a teacher's ``provenance()`` or a stored entry: its own parameters stored beside the common fields."""
+        common = {"name", "config", "weights", "weights_sha256", "random_init_seed"}
+        # A parameter recorded as None is one the teacher does not have (stores before version 3.1 recorded VGGT's
+        # layer and grid as None for the latent action model).
+        params = {k: _plain(v) for k, v in data.items() if k not in common | {"real_teacher"} and v is not None}
+        return cls(**{k: data[k] for k in common if k in data}, params=params)
 
     def to_dict(self) -> dict[str, Any]:
-        grid = list(self.grid) if self.grid is not None else None
-        return asdict(self) | {"grid": grid, "real_teacher": self.real_teacher}
+        return {
+            "name": self.name,
+            "config": self.config,
+            "weights": self.weights,
+            "weights_sha256": self.weights_sha256,
+            "random_init_seed": self.random_init_seed,
+            "real_teacher": self.real_teacher,
+        } | self.params
 
 
 @dataclass(frozen=True)
@@ -197,32 +207,64 @@ class Provenance:
     def identity(self) -> dict[str, Any]:
         """The fields that decide what every row holds, by dotted name (``teacher.grid``, ``layout.compressor``)."""
         teacher, layout = self.teacher.to_dict(), self.layout.to_dict()
-        return {f"teacher.{k}": _plain(teacher[k]) for k in _TEACHER_IDENTITY} | {
-            f"layout.{k}": _plain(layout[k]) for k in _LAYOUT_IDENTITY
-        }
+        return (
+            {f"teacher.{k}": _plain(teacher[k]) for k in _TEACHER_IDENTITY}
+            | {f"teacher.{k}": _plain(v) for k, v in sorted(self.teacher.params.items())}
+            | {f"layout.{k}": _plain(layout[k]) for k in _LAYOUT_IDENTITY}
+        )
 
     def identity_differences(self, wanted: Provenance) -> list[str]:
-        """``"field: store has X, asked for Y"`` for each identity field that differs."""
+        """``"field: store has X, asked for Y"`` for each identity field that differs (a parameter only one side
+        records differs too: "not recorded")."""
         mine, theirs = self.identity(), wanted.identity()
-        return [f"{name}: store has {mine[name]!r}, asked for {theirs[name]!r}" for name in mine if mine[name] != theirs[name]]
+        absent = "not recorded"
+        return [
+            f"{name}: store has {mine.get(name, absent)!r}, asked for {theirs.get(name, absent)!r}"
+            for name in dict.fromkeys([*mine, *theirs])
+            if mine.get(name, absent) != theirs.get(name, absent)
+        ]
 
 
-def parse_store_attribute(data: Any, where: str = "store") -> dict[str, Provenance]:
-    """The provenance of each array of a store, from its root ``featcache`` attribute (any readable version)."""
+@dataclass(frozen=True)
+class OpaqueArray:
+    """An array of a kind this featcache does not know (written by a newer one): kept as it is, never read or written
+    here, and carried along when the store's attribute or the store itself is rewritten."""
+
+    name: str
+    entry: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.entry
+
+
+def parse_store_attribute(data: Any, where: str = "store") -> dict[str, Provenance | OpaqueArray]:
+    """The provenance of each array of a store, from its root ``featcache`` attribute (any readable version); an
+    array of an unknown kind as an ``OpaqueArray``."""
     if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
         raise StoreError(f"{where} is a Zarr store but not a featcache store")
     if "arrays" not in data:  # versions 1 and 2: the attribute is the features' provenance
         return {FEATURES: Provenance.from_dict(data, where)}
     arrays = data["arrays"]
-    if not isinstance(arrays, dict) or not arrays or not set(arrays) <= set(ARRAYS):
+    if not isinstance(arrays, dict) or not arrays or not all(isinstance(e, dict) for e in arrays.values()):
         raise StoreError(f"{where}: its provenance is damaged (arrays {sorted(arrays) if isinstance(arrays, dict) else arrays!r})")
-    return {name: Provenance.from_dict(entry, f"{where} ({name})") for name, entry in arrays.items()}
+    return {
+        name: Provenance.from_dict(entry, f"{where} ({name})") if name in ARRAY_KINDS else OpaqueArray(name, entry)
+        for name, entry in arrays.items()
+    }
 
 
-def store_attribute(arrays: dict[str, Provenance]) -> dict[str, Any]:
-    """The root ``featcache`` attribute of a store holding ``arrays``: always the current version."""
+def known_arrays(arrays: dict[str, Provenance | OpaqueArray]) -> dict[str, Provenance]:
+    return {name: p for name, p in arrays.items() if isinstance(p, Provenance)}
+
+
+def store_attribute(arrays: dict[str, Provenance | OpaqueArray]) -> dict[str, Any]:
+    """The root ``featcache`` attribute of a store holding ``arrays``: always the current version (opaque arrays'
+    entries as they were)."""
     return {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
-        "arrays": {name: replace(p, format_version=FORMAT_VERSION).to_dict() for name, p in sorted(arrays.items())},
+        "arrays": {
+            name: (replace(p, format_version=FORMAT_VERSION) if isinstance(p, Provenance) else p).to_dict()
+            for name, p in sorted(arrays.items())
+        },
     }

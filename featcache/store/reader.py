@@ -11,9 +11,17 @@ from typing import Any
 import numpy as np
 import zarr
 
+from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.errors import MissingArrayError, MissingRowsError, StoreError
-from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, PROVENANCE_ATTR, StoreLayout
-from featcache.store.provenance import Provenance, Published, QuarantineEntry, parse_store_attribute
+from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, PROVENANCE_ATTR, StoreLayout
+from featcache.store.provenance import (
+    OpaqueArray,
+    Provenance,
+    Published,
+    QuarantineEntry,
+    known_arrays,
+    parse_store_attribute,
+)
 from featcache.store.records import ShardRecord, VerifiedRecord, checksum_fd, read_record, read_verified
 from featcache.store.shards import ShardCodec, ShardFile, ShardFiles, direct_layout
 
@@ -41,8 +49,8 @@ def _listed(values: Sequence[int]) -> str:
     return ", ".join(str(v) for v in values[:_MAX_LISTED]) + more
 
 
-def read_provenance(path: Path) -> tuple[zarr.Group, dict[str, Provenance]]:
-    """The store's root group and the provenance of each array it holds."""
+def read_provenance(path: Path) -> tuple[zarr.Group, dict[str, Provenance | OpaqueArray]]:
+    """The store's root group and the provenance of each array it holds (``OpaqueArray`` for a kind unknown here)."""
     if not (path / "zarr.json").is_file():
         raise StoreError(f"{path} is not a Zarr v3 store (no zarr.json)")
     try:
@@ -60,11 +68,17 @@ class FeatureStore:
     def __init__(self, path: str | Path, verify_checksums: bool = True, array: str = FEATURES) -> None:
         self.path = Path(path)
         self.verify_checksums = verify_checksums
-        self._root, self.arrays = read_provenance(self.path)
+        self._root, held = read_provenance(self.path)
+        self.arrays = known_arrays(held)
+        # Arrays of kinds a newer featcache wrote: listed, never read here.
+        self.opaque_arrays = tuple(sorted(set(held) - set(self.arrays)))
         if array not in self.arrays:
+            if array in self.opaque_arrays:
+                raise StoreError(f"store {self.path}: its {array} array is of a kind this featcache does not know; "
+                                 "read it with the featcache that wrote it")  # fmt: skip
+            hint = f"; {ARRAY_KINDS[array].extract_hint}" if array in ARRAY_KINDS else ""
             raise MissingArrayError(
-                f"store {self.path} holds no {array} array (it holds {', '.join(sorted(self.arrays))})"
-                + ("; extract them with --teacher univla-lam" if array != FEATURES else "")
+                f"store {self.path} holds no {array} array (it holds {', '.join(sorted(held))}){hint}"
             )
         self.provenance = self.arrays[array]
         self.layout: StoreLayout = self.provenance.layout
@@ -114,8 +128,9 @@ class FeatureStore:
         """The raw array: rows of unfinished shards hold the fill value (NaN for features). Prefer ``targets``."""
         return self._array(camera, self.layout.array)
 
-    def episode_index(self, camera: str | None = None) -> np.ndarray:
-        return self._array(camera or self.cameras[0], EPISODE_INDEX)[:]
+    def episode_index(self, camera: str | None = None, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """Each row's episode, for rows ``[start, stop)`` (all by default) of ``camera`` (the first by default)."""
+        return self._array(camera or self.cameras[0], EPISODE_INDEX)[start:stop]
 
     def frame_index(self, camera: str | None = None) -> np.ndarray:
         return self._array(camera or self.cameras[0], FRAME_INDEX)[:]

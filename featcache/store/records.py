@@ -13,16 +13,20 @@ from pathlib import Path
 from featcache.errors import StoreError
 
 __all__ = [
+    "VERIFY_LEVELS",
     "ShardRecord",
     "VerifiedRecord",
-    "checksum_file",
     "checksum_fd",
+    "checksum_file",
     "fsync_path",
     "read_record",
     "read_verified",
     "write_json_atomic",
 ]
 
+# What a verification record vouches for, weakest first: nothing; the bytes against the shard's record and every row
+# valid; also some rows recomputed with the teacher.
+VERIFY_LEVELS = ("none", "checksums", "recompute")
 CHECKSUM_ALGORITHM = "sha256"
 TEMP_SUFFIX = ".tmp"
 

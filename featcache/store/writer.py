@@ -19,8 +19,9 @@ import numpy as np
 import zarr
 import zarr.codecs
 
-from featcache.errors import StoreError
-from featcache.store.layout import EPISODE_INDEX, FEATURES, FRAME_INDEX, INDEX_CHUNK, PROVENANCE_ATTR, StoreLayout
+from featcache.arrays import FEATURES
+from featcache.errors import NonFiniteTargetsError, StoreError
+from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, INDEX_CHUNK, PROVENANCE_ATTR, StoreLayout
 from featcache.store.provenance import (
     DatasetState,
     Provenance,
@@ -39,17 +40,9 @@ from featcache.store.records import (
     write_json_atomic,
 )
 
-__all__ = ["StoreWriter", "PARTIAL_SUFFIX", "add_array", "build_store", "now", "write_store_attribute"]
+__all__ = ["PARTIAL_SUFFIX", "StoreWriter", "add_array", "build_store", "now", "write_store_attribute"]
 
 PARTIAL_SUFFIX = ".partial"
-
-
-def _compressors(name: str):
-    return {
-        "none": None,
-        "zstd": zarr.codecs.ZstdCodec(level=3),
-        "blosc": zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="shuffle", typesize=2),
-    }[name]
 
 
 def storage_error(action: str, path: Path, err: OSError) -> StoreError:
@@ -77,9 +70,9 @@ def _lay_out(root: zarr.Group, layout: StoreLayout, episode_index: np.ndarray, f
             chunks=(1, *layout.row_shape),
             shards=(layout.frames_per_shard, *layout.row_shape),
             dtype=layout.dtype,
-            fill_value=layout.fill_value,
-            compressors=_compressors(layout.compressor),
-            dimension_names=layout.dimension_names,
+            fill_value=layout.kind.fill_value,
+            compressors=layout.kind.compressors(layout.compressor),
+            dimension_names=layout.kind.dimension_names,
             overwrite=True,
         )
         _extend_index(group, episode_index, frame_index)
@@ -196,6 +189,8 @@ class StoreWriter:
         """Write a shard's rows ``[frames, *row_shape]``, make them durable, then record the shard complete.
 
         ``quarantined``: ``{"episode", "error"}`` of episodes whose rows here are left unwritten (fill) on purpose.
+        Every other row must be valid for the array's kind (finite features, written codes): a shard holding an
+        invalid one is refused, naming its frames, and nothing of it is written.
         """
         if camera not in self.layout.cameras:
             raise StoreError(f"store {self.path} has no camera {camera!r}")
@@ -203,6 +198,7 @@ class StoreWriter:
         expected = (stop - start, *self.layout.row_shape)
         if features.shape != expected:
             raise StoreError(f"shard {shard} of {camera}: {self.array} shape {features.shape}, expected {expected}")
+        self._refuse_invalid_rows(camera, start, features, quarantined)
         shard_file = self.path / self.layout.shard_key(camera, shard)
         temp = shard_file.with_name(f"{shard_file.name}.{os.getpid()}-{threading.get_ident()}{PARTIAL_SUFFIX}")
         data = self.store.codec(camera).encode(shard, features)
@@ -229,6 +225,20 @@ class StoreWriter:
         write_json_atomic(self.path / self.layout.record_path(camera, shard), record.to_dict())
         pending.unlink(missing_ok=True)
         return record
+
+    def _refuse_invalid_rows(self, camera: str, start: int, rows: np.ndarray, quarantined: list[dict]) -> None:
+        kind = self.layout.kind
+        invalid = kind.invalid_rows(rows)
+        if not invalid.any():
+            return
+        episodes = self.store.episode_index(camera, start, start + len(rows))
+        invalid &= ~np.isin(episodes, [int(q["episode"]) for q in quarantined])
+        if invalid.any():
+            frames = (start + np.flatnonzero(invalid)).tolist()
+            raise NonFiniteTargetsError(
+                f"store {self.path}: the {self.array} rows of {camera} at frames {frames[:8]}"
+                f"{' …' if len(frames) > 8 else ''} hold {kind.invalid}; the shard was not written"
+            )
 
     def recover(self) -> None:
         """Finish each replacement a crash cut short (its file in place: write its record), or undo it (the old file

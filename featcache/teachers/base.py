@@ -10,12 +10,12 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from featcache.errors import TeacherError
+from featcache.errors import NonFiniteTargetsError, TeacherError
 
 if TYPE_CHECKING:  # recipes are resolved and checked without torch
     import torch
 
-__all__ = ["Teacher", "TeacherRecipe", "pinned_provenance", "read_config_json"]
+__all__ = ["Teacher", "TeacherRecipe", "pinned_provenance", "read_config_json", "refuse_non_finite"]
 
 
 def read_config_json(path: str | Path) -> dict[str, Any]:
@@ -49,8 +49,7 @@ def pinned_provenance(spec: Any) -> dict[str, Any]:
 class TeacherRecipe(Protocol):
     """A teacher pinned by its settings and weights (``TeacherSpec``: VGGT features; ``LAMSpec``: latent actions)."""
 
-    array: str  # the store array it fills
-    dtype: str
+    array: str  # the store array it fills (a kind of featcache.arrays, which decides the rows' dtype)
     precision: str | None
 
     @property
@@ -81,7 +80,7 @@ class TeacherRecipe(Protocol):
     def compute(
         self, model: Any, inputs: Any, batch_size: int, frames: np.ndarray, camera: str, device_lock: AbstractContextManager
     ) -> np.ndarray:
-        """Rows ``[N, *row_shape]`` of ``dtype``, checked valid; only device work runs under ``device_lock``."""
+        """Rows ``[N, *row_shape]`` of the array kind's dtype, checked valid; only device work runs under ``device_lock``."""
         ...
 
 
@@ -100,3 +99,11 @@ class Teacher(Protocol):
     def targets(self, windows: np.ndarray) -> torch.Tensor:
         """``encode(prepare(windows))`` on the CPU."""
         ...
+
+def refuse_non_finite(finite: list[np.ndarray], frames: np.ndarray, what: str) -> None:
+    """Raise ``NonFiniteTargetsError`` naming the frames (``frames``: each row's global index) whose flag in the
+    concatenated ``finite`` is False: a shard with any such row stores nothing."""
+    bad = ~np.concatenate(finite)
+    if bad.any():
+        rows = np.asarray(frames)[bad].tolist()
+        raise NonFiniteTargetsError(f"{what} at frames {rows[:8]}{' …' if len(rows) > 8 else ''}; nothing of it was stored")

@@ -6,20 +6,67 @@ Torch-free, so options are checked and teachers resolved before torch is importe
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 import re
+import threading
 from pathlib import Path
 
 from featcache.errors import TeacherError
 
-__all__ = ["HUB_CHECKPOINT_FILE", "checkpoint_path", "file_sha256", "hub_checkpoint"]
+__all__ = ["HUB_CHECKPOINT_FILE", "checkpoint_path", "file_sha256", "hub_checkpoint", "pinned_sha256"]
 
 HUB_CHECKPOINT_FILE = "model.safetensors"  # VGGT's (facebook/VGGT-1B)
 _HUB_ID = re.compile(r"^[\w.-]+/[\w.-]+$")
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+_MEMO_LOCK = threading.Lock()
 
 
 def file_sha256(path: str | Path) -> str:
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _memo_file() -> Path:
+    """Where checkpoint digests are remembered: ``$FEATCACHE_CACHE_DIR``, else ``$XDG_CACHE_HOME/featcache``."""
+    base = os.environ.get("FEATCACHE_CACHE_DIR")
+    if base is None:
+        base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "featcache"
+    return Path(base) / "checkpoint-sha256.json"
+
+
+def pinned_sha256(path: str | Path) -> str:
+    """The sha256 of a checkpoint file, hashed once per version of the file.
+
+    A file in the Hugging Face cache is a link to a blob named by its sha256 (for weights, which the hub stores with
+    Git LFS): that name is the digest. Any other file is hashed once and its digest remembered with the file's
+    (size, mtime_ns, inode, device); a file rewritten, replaced or touched since is hashed again.
+    """
+    real = Path(path).resolve()
+    if real.parent.name == "blobs" and _SHA256.match(real.name):
+        return real.name
+    stat = real.stat()
+    version = [stat.st_size, stat.st_mtime_ns, stat.st_ino, stat.st_dev]
+    memo_file = _memo_file()
+    with _MEMO_LOCK:
+        try:
+            memo = json.loads(memo_file.read_text())
+        except (OSError, ValueError):
+            memo = {}
+        known = memo.get(str(real)) if isinstance(memo, dict) else None
+        if isinstance(known, dict) and known.get("version") == version and _SHA256.match(str(known.get("sha256"))):
+            return known["sha256"]
+        digest = file_sha256(real)
+        memo = memo if isinstance(memo, dict) else {}
+        memo[str(real)] = {"version": version, "sha256": digest}
+        try:  # a cache: where it cannot be written, the next run hashes again
+            memo_file.parent.mkdir(parents=True, exist_ok=True)
+            temp = memo_file.with_name(f"{memo_file.name}.{os.getpid()}.tmp")
+            temp.write_text(json.dumps(memo, indent=1, sort_keys=True))
+            os.replace(temp, memo_file)
+        except OSError:
+            pass
+        return digest
 
 
 def hub_checkpoint(repo_id: str, filename: str = HUB_CHECKPOINT_FILE) -> Path:

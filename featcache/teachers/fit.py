@@ -18,13 +18,15 @@ def _listing(kind: str, items: list[str]) -> str:
 
 def fit_problems(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, Any]) -> list[str]:
     """``"missing N: …"``, ``"unexpected N: …"``, ``"mis-shaped N: …"`` (each listing its keys) for what of
-    ``found`` (tensors, or anything with a ``shape``) differs from the ``expected`` key → shape; empty where it fits."""
+    ``found`` (shapes, or tensors: anything with a ``shape``) differs from the ``expected`` key → shape; empty where
+    it fits."""
+    found = {k: tuple(getattr(v, "shape", v)) for k, v in found.items()}
     missing = sorted(set(expected) - set(found))
     unexpected = sorted(set(found) - set(expected))
     misshaped = sorted(
-        f"{k} (checkpoint {list(found[k].shape)}, config {list(expected[k])})"
+        f"{k} (checkpoint {list(found[k])}, config {list(expected[k])})"
         for k in set(expected) & set(found)
-        if tuple(found[k].shape) != tuple(expected[k])
+        if found[k] != tuple(expected[k])
     )
     return [
         _listing(kind, items)

@@ -11,24 +11,25 @@ from __future__ import annotations
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
 from functools import lru_cache
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from featcache.arrays import FEATURES
 from featcache.crop import PREPROCESSING
 from featcache.errors import TeacherError
-from featcache.options import PRECISIONS
-from featcache.store.layout import FEATURES
+from featcache.options import TeacherOptions
 from featcache.teachers.base import pinned_provenance
-from featcache.teachers.checkpoints import checkpoint_path, file_sha256
+from featcache.teachers.checkpoints import checkpoint_path, pinned_sha256
 from featcache.teachers.lam.config import HUB_CHECKPOINT_FILE as LAM_CHECKPOINT_FILE
 from featcache.teachers.lam.config import PRESETS as LAM_PRESETS
 from featcache.teachers.lam.config import LAMConfig
 from featcache.teachers.lam.spec import CUSTOM as LAM_CUSTOM
 from featcache.teachers.lam.spec import DEFAULT_WINDOW as LAM_WINDOW
 from featcache.teachers.lam.spec import LAMSpec
-from featcache.teachers.vggt.config import PRESETS, TargetSpec, VGGTConfig
+from featcache.teachers.vggt.config import PRECISIONS, PRESETS, TargetSpec, VGGTConfig
+from featcache.teachers.vggt.fit import check_weights
+from featcache.teachers.vggt.frames import check_grid, frame_windows, patch_grid
 
 if TYPE_CHECKING:  # resolving a teacher imports no torch: only building one does
     from featcache.teachers.vggt.teacher import VGGTTeacher
@@ -52,7 +53,6 @@ class TeacherSpec:
     compile: bool = False  # torch.compile each block: the same values, faster after the first batch
 
     array: ClassVar[str] = FEATURES
-    dtype: ClassVar[str] = "float16"
 
     @property
     def row_shape(self) -> tuple[int, int]:
@@ -60,14 +60,10 @@ class TeacherSpec:
 
     def check_frames(self, frame_shapes: dict[str, tuple[int, int]]) -> None:
         """Refuse a --grid larger than a camera's patch grid before any work: pooling would repeat tokens."""
-        from featcache.teachers.vggt.teacher import check_grid, patch_grid
-
         for shape in frame_shapes.values():
             check_grid(self.target.grid, patch_grid(self.config, shape))
 
     def decode(self, source, camera: str, start: int, stop: int) -> np.ndarray:
-        from featcache.compute import frame_windows
-
         return frame_windows(source, camera, start, stop, self.target.window)
 
     def join(self, parts: list[np.ndarray]) -> np.ndarray:
@@ -85,7 +81,7 @@ class TeacherSpec:
         camera: str,
         device_lock: AbstractContextManager = nullcontext(),
     ) -> np.ndarray:
-        from featcache.compute import teacher_targets
+        from featcache.teachers.vggt.teacher import teacher_targets
 
         return teacher_targets(teacher, inputs, batch_size, frames, camera, device_lock)
 
@@ -124,36 +120,38 @@ class TeacherSpec:
         }
 
 
-def resolve_teacher(
-    name: str | None = "vggt-1b",
-    config_path: str | Path | None = None,
-    weights: str | None = None,
-    random_init: bool = False,
-    seed: int = 0,
-    layer: int = -1,
-    grid: tuple[int, int] = (16, 16),
-    window: int = 1,
-    precision: str | None = None,
-    compile: bool = False,
-    lam_window: int | None = None,
-) -> TeacherSpec | LAMSpec:
-    """Check the options and pin the weights by checksum, once, before any work is planned."""
+_VGGT_ONLY = {"layer": "--layer", "grid": "--grid", "window": "--window", "compile": "--compile"}
+
+
+def resolve_teacher(teacher: str | TeacherOptions | None = None, **fields: Any) -> TeacherSpec | LAMSpec:
+    """Check the options and pin the weights by checksum, once, before any work is planned.
+
+    ``teacher``: a preset name or ``TeacherOptions``; ``fields``: ``TeacherOptions`` fields to set, the others keep
+    their defaults (``resolve_teacher("vggt-tiny", random_init=True, grid=(4, 4))``).
+    """
+    if isinstance(teacher, TeacherOptions):
+        options = replace(teacher, **fields)
+    else:
+        options = TeacherOptions(**({"name": teacher} if teacher is not None else {}), **fields)
+    name = options.name
     if name in LAM_PRESETS or name == LAM_CUSTOM:
-        vggt_only = {"--layer": layer != -1, "--grid": tuple(grid) != (16, 16), "--window": window != 1,
-                     "--compile": compile, "--precision": precision not in (None, "fp32")}  # fmt: skip
-        given = [flag for flag, used in vggt_only.items() if used]
+        defaults = TeacherOptions()
+        given = [flag for field, flag in _VGGT_ONLY.items() if getattr(options, field) != getattr(defaults, field)]
+        given += ["--precision"] if options.precision not in (None, "fp32") else []
         if given:
             raise TeacherError(
                 f"{', '.join(given)} apply to VGGT teachers; the latent action model pairs frames by --lam-window "
                 "and runs in fp32 (its codes are nearest-codebook choices)"
             )
-        return _resolve_lam(name, config_path, weights, random_init, seed, LAM_WINDOW if lam_window is None else lam_window)
-    if lam_window is not None:
+        window = LAM_WINDOW if options.lam_window is None else options.lam_window
+        return _resolve_lam(name, options.config, options.weights, options.random_init, options.seed, window)
+    if options.lam_window is not None:
         raise TeacherError(f"--lam-window applies to the latent action model (--teacher univla-lam), not {name}")
-    if precision is not None and precision not in PRECISIONS:
-        raise TeacherError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    return replace(_resolve(name, config_path, weights, random_init, seed, layer, grid, window), precision=precision,
-                   compile=compile)  # fmt: skip
+    if options.precision is not None and options.precision not in PRECISIONS:
+        raise TeacherError(f"--precision must be one of {', '.join(PRECISIONS)}, got {options.precision!r}")
+    spec = _resolve(name, options.config, options.weights, options.random_init, options.seed, options.layer,
+                    options.grid, options.window)  # fmt: skip
+    return replace(spec, precision=options.precision, compile=options.compile)
 
 
 def _resolve(name, config_path, weights, random_init, seed, layer, grid, window) -> TeacherSpec:
@@ -162,7 +160,8 @@ def _resolve(name, config_path, weights, random_init, seed, layer, grid, window)
     elif name in PRESETS:
         config = PRESETS[name]
     else:
-        raise TeacherError(f"unknown teacher {name!r}; known: {', '.join(PRESETS)} (or --teacher-config JSON)")
+        known = ", ".join([*PRESETS, *LAM_PRESETS])
+        raise TeacherError(f"unknown teacher {name!r}; known: {known} (or --teacher-config JSON)")
     target = TargetSpec(layer=layer, grid=tuple(grid), window=window)
     if not -config.depth <= layer < config.depth:
         raise TeacherError(f"--layer {layer} out of range for a teacher of depth {config.depth}")
@@ -171,11 +170,9 @@ def _resolve(name, config_path, weights, random_init, seed, layer, grid, window)
     # The checkpoint is pinned by its file: a hub id's model.safetensors is downloaded here, once, into the hub cache.
     # Only its header is read (to refuse a checkpoint that does not fit) and its bytes hashed; the workers load that
     # same cached file, so they never ask the hub, and build_teacher checks they loaded what was hashed here.
-    from featcache.teachers.vggt.weights import check_weights
-
     path = checkpoint_path(weights)
     check_weights(path, config)
-    return TeacherSpec(name, config, target, weights=str(path), weights_sha256=file_sha256(path))
+    return TeacherSpec(name, config, target, weights=str(path), weights_sha256=pinned_sha256(path))
 
 
 def _random_weights(random_init: bool, weights: str | None, what: str) -> bool:
@@ -201,7 +198,7 @@ def _resolve_lam(name, config_path, weights, random_init, seed, window) -> LAMSp
     from featcache.teachers.lam.weights import check_lam_weights
 
     check_lam_weights(path, config)
-    return LAMSpec(name, config, window, weights=str(path), weights_sha256=file_sha256(path))
+    return LAMSpec(name, config, window, weights=str(path), weights_sha256=pinned_sha256(path))
 
 
 def spec_from_provenance(data: dict[str, Any]) -> TeacherSpec | LAMSpec:

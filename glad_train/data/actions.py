@@ -17,8 +17,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from featcache.arrays import LATENT_ACTIONS
 from featcache.store import FeatureStore, open_store
-from featcache.store.layout import LATENT_ACTIONS
 from glad_train.data.tokens import NUM_BINS
 from glad_train.errors import ConfigError
 

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from featcache.arrays import LATENT_ACTIONS
 from featcache.errors import MissingArrayError, MissingRowsError
 from featcache.sources import DatasetInfo, SourceSpec, open_source
 from featcache.store import FeatureStore, open_store
-from featcache.store.layout import LATENT_ACTIONS
 from glad_train.errors import ConfigError, DataMismatchError
 
 __all__ = [
@@ -46,7 +46,7 @@ class PairedData:
 
     @property
     def preprocessing(self) -> str:
-        return self.store.provenance.teacher.preprocessing
+        return self.store.provenance.teacher.params["preprocessing"]
 
 
 def open_paired(cache: str, root: str | None = None, camera: str | None = None,
@@ -98,7 +98,7 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
             f"store {cache} was not made from the dataset at {root} ({'; '.join(differences)}); "
             "extract a store from this dataset, or give the --root it was made from"
         )
-    grid = store.provenance.teacher.grid
+    grid = tuple(store.provenance.teacher.params["grid"])
     if grid[0] * grid[1] != store.layout.num_patches:
         raise DataMismatchError(
             f"store {cache}: teacher grid {grid[0]}x{grid[1]} does not match its {store.layout.num_patches} patches"

@@ -198,7 +198,7 @@ class PretrainRecipe:
                 return LatentActions(ColumnCodes(cfg.action_column), self.tokenizer.act_ids), None
             codes = open_latent_actions(self.paired, cfg.verify_checksums)
             teacher = codes.provenance.teacher
-            log.info("latent actions from store %s: %s, window %d%s", cfg.cache, teacher.name, teacher.window,
+            log.info("latent actions from store %s: %s, window %d%s", cfg.cache, teacher.name, teacher.params["window"],
                      "" if teacher.real_teacher else " (random weights: not a real latent action model)")
             source = StoreCodes(self.paired.cache, self.paired.camera, cfg.verify_checksums)
             return LatentActions(source, self.tokenizer.act_ids), codes

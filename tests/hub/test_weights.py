@@ -12,8 +12,8 @@ from featcache.errors import TeacherError
 from featcache.runner import ExtractOptions, extract
 from featcache.sources import SourceSpec
 from featcache.store import open_store
+from featcache.teachers.checkpoints import file_sha256
 from featcache.teachers.registry import build_teacher, resolve_teacher
-from featcache.teachers.vggt import file_sha256
 from featcache.teachers.vggt import weights as vggt_weights
 from tests.hub.helpers import DATASET, WEIGHTS
 
@@ -86,9 +86,9 @@ def test_latent_action_model_weights_by_hub_id(hub, reference_dir, tmp_path):
     config.write_text(json.dumps(json.loads((reference_dir / "lam_tiny_ref_a" / "lam_tiny_ref_a.json").read_text())
                                  ["config"]))  # fmt: skip
     commit = hub.publish("model", "lab/lam-tiny", {"lam-stage-2.ckpt": ckpt.read_bytes(), "README.md": b"lam"})
-    spec = resolve_teacher("univla-lam", config_path=config, weights="lab/lam-tiny")
+    spec = resolve_teacher("univla-lam", config=config, weights="lab/lam-tiny")
     assert hub.downloads("lab/lam-tiny") == ["lam-stage-2.ckpt"]
     assert Path(spec.weights).name == "lam-stage-2.ckpt" and commit in spec.weights
     assert spec.weights_sha256 == file_sha256(ckpt) and spec.config == LAMConfig.from_dict(json.loads(config.read_text()))
-    assert resolve_teacher("univla-lam", config_path=config, weights="lab/lam-tiny") == spec
+    assert resolve_teacher("univla-lam", config=config, weights="lab/lam-tiny") == spec
     assert hub.downloads("lab/lam-tiny") == ["lam-stage-2.ckpt"]

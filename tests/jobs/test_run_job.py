@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -17,9 +16,9 @@ from click.testing import CliRunner
 from featcache.cli import main
 from featcache.errors import BadInputError, LockHeldError
 from featcache.jobs import load_job_spec, run_job
-from featcache.store import StoreLock, lock_path, rebuild_path, unverified_shards
 from featcache.sample import append_sample_episodes, write_sample_dataset
-from featcache.store import open_store
+from featcache.store import StoreLock, lock_path, open_store, rebuild_path, unverified_shards
+from featcache.teachers.registry import resolve_teacher
 
 REPO = Path(__file__).resolve().parents[2]
 CAMERAS = {"observation.images.top": "video", "observation.images.wrist": "image"}
@@ -214,7 +213,7 @@ def test_shards_written_by_a_killed_run_are_verified_before_publishing(sample_di
     from featcache.runner import extract
 
     spec = load_job_spec(spec_file(sample_dir))
-    extract(spec.source.resolve(), spec.teacher.resolve(), replace(spec.extract, publish=False))  # then killed
+    extract(spec.source.resolve(), resolve_teacher(spec.teacher), replace(spec.extract, publish=False))  # then killed
     store = open_store(spec.store)
     assert store.published is None and store.layout_complete()
     shard_file = Path(spec.store) / store.layout.shard_key("observation.images.wrist", 1)

@@ -58,7 +58,7 @@ def test_provenance_records_teacher_dataset_and_layout(reference_store, tiny_tea
     assert provenance.format_version == 3 and len(provenance.store_id) == 32
     assert provenance.teacher.name == "vggt-tiny"
     assert provenance.teacher.real_teacher is False and provenance.teacher.random_init_seed == 1
-    assert provenance.teacher.grid == (4, 4) and provenance.teacher.layer == -1
+    assert provenance.teacher.params["grid"] == [4, 4] and provenance.teacher.params["layer"] == -1
     assert provenance.dataset.fingerprint.startswith("sha256:")
     assert provenance.dataset.num_frames == 19
     assert provenance.cameras == CAMERAS
@@ -117,6 +117,19 @@ def test_summary_file_is_written(sample_dataset, tiny_teacher, tmp_path):
     assert written["frames_per_second"] > 0 and written["complete"] is True
 
 
+def test_overwrite_with_the_same_settings_resumes_instead_of_rebuilding(reference_store, sample_dataset, tiny_teacher,
+                                                                         tmp_path):  # fmt: skip
+    import shutil
+
+    from featcache.store import rebuild_path
+
+    out = Path(shutil.copytree(reference_store, tmp_path / "s.zarr"))
+    before = shard_bytes(out)
+    summary = run(sample_dataset, tiny_teacher, out, overwrite=True)
+    assert (summary.shards_done, summary.written_to) == (0, str(out)) and not rebuild_path(out).exists()
+    assert shard_bytes(out) == before
+
+
 def test_overwrite_builds_beside_the_store_and_swaps_it_in(reference_store, sample_dataset, tmp_path, monkeypatch):
     import shutil
 
@@ -134,7 +147,7 @@ def test_overwrite_builds_beside_the_store_and_swaps_it_in(reference_store, samp
     assert open_store(rebuild_path(out)).completeness().shards_done == 4
     summary = run(sample_dataset, other, out, overwrite=True)
     assert (summary.shards_done, summary.shards_skipped) == (6, 4) and summary.published
-    assert open_store(out).provenance.teacher.layer == 0 and not rebuild_path(out).exists()
+    assert open_store(out).provenance.teacher.params["layer"] == 0 and not rebuild_path(out).exists()
     assert open_store(out).targets(CAMERAS[0], [3]).shape == (1, 16, 128)
 
 
@@ -190,23 +203,18 @@ def test_a_second_writer_is_refused_and_touches_nothing(reference_store, sample_
 
 
 def test_a_worker_takes_the_same_gpu_in_every_process():
-    import subprocess
-    import sys
-
     from featcache.runner.task import gpu_of_worker
 
     assert [gpu_of_worker(str(k), 4) for k in range(6)] == [0, 1, 2, 3, 0, 1]
-    code = "from featcache.runner.task import gpu_of_worker; print(gpu_of_worker('tcp://gpu-node-7:4711', 8))"
-    seen = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-            for _ in range(2)}  # fmt: skip
-    assert seen == {f"{gpu_of_worker('tcp://gpu-node-7:4711', 8)}\n"}
+    # A digest of the name, not Python's per-process salted hash(): this value is the same in every interpreter.
+    assert gpu_of_worker("tcp://gpu-node-7:4711", 8) == 7 and gpu_of_worker("tcp://gpu-node-8:4711", 8) == 2
 
 
 def test_non_finite_rows_are_named_by_their_frame_when_an_episode_was_skipped(sample_dataset, tmp_path):
     import torch
 
-    from featcache.compute import teacher_targets
     from featcache.errors import NonFiniteTargetsError
+    from featcache.teachers.vggt import teacher_targets
 
     class Overflowing:
         def prepare(self, windows):

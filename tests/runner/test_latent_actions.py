@@ -36,7 +36,7 @@ def lam_config_file(tmp_path_factory) -> Path:
 
 
 def lam(config_file: Path, window: int = 3) -> LAMSpec:
-    return resolve_teacher("univla-lam", config_path=config_file, random_init=True, seed=2, lam_window=window)
+    return resolve_teacher("univla-lam", config=config_file, random_init=True, seed=2, lam_window=window)
 
 
 def run(dataset: Path, teacher, out: Path, **options):
@@ -95,7 +95,7 @@ def test_codes_equal_univlas_own_on_the_reference(reference_dir):
     config = LAMConfig.from_dict(json.loads((tiny / "lam_tiny_ref_a.json").read_text())["config"])
     from safetensors.torch import load_file
 
-    from featcache.teachers.vggt.weights import file_sha256
+    from featcache.teachers.checkpoints import file_sha256
 
     weights = tiny / "lam_tiny_ref_a.ckpt"
     spec = LAMSpec("lam-custom", config, weights=str(weights), weights_sha256=file_sha256(weights))
@@ -127,7 +127,8 @@ def test_latent_actions_are_stored_beside_the_features_without_touching_them(
     codes = open_store(out, array="latent_actions")
     assert codes.is_complete and codes.layout.row_shape == (4,) and codes.layout.dtype == "uint8"
     teacher = codes.provenance.teacher
-    assert (teacher.name, teacher.window, teacher.real_teacher, teacher.grid) == ("lam-custom", 3, False, None)
+    assert (teacher.name, teacher.params["window"], teacher.real_teacher) == ("lam-custom", 3, False)
+    assert "grid" not in teacher.params and "layer" not in teacher.params
 
 
 def test_stored_codes_are_the_models_codes_of_univlas_pairs(both_store, sample_dataset, lam_config_file):
@@ -201,7 +202,7 @@ def test_rebuilding_the_latent_actions_keeps_the_features(both_store, sample_dat
         run(sample_dataset, lam(lam_config_file, window=5), out)
     summary = run(sample_dataset, lam(lam_config_file, window=5), out, overwrite=True)
     assert summary.published and summary.written_to == str(out)
-    assert open_store(out, array="latent_actions").provenance.teacher.window == 5
+    assert open_store(out, array="latent_actions").provenance.teacher.params["window"] == 5
     assert shard_files(out, "features") == features and open_store(out).is_complete
     assert next(out.glob("*/features/c/0/0/0")).stat().st_ino == inode  # carried over, not rewritten
     assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
@@ -302,7 +303,7 @@ def test_a_dask_worker_makes_the_same_codes(both_store, sample_dataset, lam_conf
 
 def test_a_lam_config_file_reads_as_a_vggt_one(reference_dir, tmp_path):
     wrapped = reference_dir / "lam_tiny_ref_a" / "lam_tiny_ref_a.json"  # {"config": {...}, ...}
-    spec = resolve_teacher("univla-lam", config_path=wrapped, random_init=True)
+    spec = resolve_teacher("univla-lam", config=wrapped, random_init=True)
     assert spec.config == LAMConfig.from_dict(json.loads(wrapped.read_text())["config"]) and spec.name == "lam-custom"
     with pytest.raises(TeacherError, match="teacher config not found: .*nope.json"):
-        resolve_teacher("univla-lam", config_path=tmp_path / "nope.json", random_init=True)
+        resolve_teacher("univla-lam", config=tmp_path / "nope.json", random_init=True)

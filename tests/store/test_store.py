@@ -33,7 +33,7 @@ LAYOUT = StoreLayout(cameras=("cam.top", "cam.wrist"), num_frames=10, row_shape=
 def provenance(layout: StoreLayout = LAYOUT, episodes: int = 1, **teacher) -> Provenance:
     identity = {"name": "t", "config": {}, "layer": -1, "grid": (2, 2), "window": 1, "preprocessing": "p"} | teacher
     dataset = DatasetState("r", "/data/r", None, "v3.0", 10.0, episodes, layout.num_frames, f"f{episodes}")
-    return Provenance(TeacherIdentity(**identity), dataset, layout, {}, "now")
+    return Provenance(TeacherIdentity.from_dict(identity), dataset, layout, {}, "now")
 
 
 def rows(start: int, stop: int) -> np.ndarray:

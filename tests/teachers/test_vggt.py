@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import weakref
 
 import numpy as np
@@ -12,7 +13,9 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from featcache.crop import crop_size
 from featcache.errors import TeacherError, WeightsMismatchError
+from featcache.teachers.checkpoints import file_sha256
 from featcache.teachers.vggt import (
     PRESETS,
     Aggregator,
@@ -20,9 +23,6 @@ from featcache.teachers.vggt import (
     VGGTConfig,
     VGGTTeacher,
     activation_bytes_per_frame,
-    auto_batch_size,
-    crop_size,
-    file_sha256,
     load_aggregator,
     patch_grid,
     pool_patch_tokens,
@@ -349,10 +349,34 @@ def test_the_activation_estimate_matches_the_forward_pass_live_tensors(tiny_conf
     assert abs(estimate - traced.peak) <= 0.01 * traced.peak, (traced.peak, estimate)
 
 
-def test_auto_batch_size_fills_the_free_memory_within_its_limits(tiny_config):
-    teacher = _small_teacher(tiny_config, window=2)
-    per_window = 2 * activation_bytes_per_frame(tiny_config, (480, 640), "fp32")
-    assert auto_batch_size(teacher, (480, 640), free_bytes=10 * per_window) == 8  # 80 % of the free memory
-    assert auto_batch_size(teacher, (480, 640), free_bytes=per_window // 2) == 1
-    assert auto_batch_size(teacher, (480, 640), free_bytes=10**15) == 64
-    assert auto_batch_size(teacher, (480, 640), free_bytes=10**15, limit=256) == 256
+def test_the_config_names_every_tensor_of_the_released_aggregator(reference_dir, tiny_config):
+    rows = [line.split("\t") for line in (reference_dir / "vggt_1b_state_dict.tsv").read_text().splitlines()[1:]]
+    released = {key: tuple(int(n) for n in shape.split(",") if n) for key, shape, *_ in rows if key.startswith("aggregator.")}
+    assert PRESETS["vggt-1b"].tensor_shapes() == released
+    with torch.device("meta"):
+        model = Aggregator(tiny_config)
+    assert tiny_config.tensor_shapes() == {f"aggregator.{k}": tuple(v.shape) for k, v in model.state_dict().items()}
+
+
+def test_a_safetensors_checkpoint_is_checked_without_torch(tmp_path, tiny_weights, tiny_config):
+    import subprocess
+    import sys
+
+    good = tmp_path / "good.safetensors"
+    save_file(load_file(tiny_weights), good)
+    bad = tmp_path / "bad.safetensors"
+    save_file({k: v for k, v in load_file(tiny_weights).items() if "frame_blocks.1.mlp" not in k}, bad)
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(tiny_config.to_dict()))
+    code = (
+        "import sys\nfrom featcache.errors import WeightsMismatchError\n"
+        "from featcache.teachers.registry import resolve_teacher\n"
+        f"spec = resolve_teacher(config={str(config)!r}, weights={str(good)!r})\n"
+        "try:\n"
+        f"    resolve_teacher(config={str(config)!r}, weights={str(bad)!r})\n"
+        "except WeightsMismatchError as err:\n    print(err)\n"
+        "print('torch' in sys.modules, spec.weights_sha256)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert "missing 4: aggregator.frame_blocks.1.mlp.fc1.bias" in out[0]
+    assert out[1] == f"False {file_sha256(good)}"

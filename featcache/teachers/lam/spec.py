@@ -14,18 +14,18 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from featcache.arrays import LATENT_ACTIONS
 from featcache.errors import TeacherError
 from featcache.images import resize_lanczos
 from featcache.sources.base import FrameSource, segments
-from featcache.store.layout import LATENT_ACTIONS
-from featcache.teachers.base import pinned_provenance
+from featcache.teachers.base import pinned_provenance, refuse_non_finite
 from featcache.teachers.checkpoints import file_sha256
 from featcache.teachers.lam.config import FRAME_SIZE, NUM_CODES, LAMConfig
 
 if TYPE_CHECKING:  # the spec is resolved and sent to workers without torch; the model is built there
     from featcache.teachers.lam.model import LatentActionModel
 
-__all__ = ["CUSTOM", "DEFAULT_WINDOW", "FramePairs", "LAMSpec", "PREPROCESSING", "frame_pairs"]
+__all__ = ["CUSTOM", "DEFAULT_WINDOW", "PREPROCESSING", "FramePairs", "LAMSpec", "frame_pairs"]
 
 CUSTOM = "lam-custom"
 DEFAULT_WINDOW = 10  # UniVLA pretrains with window 10; 3 for low-frequency datasets, 15 for high-frequency ones
@@ -78,7 +78,6 @@ class LAMSpec:
     random_init_seed: int | None = None
 
     array: ClassVar[str] = LATENT_ACTIONS
-    dtype: ClassVar[str] = "uint8"
     row_shape: ClassVar[tuple[int, ...]] = (NUM_CODES,)
     # The codes are nearest-codebook choices: arithmetic that moves the vectors can flip them, so the model runs in
     # float32 on every device.
@@ -96,8 +95,6 @@ class LAMSpec:
     def provenance(self) -> dict[str, Any]:
         return pinned_provenance(self) | {
             "preprocessing": PREPROCESSING,
-            "layer": None,
-            "grid": None,
             "window": self.window,
             "precision": self.precision,
         }
@@ -146,8 +143,6 @@ class LAMSpec:
         """Codes ``[N, 4]`` uint8 of ``inputs``' pairs: DINOv2 over each frame once, then the encoder over the pairs,
         ``batch_size`` at a time. ``frames``: the global frame index of each row, for the error naming bad ones."""
         import torch
-
-        from featcache.compute import refuse_non_finite
 
         device = next(model.parameters()).device
         codes, finite = [], []

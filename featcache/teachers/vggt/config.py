@@ -4,12 +4,19 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 from featcache.errors import TeacherError
 from featcache.teachers.base import read_config_json
 
-__all__ = ["PRESETS", "PatchEmbedConfig", "TargetSpec", "VGGTConfig"]
+__all__ = ["PRECISIONS", "PRESETS", "PatchEmbedConfig", "Precision", "TargetSpec", "VGGTConfig"]
+
+# fp32: float32 weights and arithmetic (the CPU default; equal to the official model on the reference).
+# bf16-autocast: float32 weights under torch.autocast(bfloat16), as the official README runs VGGT (the CUDA default).
+# bf16: bfloat16 weights and activations, RoPE angles in float32 (half the weight memory, no per-pass weight casts).
+# Part of a store's identity.
+Precision = Literal["fp32", "bf16-autocast", "bf16"]
+PRECISIONS: tuple[Precision, ...] = get_args(Precision)
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,31 @@ class VGGTConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def tensor_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Every tensor of the aggregator as the published checkpoint names it (``aggregator.…``), with its shape:
+        what a checkpoint must hold to fit, known without building the model (or importing torch)."""
+        dim, vit = self.embed_dim, self.patch_embed
+        side = self.img_size // self.patch_size
+        shapes: dict[str, tuple[int, ...]] = {
+            "camera_token": (1, 2, 1, dim),
+            "register_token": (1, 2, self.num_register_tokens, dim),
+            "patch_embed.cls_token": (1, 1, vit.embed_dim),
+            "patch_embed.pos_embed": (1, 1 + side * side, vit.embed_dim),
+            "patch_embed.register_tokens": (1, self.num_register_tokens, vit.embed_dim),
+            "patch_embed.mask_token": (1, vit.embed_dim),
+            "patch_embed.patch_embed.proj.weight": (vit.embed_dim, 3, self.patch_size, self.patch_size),
+            "patch_embed.patch_embed.proj.bias": (vit.embed_dim,),
+            "patch_embed.norm.weight": (vit.embed_dim,),
+            "patch_embed.norm.bias": (vit.embed_dim,),
+        }
+        for i in range(vit.depth):
+            shapes |= _block_shapes(f"patch_embed.blocks.{i}.", vit.embed_dim, vit.mlp_ratio, None)
+        for kind in ("frame_blocks", "global_blocks"):
+            for i in range(self.depth):
+                head_dim = dim // self.num_heads if self.qk_norm else None
+                shapes |= _block_shapes(f"{kind}.{i}.", dim, self.mlp_ratio, head_dim)
+        return {f"aggregator.{key}": shape for key, shape in shapes.items()}
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> VGGTConfig:
         known = {f.name for f in fields(cls)}
@@ -91,6 +123,25 @@ class VGGTConfig:
             return cls.from_dict(data)
         except TypeError as err:
             raise TeacherError(f"teacher config {path}: {err}") from None
+
+
+def _block_shapes(prefix: str, dim: int, mlp_ratio: float, qk_norm_dim: int | None) -> dict[str, tuple[int, ...]]:
+    """A pre-norm transformer block with layer scale (``featcache.teachers.dinov2.Block``)."""
+    hidden = int(dim * mlp_ratio)
+    shapes = {
+        "norm1.weight": (dim,), "norm1.bias": (dim,),
+        "attn.qkv.weight": (3 * dim, dim), "attn.qkv.bias": (3 * dim,),
+        "attn.proj.weight": (dim, dim), "attn.proj.bias": (dim,),
+        "ls1.gamma": (dim,),
+        "norm2.weight": (dim,), "norm2.bias": (dim,),
+        "mlp.fc1.weight": (hidden, dim), "mlp.fc1.bias": (hidden,),
+        "mlp.fc2.weight": (dim, hidden), "mlp.fc2.bias": (dim,),
+        "ls2.gamma": (dim,),
+    }  # fmt: skip
+    if qk_norm_dim is not None:
+        for norm in ("q_norm", "k_norm"):
+            shapes |= {f"attn.{norm}.weight": (qk_norm_dim,), f"attn.{norm}.bias": (qk_norm_dim,)}
+    return {prefix + key: shape for key, shape in shapes.items()}
 
 
 PRESETS: dict[str, VGGTConfig] = {

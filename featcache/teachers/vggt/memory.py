@@ -7,21 +7,15 @@ moment inside one block, for every frame of the batch at once: it grows linearly
 were checked against the live tensors of a VGGT-1B forward traced with ``FakeTensorMode`` (shapes only, no compute)
 on the CPU: 34.9 MiB per 518x518 frame in bf16, 66 MiB in fp32, equal to this estimate within 1 %. CUDA autocast,
 whose casts differ from the CPU's, could not be traced here; its counts follow its policy (LayerNorm in float32,
-matmuls and attention in bf16). Workspaces, allocator fragmentation and the CUDA context are left to
-``auto_batch_size``'s margin.
+matmuls and attention in bf16). Workspaces, allocator fragmentation and the CUDA context are not counted.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from featcache.teachers.vggt.config import Precision, VGGTConfig
+from featcache.teachers.vggt.frames import patch_grid
 
-from featcache.teachers.vggt.config import VGGTConfig
-from featcache.teachers.vggt.teacher import Precision, patch_grid
-
-if TYPE_CHECKING:
-    from featcache.teachers.vggt.teacher import VGGTTeacher
-
-__all__ = ["MAX_AUTO_BATCH", "activation_bytes_per_frame", "auto_batch_size"]
+__all__ = ["activation_bytes_per_frame"]
 
 # Bytes per element of the residual stream, of LayerNorm outputs (q/k norm and RoPE included: RoPE runs in the
 # tokens' dtype) and of matmul outputs (linear layers, attention).
@@ -30,12 +24,6 @@ _ELEMENT_BYTES: dict[Precision, tuple[int, int, int]] = {
     "bf16": (2, 2, 2),
     "bf16-autocast": (4, 4, 2),
 }
-# Of the free memory, what the batch may take; the rest is for cuBLAS / attention workspaces, the allocator's
-# fragmentation, the targets, and the next batch arriving from the host.
-MEMORY_MARGIN = 0.8
-# 64 windows of 1374 tokens make matmuls of 88k rows: past that a batch only lengthens each step (and a shard of
-# the store's default 64 frames is one batch anyway). To be confirmed per card by bench/gpu_extract.py.
-MAX_AUTO_BATCH = 64
 
 
 def activation_bytes_per_frame(config: VGGTConfig, frame_hw: tuple[int, int], precision: Precision) -> int:
@@ -58,17 +46,3 @@ def activation_bytes_per_frame(config: VGGTConfig, frame_hw: tuple[int, int], pr
     normalising = pixels * (1 + 4 + 4 + (2 if precision == "bf16" else 0))
     blocks = int(tokens * config.embed_dim * max(attention, mlp)) + pixels * (1 + 4 + weights)
     return max(normalising, blocks)
-
-
-def auto_batch_size(
-    teacher: VGGTTeacher, frame_hw: tuple[int, int], free_bytes: int, limit: int = MAX_AUTO_BATCH
-) -> int:
-    """Windows per forward pass for ``frame_hw`` frames, given ``free_bytes`` of device memory free with the teacher
-    already loaded (``torch.cuda.mem_get_info(device)[0]``): at least 1, at most ``limit``. An estimate."""
-    config = teacher.aggregator.config
-    per_window = teacher.spec.window * activation_bytes_per_frame(config, frame_hw, teacher.precision)
-    usable = MEMORY_MARGIN * free_bytes
-    if teacher.precision == "bf16-autocast":
-        # Autocast keeps a bf16 copy of every weight it casts until the pass ends.
-        usable -= 2 * sum(p.numel() for p in teacher.aggregator.parameters())
-    return max(1, min(limit, int(usable // per_window)))

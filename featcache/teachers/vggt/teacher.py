@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from contextlib import AbstractContextManager, nullcontext
-from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from featcache.crop import crop_size
 from featcache.errors import TeacherError
-from featcache.options import PRECISIONS as OPTION_PRECISIONS
+from featcache.teachers.base import refuse_non_finite
 from featcache.teachers.dinov2 import Block
 from featcache.teachers.vggt.aggregator import Aggregator
-from featcache.teachers.vggt.config import TargetSpec, VGGTConfig
+from featcache.teachers.vggt.config import PRECISIONS, Precision, TargetSpec
+from featcache.teachers.vggt.frames import check_grid, patch_grid, window_positions
 from featcache.teachers.vggt.preprocess import PREPROCESSING, resize_frames, to_unit_range
 
 __all__ = [
@@ -27,42 +25,9 @@ __all__ = [
     "default_precision",
     "patch_grid",
     "pool_patch_tokens",
+    "teacher_targets",
     "window_positions",
 ]
-
-# fp32: float32 weights and arithmetic (the CPU default; equal to the official model on the reference).
-# bf16-autocast: float32 weights under torch.autocast(bfloat16), as the official README runs VGGT (the CUDA default).
-# bf16: bfloat16 weights and activations, RoPE angles in float32 (half the weight memory, no per-pass weight casts).
-Precision = Literal["fp32", "bf16-autocast", "bf16"]
-PRECISIONS: tuple[Precision, ...] = OPTION_PRECISIONS  # the --precision choices; typed here
-
-
-def window_positions(positions: Sequence[int], window: int) -> np.ndarray:
-    """For frames at ``positions`` within their episode: ``[N, window]`` positions ending at each one.
-
-    Before the episode's start the first frame repeats.
-    """
-    offsets = np.arange(-window + 1, 1)
-    return np.maximum(np.asarray(positions, dtype=np.int64)[:, None] + offsets[None, :], 0)
-
-
-def patch_grid(config: VGGTConfig, frame_hw: tuple[int, int]) -> tuple[int, int]:
-    """(rows, cols) of patches the teacher sees in a ``frame_hw`` (height, width) frame, after VGGT's crop to
-    518 wide (``crop_size``): 37x37 for a square frame, 28x37 for 480x640."""
-    height, width = crop_size(*frame_hw)
-    patch = config.patch_size
-    if height % patch or width % patch:
-        raise TeacherError(f"the {height}x{width} crop of a {frame_hw[0]}x{frame_hw[1]} frame is not a whole number "
-                           f"of the teacher's {patch}-pixel patches")
-    return height // patch, width // patch
-
-
-def check_grid(grid: tuple[int, int], patches: tuple[int, int]) -> None:
-    """Refuse pooling ``grid`` from a smaller ``patches`` grid: adaptive pooling would repeat tokens, not add any."""
-    if grid[0] > patches[0] or grid[1] > patches[1]:
-        raise TeacherError(f"--grid {grid[0]}x{grid[1]} is larger than the teacher's patch grid "
-                           f"{patches[0]}x{patches[1]}; use at most {patches[0]}x{patches[1]}")
-
 
 def default_precision(device: torch.device) -> Precision:
     return "bf16-autocast" if device.type == "cuda" else "fp32"
@@ -155,3 +120,32 @@ class VGGTTeacher:
     def targets(self, windows: np.ndarray) -> torch.Tensor:
         """``[N, T, H, W, 3]`` uint8 RGB windows (T = spec.window) → ``[N, Np, D]`` float32 on the CPU."""
         return self.encode(self.prepare(windows)).cpu()
+
+
+def teacher_targets(
+    teacher: VGGTTeacher,
+    windows: np.ndarray,
+    batch_size: int,
+    frames: np.ndarray,
+    camera: str,
+    device_lock: AbstractContextManager = nullcontext(),
+) -> np.ndarray:
+    """Targets ``[N, Np, D]`` in float16, computed ``batch_size`` windows at a time and checked finite. ``frames``:
+    the global frame index of each window, for the error that names the frames at fault.
+
+    Only ``encode`` runs under ``device_lock``: other threads of the worker prepare their batches, convert and write
+    their shards meanwhile, so the device is kept busy (docs/distributed.md).
+    """
+    computed, finite = [], []
+    for i in range(0, len(windows), batch_size):
+        prepared = teacher.prepare(windows[i : i + batch_size])
+        with device_lock:
+            encoded = teacher.encode(prepared)
+        # Cast and checked on the device: half the bytes to copy back; values beyond float16's range become inf
+        # here (rounding as numpy's cast does), and are caught below.
+        half = encoded.to(torch.float16)
+        finite.append(torch.isfinite(half).flatten(1).all(1).cpu().numpy())
+        computed.append(half.cpu().numpy())
+    refuse_non_finite(finite, frames, f"teacher output for camera {camera} is not finite (NaN/Inf, or beyond float16's "
+                      "range)")  # fmt: skip
+    return np.concatenate(computed)

@@ -6,22 +6,18 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-from torch import nn
 
-from featcache.errors import TeacherError, WeightsMismatchError
+from featcache.errors import TeacherError
 from featcache.teachers.checkpoints import checkpoint_path, file_sha256
-from featcache.teachers.fit import fit_problems
 from featcache.teachers.vggt.aggregator import Aggregator
 from featcache.teachers.vggt.config import VGGTConfig
+from featcache.teachers.vggt.fit import PREFIX, check_fits
 
 __all__ = [
-    "check_weights",
     "load_aggregator",
     "random_aggregator",
     "read_state_dict",
 ]
-
-PREFIX = "aggregator."
 
 
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
@@ -42,43 +38,12 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     return dict(state)
 
 
-def _check_fits(model: nn.Module, state: Mapping[str, torch.Tensor], source: str) -> dict[str, torch.Tensor]:
-    ours = {k: v for k, v in state.items() if k.startswith(PREFIX)}
-    if not ours:
-        raise WeightsMismatchError(f"{source} holds no '{PREFIX}*' keys: not a VGGT checkpoint")
-    expected = {PREFIX + k: tuple(v.shape) for k, v in model.state_dict().items()}
-    problems = fit_problems(expected, ours)
-    if problems:
-        raise WeightsMismatchError(f"{source} does not fit the teacher config: " + "; ".join(problems))
-    return {k[len(PREFIX) :]: v for k, v in ours.items()}
-
-
-def _tensor_shapes(path: Path) -> dict[str, torch.Tensor]:
-    """Keys and shapes of a checkpoint as meta tensors, without reading its data where the format allows."""
-    if path.suffix == ".safetensors":
-        from safetensors import safe_open
-
-        try:
-            with safe_open(path, framework="pt") as f:
-                return {k: torch.empty(f.get_slice(k).get_shape(), device="meta") for k in f.keys()}
-        except Exception as err:  # safetensors reports a bad header in several ways
-            raise TeacherError(f"cannot read teacher weights {path}: {err}") from err
-    return read_state_dict(path)
-
-
-def check_weights(path: str | Path, config: VGGTConfig) -> None:
-    """Refuse, before any work starts, a checkpoint that does not fit ``config``."""
-    path = Path(path)
-    with torch.device("meta"):
-        model = Aggregator(config)
-    _check_fits(model, _tensor_shapes(path), str(path))
-
-
 def load_aggregator(weights: str | Path | Mapping[str, torch.Tensor], config: VGGTConfig) -> Aggregator:
     """The aggregator of a VGGT checkpoint, in eval mode; head keys are ignored, aggregator keys loaded strictly.
 
     ``weights``: a local ``.safetensors``/``.pt`` file, a state dict, or a hub id such as ``facebook/VGGT-1B``.
-    The returned module's ``weights_sha256`` records the file's checksum (``None`` for an in-memory state dict).
+    The returned module's ``weights_sha256`` records the checksum of the bytes loaded (``None`` for an in-memory
+    state dict): hashed here, never taken from a memo, so a worker refuses a file changed since the run started.
     """
     sha256 = None
     if isinstance(weights, Mapping):
@@ -86,10 +51,11 @@ def load_aggregator(weights: str | Path | Mapping[str, torch.Tensor], config: VG
     else:
         path = checkpoint_path(weights)
         state, source, sha256 = read_state_dict(path), str(path), file_sha256(path)
+    check_fits({k: tuple(v.shape) for k, v in state.items()}, config, source)
     with torch.device("meta"):
         model = Aggregator(config)
-    tensors = _check_fits(model, state, source)
-    model.load_state_dict({k: v.float() for k, v in tensors.items()}, strict=True, assign=True)
+    tensors = {k[len(PREFIX) :]: v.float() for k, v in state.items() if k.startswith(PREFIX)}
+    model.load_state_dict(tensors, strict=True, assign=True)
     model.weights_sha256 = sha256
     return model.eval().requires_grad_(False)
 

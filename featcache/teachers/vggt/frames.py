@@ -1,0 +1,53 @@
+"""Which frames a VGGT target sees, and the patch grid it sees them as: torch-free, so options and teachers are
+checked before torch is imported."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from featcache.crop import crop_size
+from featcache.errors import TeacherError
+from featcache.sources.base import FrameSource, segments
+from featcache.teachers.vggt.config import VGGTConfig
+
+__all__ = ["check_grid", "frame_windows", "patch_grid", "window_positions"]
+
+
+def window_positions(positions: Sequence[int], window: int) -> np.ndarray:
+    """For frames at ``positions`` within their episode: ``[N, window]`` positions ending at each one.
+
+    Before the episode's start the first frame repeats.
+    """
+    offsets = np.arange(-window + 1, 1)
+    return np.maximum(np.asarray(positions, dtype=np.int64)[:, None] + offsets[None, :], 0)
+
+
+def frame_windows(source: FrameSource, camera: str, start: int, stop: int, window: int) -> np.ndarray:
+    """``[stop - start, window, H, W, 3]`` uint8: frames ``[start, stop)`` each with those before it in its episode."""
+    windows = []
+    for segment in segments(source.info.episodes, start, stop):
+        first_needed = max(segment.first - window + 1, 0)
+        frames = source.frames(camera, segment.episode, first_needed, segment.stop)
+        positions = window_positions(range(segment.first, segment.stop), window)
+        windows.append(frames[positions - first_needed])
+    return np.concatenate(windows)
+
+
+def patch_grid(config: VGGTConfig, frame_hw: tuple[int, int]) -> tuple[int, int]:
+    """(rows, cols) of patches the teacher sees in a ``frame_hw`` (height, width) frame, after VGGT's crop to
+    518 wide (``crop_size``): 37x37 for a square frame, 28x37 for 480x640."""
+    height, width = crop_size(*frame_hw)
+    patch = config.patch_size
+    if height % patch or width % patch:
+        raise TeacherError(f"the {height}x{width} crop of a {frame_hw[0]}x{frame_hw[1]} frame is not a whole number "
+                           f"of the teacher's {patch}-pixel patches")
+    return height // patch, width // patch
+
+
+def check_grid(grid: tuple[int, int], patches: tuple[int, int]) -> None:
+    """Refuse pooling ``grid`` from a smaller ``patches`` grid: adaptive pooling would repeat tokens, not add any."""
+    if grid[0] > patches[0] or grid[1] > patches[1]:
+        raise TeacherError(f"--grid {grid[0]}x{grid[1]} is larger than the teacher's patch grid "
+                           f"{patches[0]}x{patches[1]}; use at most {patches[0]}x{patches[1]}")
