@@ -7,35 +7,16 @@ from pathlib import Path
 
 import torch
 
-from featcache.errors import TeacherError
 from featcache.teachers.checkpoints import checkpoint_path, file_sha256
 from featcache.teachers.vggt.aggregator import Aggregator
 from featcache.teachers.vggt.config import VGGTConfig
-from featcache.teachers.vggt.fit import PREFIX, check_fits
+from featcache.teachers.vggt.fit import PREFIX, check_fits, read_state_dict
 
 __all__ = [
     "load_aggregator",
     "random_aggregator",
     "read_state_dict",
 ]
-
-
-def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
-    """A ``.safetensors`` file or a pickled ``.pt``/``.pth`` state dict, on the CPU."""
-    path = Path(path)
-    try:
-        if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
-            return load_file(path)
-        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as err:
-        raise TeacherError(f"cannot read teacher weights {path}: {err}") from err
-    if isinstance(state, Mapping) and isinstance(state.get("model"), Mapping):
-        state = state["model"]
-    if not isinstance(state, Mapping):
-        raise TeacherError(f"teacher weights {path} do not hold a state dict")
-    return dict(state)
 
 
 def load_aggregator(weights: str | Path | Mapping[str, torch.Tensor], config: VGGTConfig) -> Aggregator:
