@@ -11,8 +11,8 @@ from typing import Any
 import click
 
 from featcache import __version__
-from featcache.arrays import ARRAY_KINDS
-from featcache.errors import FeatcacheError
+from featcache.arrays import ARRAY_KINDS, FEATURES
+from featcache.errors import BadInputError, FeatcacheError
 from featcache.logs import configure_logging
 from featcache.options import (
     VERIFY_LEVELS,
@@ -117,19 +117,56 @@ _ARRAY_OPTION = click.option("--array", type=click.Choice(list(ARRAY_KINDS)),
 @click.option("--png", type=click.Path(dir_okay=False), help="Draw a few frames beside their features' PCA.")
 @click.option("--frames", default=4, show_default=True, type=click.IntRange(min=1), help="Frames in the --png picture.")
 @click.option("--camera", help="Camera for --png (default: the first).")
+@click.option("--json", "as_json", is_flag=True, help="Print the provenance and status of each array as one JSON "
+              "object (for jq and scripts) instead of a summary.")  # fmt: skip
 @_reported
-def inspect(store: str, array: str | None, png: str | None, frames: int, camera: str | None) -> None:
+def inspect(store: str, array: str | None, png: str | None, frames: int, camera: str | None, as_json: bool) -> None:
     """Provenance, completeness and sizes of each array of a store."""
     from featcache.store import open_store
 
+    if png and array not in (None, FEATURES):
+        raise BadInputError(f"--png draws the {FEATURES} array (frames beside their features' PCA); --array {array} "
+                            "has no picture")  # fmt: skip
     opened = {name: open_store(store, array=name) for name in _arrays_of(store, array)}
-    described = {name: {"provenance": s.provenance.to_dict(), "status": s.summary()} for name, s in opened.items()}
-    click.echo(json.dumps({"arrays": described}, indent=2))
+    drawn = None
     if png:
         from featcache.preview import render_preview
 
-        features = opened.get("features") or open_store(store, array="features")
-        click.echo(f"wrote {render_preview(features, png, frames=frames, camera=camera)}")
+        features = opened.get(FEATURES) or open_store(store, array=FEATURES)
+        drawn = str(render_preview(features, png, frames=frames, camera=camera))
+    if as_json:
+        described = {name: {"provenance": s.provenance.to_dict(), "status": s.summary()} for name, s in opened.items()}
+        click.echo(json.dumps({"arrays": described, "png": drawn}, indent=2))
+        return
+    for name, opened_array in opened.items():
+        click.echo(_summary_text(name, opened_array))
+    if drawn:
+        click.echo(f"preview: {drawn}")
+
+
+def _summary_text(name: str, store: Any) -> str:
+    """A few lines a person reads: what the array holds, what made it, how complete and published it is."""
+    provenance, status = store.provenance, store.summary()
+    teacher, layout = provenance.teacher, provenance.layout
+    made_by = f"{teacher.name}, " + (f"weights sha256 {teacher.weights_sha256[:12]}…" if teacher.real_teacher
+                                     else f"random weights (seed {teacher.random_init_seed}): not a real teacher")
+    params = ", ".join(f"{k} {v}" for k, v in teacher.params.items() if k != "preprocessing")
+    published = provenance.published
+    lines = [
+        f"{name}: [{layout.num_frames}, {', '.join(map(str, layout.row_shape))}] {layout.dtype} per camera, "
+        f"{layout.frames_per_shard} frames per shard, compressor {layout.compressor}",
+        f"  teacher: {made_by}; {params}",
+        f"  dataset: {provenance.dataset.repo_id or provenance.dataset.root}, {provenance.dataset.num_episodes} "
+        f"episodes, {provenance.dataset.num_frames} frames",
+        "  published: " + (f"{published.num_frames} frames of {published.num_episodes} episodes at "
+                           f"{published.published_at}" if published else "not yet (readers are served nothing)"),
+    ]  # fmt: skip
+    for camera, done in status["cameras"].items():
+        lines.append(f"  {camera}: {done['shards_done']}/{done['shards_total']} shards, {done['frames_done']}/"
+                     f"{done['frames_total']} frames, {done['bytes'] / 2**20:.1f} MiB")
+    if provenance.quarantine:
+        lines.append(f"  quarantined: {', '.join(f'{q.camera} episode {q.episode}' for q in provenance.quarantine)}")
+    return "\n".join(lines)
 
 
 @main.command()
@@ -161,7 +198,15 @@ def verify(ctx: click.Context, store: str, array: str | None, level: str, recomp
     click.echo(json.dumps({"ok": ok, "arrays": {r.array: r.to_dict() for r in reports}}, indent=2))
     if not ok:
         failed = next(report for report in reports if not report.ok)
-        raise click.ClickException(f"store {store} failed verification: {failed.problems[0]}")
+        raise click.ClickException(f"store {store} failed verification: {failed.problems[0]}; {_repair(failed)}")
+
+
+def _repair(report) -> str:
+    """The command that repairs what ``verify`` found."""
+    if report.damaged:
+        return ("rerun the featcache extract that made it (same options) or featcache run SPEC: either recomputes "
+                "the shards whose bytes fail their checksums")
+    return "rerun the featcache extract that made it (same options): it finishes and checks the store"
 
 
 @main.command("sample-dataset")

@@ -17,7 +17,9 @@ from featcache.arrays import COMPRESSORS
 from featcache.errors import BadInputError
 from featcache.store.layout import StoreLayout
 from featcache.store.records import VERIFY_LEVELS
+from featcache.teachers.lam.config import PRESETS as LAM_PRESETS
 from featcache.teachers.vggt.config import PRECISIONS
+from featcache.teachers.vggt.config import PRESETS as VGGT_PRESETS
 
 __all__ = [
     "ON_ERROR",
@@ -90,8 +92,9 @@ class SourceOptions(_Options):
 class TeacherOptions(_Options):
     name: str = _option(
         "vggt-1b",
-        "Teacher preset: a VGGT (vggt-1b, vggt-tiny: features), or univla-lam (UniVLA's latent action model: four "
-        "codes per frame). Each fills its own array of the store.",
+        f"Teacher preset: a VGGT ({', '.join(VGGT_PRESETS)}: features), or UniVLA's latent action model "
+        f"({', '.join(LAM_PRESETS)}: four codes per frame). Each fills its own array of the store; the tiny ones "
+        "are for demos and tests, with --random-init.",
         "--teacher", "teacher",
     )  # fmt: skip
     config: str | None = _option(None, "A config JSON of the teacher's kind (any size).", "--teacher-config", "teacher",

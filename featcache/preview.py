@@ -40,8 +40,23 @@ def _recorded_frames(store: FeatureStore, camera: str, count: int) -> dict[int, 
     return rows
 
 
+_CAPTION_HEIGHT = 18
+
+
+def _caption(text: str, width: int) -> np.ndarray:
+    """A white strip ``width`` pixels wide holding ``text`` in black, shrunk to fit."""
+    strip = np.full((_CAPTION_HEIGHT, width, 3), 255, dtype=np.uint8)
+    scale = 0.4
+    text_width = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
+    if text_width > width - 4:
+        scale *= (width - 4) / text_width
+    cv2.putText(strip, text, (2, _CAPTION_HEIGHT - 5), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return strip
+
+
 def render_preview(store: FeatureStore, out: str | Path, frames: int = 4, camera: str | None = None) -> Path:
-    """Write a PNG: one row per frame, the decoded frame on the left, its features' PCA on the right."""
+    """Write a PNG: a title (camera, array, teacher), then one row per frame under its caption (global frame index,
+    episode, position in the episode): the decoded frame on the left, its features' PCA on the right."""
     if frames < 1:
         raise BadInputError(f"--frames must be >= 1, got {frames}")
     camera = camera or store.cameras[0]
@@ -57,8 +72,11 @@ def render_preview(store: FeatureStore, out: str | Path, frames: int = 4, camera
         (segment,) = segments(source.info.episodes, frame_index, frame_index + 1)
         image = source.frames(camera, segment.episode, segment.first, segment.stop)[0]
         pca = cv2.resize(colour, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
-        rows.append(np.concatenate([image, pca], axis=1))
-    picture = np.concatenate(rows, axis=0)
+        row = np.concatenate([image, pca], axis=1)
+        caption = f"frame {frame_index} (episode {segment.episode.index}, #{segment.first})"
+        rows.append(np.concatenate([_caption(caption, row.shape[1]), row], axis=0))
+    title = f"{camera}: frame | {store.layout.array} PCA ({store.provenance.teacher.name})"
+    picture = np.concatenate([_caption(title, rows[0].shape[1]), *rows], axis=0)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)):

@@ -2,20 +2,25 @@
 
     from glad_train import PretrainConfig, pretrain
     result = pretrain(PretrainConfig(cache="store.zarr", out="runs/tiny", steps=50))
+
+Each name is loaded from its submodule on first use: the command line parses and checks its options before torch
+is imported.
 """
 
-from glad_train.config import OPTIM_PRESETS, OptimPreset, PretrainConfig
-from glad_train.errors import CheckpointError, ConfigError, DataMismatchError, GladTrainError
-from glad_train.train import PretrainResult, pretrain
+from featcache.lazy import lazy_exports
 
-__all__ = [
-    "OPTIM_PRESETS",
-    "CheckpointError",
-    "ConfigError",
-    "DataMismatchError",
-    "GladTrainError",
-    "OptimPreset",
-    "PretrainConfig",
-    "PretrainResult",
-    "pretrain",
-]
+_EXPORTS = {
+    "OPTIM_PRESETS": "config",
+    "OptimPreset": "config",
+    "PretrainConfig": "config",
+    "RunConfig": "config",
+    "CheckpointError": "errors",
+    "ConfigError": "errors",
+    "DataMismatchError": "errors",
+    "GladTrainError": "errors",
+    "TrainingDivergedError": "errors",
+    "PretrainResult": "train",
+    "pretrain": "train",
+}
+
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -8,9 +8,10 @@ from typing import Any
 import click
 
 from featcache import __version__
-from featcache.errors import FeatcacheError
+from featcache.errors import BadInputError, FeatcacheError
 from featcache.logs import configure_logging
 from glad_train.config import PretrainConfig, click_options
+from glad_train.errors import ConfigError
 
 __all__ = ["main"]
 
@@ -38,27 +39,20 @@ def pretrain(**options: Any) -> None:
         --init-from univla-7b/ --tokenizer llama2-tokenizer/ --action-column latent_action \\
         --optim-preset paper --strategy fsdp --activation-checkpointing --batch-size 32 --out runs/7b
     """
-    from glad_train.train import pretrain as run_pretrain
-
     try:
-        result = run_pretrain(PretrainConfig(**options))
+        config = PretrainConfig(**options)
+        config.check_paths()
+        from glad_train.train import pretrain as run_pretrain  # torch: only once the options are known to be good
+
+        result = run_pretrain(config)
     except FeatcacheError as err:  # glad_train's own errors are FeatcacheErrors too
-        raise click.ClickException(str(err)) from err
-    if result.rank != 0:  # one summary per run, not one per process
+        failure = click.ClickException(str(err))
+        failure.exit_code = 2 if isinstance(err, ConfigError | BadInputError) else 1  # 2: bad input, as featcache
+        raise failure from err
+    if result.rank != 0:  # one result per run, not one per process
         return
-    if not result.history:
-        click.echo(f"nothing to do: the run is at step {result.steps} of {options['steps']}")
-        return
-    final = result.final
-    click.echo(
-        f"step {result.steps}: loss {final['loss']:.4f} (action CE {final['action_ce']:.4f}, "
-        f"distill {final['distill']:.4f}), {result.samples_per_s:.1f} samples/s"
-    )
-    for record in result.validation[-1:]:
-        click.echo(f"validation: loss {record['loss']:.4f} (action CE {record['action_ce']:.4f}, "
-                   f"distill {record['distill']:.4f})")
-    click.echo(json.dumps({"checkpoint": result.checkpoint, "metrics": result.metrics_path,
-                           "loss_curve": result.curve_path}))
+    # stdout holds the result alone, one JSON object (for jq and schedulers); the progress is on stderr, in logs.
+    click.echo(json.dumps(result.to_dict(), indent=2))
 
 
 if __name__ == "__main__":

@@ -13,14 +13,15 @@ import functools
 import types
 from collections.abc import Callable
 from dataclasses import MISSING, Field, asdict, dataclass, field, fields, replace
+from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import click
 
 from glad_train.errors import ConfigError
 
-__all__ = ["IMAGE_AUG_DEFAULT", "OPTIM_PRESETS", "RESUME_CHECKED_FIELDS", "RESUME_SAFE_FIELDS", "OptimPreset", "PretrainConfig",
-           "click_options", "optim_preset"]
+__all__ = ["IMAGE_AUG_DEFAULT", "OPTIM_PRESETS", "RESUME_CHECKED_FIELDS", "RESUME_SAFE_FIELDS", "OptimPreset",
+           "PretrainConfig", "RunConfig", "click_options", "optim_preset"]
 
 Preset = Literal["tiny", "univla-7b"]
 OptimName = Literal["default", "paper"]
@@ -74,8 +75,9 @@ def _option(default: Any, help: str, flag: str, **click_kwargs: Any) -> Any:
 
 
 @dataclass(frozen=True)
-class PretrainConfig:
-    """A GLaD pretraining run. ``None`` fields take their value from the store, the model or the optimiser preset."""
+class RunConfig:
+    """What every training run is made of (``PretrainConfig`` and the recipes' configs extend it). ``None`` fields
+    take their value from the store, the model or the optimiser preset."""
 
     cache: str = _option(MISSING, "The feature store (featcache extract --out).", "--cache", metavar="STORE")
     root: str | None = _option(None, "The LeRobot dataset. Default: the root in the store's provenance.", "--root",
@@ -101,7 +103,8 @@ class PretrainConfig:
     actions: ActionMode | None = _option(None, "latent: UniVLA's four <ACT_k> tokens per frame, codes from the "
                                          "store's latent actions (featcache extract --teacher univla-lam) or from "
                                          "--action-column; bins: OpenVLA's 256 bins of a continuous column. "
-                                         "Default: latent with --action-column, bins without.", "--actions")
+                                         "Default: latent where the store holds latent actions or --action-column "
+                                         "is given, bins otherwise.", "--actions")
     action_column: str | None = _option(None, "Dataset column of the actions: four codes 0..15 per frame (latent), "
                                         "or a continuous vector (bins; default 'action').", "--action-column",
                                         metavar="COLUMN")
@@ -199,12 +202,23 @@ class PretrainConfig:
         if self.overwrite and self.resume is not None:
             raise ConfigError("--overwrite starts a new run and --resume continues one: give one of them")
 
-    @property
-    def action_mode(self) -> ActionMode:
-        """``--actions``, its default resolved: latent with an ``--action-column``, bins without."""
+    def check_paths(self) -> None:
+        """Refuse, before anything heavy is imported or loaded, paths that cannot be what they are given as."""
+        for flag, value in (("--cache", self.cache), ("--root", self.root), ("--init-from", self.init_from)):
+            if value is not None and not Path(value).is_dir():
+                raise ConfigError(f"{flag} {value}: no such folder")
+        if self.tokenizer is not None:
+            _check_tokenizer_folder(Path(self.tokenizer))
+        out = Path(self.out)
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out} is a file; give a folder")
+
+    def action_mode(self, store_has_codes: bool) -> ActionMode:
+        """``--actions``, its default resolved: latent (UniVLA's objective) with an ``--action-column`` or where the
+        store holds latent-action codes; bins otherwise."""
         if self.actions is not None:
             return self.actions
-        return "latent" if self.action_column is not None else "bins"
+        return "latent" if self.action_column is not None or store_has_codes else "bins"
 
     @property
     def optim(self) -> OptimPreset:
@@ -223,9 +237,15 @@ class PretrainConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PretrainConfig:
+    def from_dict(cls, data: dict[str, Any]):
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in data.items() if k in known})
+
+
+@dataclass(frozen=True)
+class PretrainConfig(RunConfig):
+    """A GLaD pretraining run (``glad-train pretrain``): the run's options as they are, on a store of Bridge or any
+    dataset."""
 
 
 # Fields a resumed run may change: how long, where and how it reports and checks, how it is spread over processes
@@ -242,6 +262,19 @@ RESUME_SAFE_FIELDS = frozenset(
 # content fingerprint must be the checkpoint's), --batch-size may change with the number of processes (their
 # product, the global micro-batch, must be the checkpoint's).
 RESUME_CHECKED_FIELDS = frozenset({"root", "tokenizer", "batch_size"})
+
+
+# What transformers reads a LLaMA tokenizer from: the fast tokenizer's JSON, or sentencepiece's model.
+_TOKENIZER_FILES = ("tokenizer.json", "tokenizer.model")
+
+
+def _check_tokenizer_folder(path: Path) -> None:
+    """Refuse, before anything is loaded, a --tokenizer that is not a local tokenizer folder."""
+    if not path.is_dir():
+        raise ConfigError(f"--tokenizer {path}: no such folder (a local LLaMA-2 tokenizer folder, holding "
+                          f"{' or '.join(_TOKENIZER_FILES)})")  # fmt: skip
+    if not any((path / name).is_file() for name in _TOKENIZER_FILES):
+        raise ConfigError(f"--tokenizer {path} holds no {' or '.join(_TOKENIZER_FILES)}: not a tokenizer folder")
 
 
 @functools.cache

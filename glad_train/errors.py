@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from featcache.errors import FeatcacheError
 
-__all__ = ["GladTrainError", "ConfigError", "DataMismatchError", "CheckpointError"]
+__all__ = ["GladTrainError", "ConfigError", "DataMismatchError", "CheckpointError", "TrainingDivergedError"]
 
 
 class GladTrainError(FeatcacheError):
@@ -21,3 +21,7 @@ class DataMismatchError(GladTrainError):
 
 class CheckpointError(GladTrainError):
     """A checkpoint is missing, unreadable, or was written by a different configuration."""
+
+
+class TrainingDivergedError(GladTrainError):
+    """A step's loss, one of its terms or its gradient norm is not finite: training stopped before that step."""

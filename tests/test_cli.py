@@ -42,7 +42,7 @@ def cli_store(sample_dataset, tmp_path_factory):
 
 
 def test_extract_prints_the_summary(cli_store):
-    printed = json.loads(invoke("inspect", str(cli_store)).output)["arrays"]
+    printed = json.loads(invoke("inspect", str(cli_store), "--json").output)["arrays"]
     assert list(printed) == ["features"]
     assert printed["features"]["status"]["complete"] is True
     assert printed["features"]["provenance"]["teacher"]["name"] == "vggt-tiny"
@@ -50,9 +50,17 @@ def test_extract_prints_the_summary(cli_store):
 
 def test_inspect_draws_a_png(cli_store, tmp_path):
     png = tmp_path / "preview.png"
-    result = invoke("inspect", str(cli_store), "--png", str(png), "--frames", "3")
+    result = invoke("inspect", str(cli_store), "--png", str(png), "--frames", "3", "--json")
     assert result.exit_code == 0, result.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads(result.output)["png"] == str(png)  # stdout is the JSON alone, the picture named in it
+
+
+def test_inspect_summarises_for_a_person(cli_store):
+    lines = invoke("inspect", str(cli_store)).output.splitlines()
+    assert lines[0].startswith("features: [") and "float16 per camera" in lines[0]
+    assert "random weights (seed " in lines[1] and "not a real teacher" in lines[1]
+    assert any(line.startswith("  published: ") for line in lines) and len(lines) < 12
 
 
 def test_verify_passes_a_good_store_and_recomputes(cli_store):

@@ -15,7 +15,7 @@ from typing import Any
 from featcache.errors import BadInputError, FeatcacheError, LockHeldError, StoreMismatchError
 from featcache.jobs.spec import JobSpec
 from featcache.runner import ExtractFailed, extract
-from featcache.runner.run import store_layout, wanted_provenance
+from featcache.runner.run import check_device, store_layout, wanted_provenance
 from featcache.sources import open_source
 from featcache.store import StoreLock, StoreWriter, open_existing_store, swap_in, unverified_shards
 from featcache.teachers.registry import resolve_teacher
@@ -73,6 +73,7 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
     ``JobFailed`` (nothing new published; every finished shard kept) where shards or verification fail."""
     began = time.perf_counter()
     result = JobResult(spec=spec.path, store=spec.store)
+    check_device(spec.extract)
     source, teacher = spec.source.resolve(), resolve_teacher(spec.teacher).for_device(spec.extract.device)
     options = replace(spec.extract, overwrite=rebuild, rebuild_identical=rebuild, progress=progress, publish=False)
     with StoreLock(spec.store) as lock:

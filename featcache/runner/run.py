@@ -59,6 +59,8 @@ class ExtractSummary:
     failures: list[str] = field(default_factory=list)
     quarantined: list[dict[str, Any]] = field(default_factory=list)
     written_to: str = ""  # the store, or the replacement being built beside it (--overwrite, not yet swapped in)
+    # Recorded shards whose bytes no longer matched their records: forgotten, and recomputed by this run.
+    recomputed_damaged: dict[str, list[int]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -99,6 +101,21 @@ def store_layout(info: DatasetInfo, teacher: TeacherRecipe, options: ExtractOpti
     )
 
 
+def check_device(options: ExtractOptions) -> None:
+    """Refuse, before any work and before anything is recorded, a CUDA device this machine does not have (a run on
+    an existing cluster, ``--scheduler``, is its workers' business)."""
+    device = options.device
+    if not device.startswith("cuda") or options.scheduler is not None:
+        return
+    import torch
+
+    count, index = torch.cuda.device_count(), int(device.partition(":")[2] or 0)
+    if count == 0:
+        raise BadInputError(f"--device {device}: no CUDA device is visible here; use --device cpu")
+    if index >= count:
+        raise BadInputError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+
+
 def _executor(options: ExtractOptions) -> Executor:
     """``--workers`` unset: one worker per GPU with ``--device cuda``, in-process on the CPU."""
     workers = options.workers
@@ -123,6 +140,7 @@ def extract(
     the store's lock throughout (``LockHeldError`` where another process writes it). ``dataset_info``: the source's metadata,
     where the caller has already opened ``source`` (pinned to its commit)."""
     began = time.perf_counter()
+    check_device(options)
     executor = _executor(options)
     teacher = teacher.for_device(options.device)
     if dataset_info is None:
@@ -141,6 +159,10 @@ def extract(
             rebuild=options.overwrite, rebuild_identical=options.rebuild_identical,
         )  # fmt: skip
         summary.grew_from_frames, summary.written_to = prepared.grew_from_frames, str(prepared.path)
+        summary.recomputed_damaged = prepared.writer.forget_damaged()
+        if summary.recomputed_damaged:
+            log.warning("extract: recomputing shards whose bytes no longer match their records: %s",
+                        summary.recomputed_damaged)
         written = {
             camera: {shard: (r.start, r.stop) for shard, r in prepared.writer.store.records(camera).items()}
             for camera in layout.cameras

@@ -92,6 +92,9 @@ def _record_episodes(dataset: LeRobotDataset, lengths: Sequence[int], seed: int)
     height, width, _ = dataset.meta.features[camera_keys[0]]["shape"]
     background = background_frame((height, width))
     first_episode = dataset.meta.total_episodes
+    # SVT-AV1 prints some forty lines of settings per video at its default log level; errors only (1), unless the
+    # user chose a level.
+    os.environ.setdefault("SVT_LOG", "1")
     with scheduling_kept():
         _add_episodes(dataset, lengths, seed, first_episode, camera_keys, background)
 

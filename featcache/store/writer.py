@@ -255,6 +255,30 @@ class StoreWriter:
                     write_json_atomic(self.path / self.layout.record_path(camera, shard), pending.to_dict())
                 pending_path.unlink()
 
+    def forget_damaged(self) -> dict[str, list[int]]:
+        """Forget (``invalidate``) every recorded shard whose file is gone or no longer holds the recorded bytes, so
+        that the run recomputes it; returns them per camera. Cheap: a file is re-hashed only where its size differs
+        from its record's or it was modified after its record was written (a shard is renamed into place before
+        its record is written, and never written in place)."""
+        damaged: dict[str, list[int]] = {}
+        for camera in self.layout.cameras:
+            for shard, record in sorted(self.store.records(camera).items()):
+                shard_file = self.path / self.layout.shard_key(camera, shard)
+                record_file = self.path / self.layout.record_path(camera, shard)
+                try:
+                    found, recorded = shard_file.stat(), record_file.stat()
+                except FileNotFoundError:
+                    damaged.setdefault(camera, []).append(shard)
+                    continue
+                if found.st_size == record.nbytes and found.st_mtime_ns <= recorded.st_mtime_ns:
+                    continue
+                if checksum_file(shard_file) not in record.versions:
+                    damaged.setdefault(camera, []).append(shard)
+        for camera, shards in damaged.items():
+            for shard in shards:
+                self.invalidate(camera, shard)
+        return damaged
+
     def invalidate(self, camera: str, shard: int) -> None:
         """Forget a shard whose bytes failed verification: readers stop serving it, the next run recomputes it."""
         for relative in (self.layout.record_path(camera, shard), self.layout.verified_path(camera, shard)):

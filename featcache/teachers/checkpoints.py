@@ -19,6 +19,7 @@ __all__ = ["HUB_CHECKPOINT_FILE", "checkpoint_path", "file_sha256", "hub_checkpo
 HUB_CHECKPOINT_FILE = "model.safetensors"  # VGGT's (facebook/VGGT-1B)
 _HUB_ID = re.compile(r"^[\w.-]+/[\w.-]+$")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
+CHECKPOINT_SUFFIXES = (".safetensors", ".pt", ".pth", ".ckpt", ".bin")
 _MEMO_LOCK = threading.Lock()
 
 
@@ -93,6 +94,7 @@ def checkpoint_path(weights: str | Path, hub_filename: str = HUB_CHECKPOINT_FILE
     path = Path(weights)
     if path.exists():
         return path.absolute()
-    if isinstance(weights, str) and _HUB_ID.match(weights):
+    # A name that looks like a file is one: VGGT-1B/model.safetensors is a missing file, not a hub repository.
+    if isinstance(weights, str) and _HUB_ID.match(weights) and path.suffix not in CHECKPOINT_SUFFIXES:
         return hub_checkpoint(weights, hub_filename)
-    raise TeacherError(f"teacher weights not found: {weights}")
+    raise TeacherError(f"teacher weights not found: {weights} (no such file)")

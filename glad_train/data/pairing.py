@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -12,6 +13,8 @@ from featcache.errors import MissingArrayError, MissingRowsError
 from featcache.sources import DatasetInfo, SourceSpec, open_source
 from featcache.store import FeatureStore, open_store
 from glad_train.errors import ConfigError, DataMismatchError
+
+log = logging.getLogger("glad_train")
 
 __all__ = [
     "PairedData",
@@ -79,6 +82,10 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
     source = open_source(SourceSpec(root=str(root)))
     # A dataset that grew since the store was published: train on the episodes the store covers.
     covered = min(published.num_episodes, len(source.info.episodes))
+    if len(source.info.episodes) > covered:
+        log.warning("dataset %s has %d episodes, store %s covers the first %d: training on those (bring the store up "
+                    "to date with featcache run or featcache extract to train on all)", root,
+                    len(source.info.episodes), cache, covered)  # fmt: skip
     info = replace(
         source.info,
         episodes=source.info.episodes[:covered],
@@ -98,6 +105,9 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
             f"store {cache} was not made from the dataset at {root} ({'; '.join(differences)}); "
             "extract a store from this dataset, or give the --root it was made from"
         )
+    if not store.provenance.teacher.real_teacher:
+        log.warning("the features of store %s were made with random weights (--random-init): not a real teacher "
+                    "(demos only)", cache)
     grid = tuple(store.provenance.teacher.params["grid"])
     if grid[0] * grid[1] != store.layout.num_patches:
         raise DataMismatchError(

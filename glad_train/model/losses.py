@@ -10,7 +10,8 @@ width; ``D`` is the mean squared error or 1 - cosine similarity, per patch.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -43,12 +44,25 @@ def distill_loss(aligned: torch.Tensor, target: torch.Tensor, kind: str = "mse")
     raise ValueError(f"unknown distill loss {kind!r}")
 
 
+def _term(loss: bool) -> Any:
+    return field(metadata={"loss": loss})
+
+
 @dataclass
 class GladOutput:
-    loss: torch.Tensor
-    action_ce: torch.Tensor
-    distill: torch.Tensor
-    action_accuracy: torch.Tensor  # of the labelled tokens (the action tokens and </s>), greedy
+    """The objective's terms, named here once: the trainer reports, logs and plots each of them by these names."""
+
+    loss: torch.Tensor = _term(loss=True)  # what is minimised: action_ce + λ·distill
+    action_ce: torch.Tensor = _term(loss=True)
+    distill: torch.Tensor = _term(loss=True)
+    action_accuracy: torch.Tensor = _term(loss=False)  # of the labelled tokens (the action tokens and </s>), greedy
+
+    def terms(self) -> dict[str, torch.Tensor]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def loss_terms(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls) if f.metadata["loss"])
 
 
 class GladModel(nn.Module):

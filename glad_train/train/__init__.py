@@ -1,4 +1,5 @@
-"""The pretraining recipe and its parts: state, checkpoints, schedule, metrics, distributed setup, parallelism."""
+"""The training skeleton, the pretraining recipe on it, and their parts: state, checkpoints, schedule, metrics,
+distributed setup, parallelism."""
 
 from glad_train.train.checkpoint import (
     checkpoint_dir,
@@ -9,11 +10,12 @@ from glad_train.train.checkpoint import (
     verify_checkpoint,
 )
 from glad_train.train.distributed import DistEnv, init_distributed
-from glad_train.train.loop import PretrainRecipe, PretrainResult, pretrain
 from glad_train.train.metrics import MetricsLog, plot_loss_curve, read_metrics
 from glad_train.train.parallel import Parallel
+from glad_train.train.pretrain import PretrainRecipe, PretrainResult, pretrain
 from glad_train.train.schedule import LRSchedule
 from glad_train.train.state import TrainState
+from glad_train.train.trainer import RunResult, Trainer
 
 __all__ = [
     "DistEnv",
@@ -22,7 +24,9 @@ __all__ = [
     "Parallel",
     "PretrainRecipe",
     "PretrainResult",
+    "RunResult",
     "TrainState",
+    "Trainer",
     "checkpoint_dir",
     "init_distributed",
     "load_checkpoint",

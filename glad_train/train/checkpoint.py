@@ -39,7 +39,7 @@ from torch.distributed.checkpoint.state_dict import (
 )
 
 from featcache.store.records import checksum_file, fsync_path
-from glad_train.config import IMAGE_AUG_DEFAULT, RESUME_CHECKED_FIELDS, RESUME_SAFE_FIELDS, PretrainConfig
+from glad_train.config import IMAGE_AUG_DEFAULT, RESUME_CHECKED_FIELDS, RESUME_SAFE_FIELDS, RunConfig
 from glad_train.errors import CheckpointError
 from glad_train.model import GladModel, save_univla_state
 from glad_train.model.univla import write_univla_config
@@ -72,13 +72,30 @@ def _staging(final: Path) -> Path:
     return final.with_name(f".{final.name}.writing")
 
 
-def _write_manifest(folder: Path, step: int) -> None:
-    """Checksum and flush every file of ``folder``, then write the manifest and flush it and every directory."""
-    files: dict[str, dict[str, Any]] = {}
-    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+def _hashed(folder: Path, paths: list[Path]) -> list[str]:
+    """Flush and checksum ``paths``: ``"relative path\tchecksum\tbytes"`` each (strings: what ranks exchange)."""
+    entries = []
+    for path in paths:
         fsync_path(path)  # the DCP writer flushes its shards itself; this covers the rest
         checksum, size = checksum_file(path)
-        files[path.relative_to(folder).as_posix()] = {"checksum": checksum, "bytes": size}
+        entries.append(f"{path.relative_to(folder).as_posix()}\t{checksum}\t{size}")
+    return entries
+
+
+def own_shard_files(folder: Path, rank: int) -> list[Path]:
+    """The training-state shards rank ``rank`` wrote (DCP names them ``__<rank>_<n>.distcp``)."""
+    return sorted((folder / TRAIN_DIR).glob(f"__{rank}_*.distcp"))
+
+
+def _write_manifest(folder: Path, step: int, hashed: list[str]) -> None:
+    """Checksum and flush every file of ``folder`` not in ``hashed`` (the ranks' own shards, hashed by each), then
+    write the manifest and flush it and every directory."""
+    done = {entry.split("\t")[0] for entry in hashed}
+    rest = sorted(p for p in folder.rglob("*") if p.is_file() and p.relative_to(folder).as_posix() not in done)
+    files: dict[str, dict[str, Any]] = {}
+    for entry in sorted(hashed + _hashed(folder, rest)):
+        name, checksum, size = entry.split("\t")
+        files[name] = {"checksum": checksum, "bytes": int(size)}
     manifest = folder / MANIFEST_FILE
     manifest.write_text(json.dumps({"format": CHECKPOINT_FORMAT, "step": step, "files": files}, indent=1) + "\n")
     fsync_path(manifest)
@@ -115,6 +132,8 @@ def save_checkpoint(out: str | Path, step: int, model: GladModel, optimizer: tor
     with _single_process_quiet():
         dcp.save({"model": model_state, "optimizer": optimizer_state}, checkpoint_id=staging / TRAIN_DIR,
                  no_dist=not dist.is_initialized())
+    # Each rank checksums the shards it wrote (a 7B's are ~90 GB in all): rank 0 gets the digests, not the work.
+    hashed = gather_lists(_hashed(staging, own_shard_files(staging, env.rank)), env)
     whole = None
     if export:  # collective: every rank sends its shards, rank 0 alone receives (into CPU memory)
         whole = get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
@@ -126,7 +145,7 @@ def save_checkpoint(out: str | Path, step: int, model: GladModel, optimizer: tor
             save_univla_state(config, student, staging)
         else:
             write_univla_config(config, staging)
-        _write_manifest(staging, step)
+        _write_manifest(staging, step, hashed)
         _replace(staging, final)
         prune_checkpoints(out, keep)
     barrier(env)  # no rank goes on (to train, or to exit) before the checkpoint is in place
@@ -219,8 +238,9 @@ def load_training_state(path: str | Path, model: nn.Module, optimizer: torch.opt
     set_state_dict(model, optimizer, model_state_dict=tensors["model"], optim_state_dict=tensors["optimizer"])
 
 
-def check_resumable(saved: dict[str, Any], config: PretrainConfig, world_size: int, tokenizer: str,
-                    split: dict[str, Any], latent_actions: dict[str, Any] | None = None) -> None:
+def check_resumable(saved: dict[str, Any], config: RunConfig, world_size: int, tokenizer: str,
+                    split: dict[str, Any], latent_actions: dict[str, Any] | None = None,
+                    action_mode: str | None = None) -> None:
     """Refuse to resume a checkpoint written with settings that change what is computed.
 
     ``saved``: the checkpoint's ``load_checkpoint``; ``tokenizer``: this run's tokenizer fingerprint; ``split``:
@@ -239,6 +259,9 @@ def check_resumable(saved: dict[str, Any], config: PretrainConfig, world_size: i
     if saved["tokenizer"] != tokenizer:
         differences.append(f"tokenizer: {config.tokenizer or 'the built-in one'} is not the one the checkpoint was "
                            f"trained with ({was.get('tokenizer') or 'the built-in one'}): its vocabulary differs")
+    if action_mode is not None and saved.get("action_mode", action_mode) != action_mode:
+        differences.append(f"actions: the checkpoint trained on {saved['action_mode']}, this run would train on "
+                           f"{action_mode} (give --actions {saved['action_mode']})")
     if saved["split"] != split:
         differences.append(f"episodes: checkpoint {saved['split']}, now {split}")
     if saved.get("latent_actions") != latent_actions:

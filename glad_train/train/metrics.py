@@ -67,19 +67,20 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def _series(records: Sequence[dict[str, Any]]) -> dict[str, list[tuple[int, float]]]:
+def _series(records: Sequence[dict[str, Any]], curves: Sequence[str]) -> dict[str, list[tuple[int, float]]]:
     """Each curve's (step, value) points; what a log axis cannot show (zero, negative, not finite) left out."""
     train = [r for r in records if r.get("split", "train") == "train"]
     val = [r for r in records if r.get("split") == "val"]
-    series = {k: [(r["step"], r[k]) for r in train if k in r] for k in ("loss", "action_ce", "distill")}
+    series = {k: [(r["step"], r[k]) for r in train if k in r] for k in curves}
     series["val_loss"] = [(r["step"], r["loss"]) for r in val]
     series = {k: [(s, v) for s, v in points if v > 0 and math.isfinite(v)] for k, points in series.items()}
     return {k: v for k, v in series.items() if v}
 
 
-def plot_loss_curve(records: Sequence[dict[str, Any]], path: str | Path, title: str = "GLaD pretraining"
-                    ) -> Path | None:
-    """Total loss, action CE, distill loss (and validation loss) against the step, on a log-scaled y axis.
+def plot_loss_curve(records: Sequence[dict[str, Any]], path: str | Path, curves: Sequence[str] = ("loss",),
+                    title: str = "GLaD pretraining") -> Path | None:
+    """The training records' ``curves`` (the objective's loss terms) and the validation loss against the step, on a
+    log-scaled y axis.
 
     ``None`` (and one warning) where matplotlib is not installed.
     """
@@ -90,7 +91,7 @@ def plot_loss_curve(records: Sequence[dict[str, Any]], path: str | Path, title: 
         return None
     figure = Figure(figsize=(9, 5.4), dpi=100, layout="constrained")  # no pyplot: no global state, no display
     axes = figure.add_subplot()
-    for name, points in _series(records).items():
+    for name, points in _series(records, curves).items():
         steps, values = zip(*points, strict=True)
         axes.plot(steps, values, label=name, marker="o" if name == "val_loss" else None,
                   linestyle="--" if name == "val_loss" else "-")

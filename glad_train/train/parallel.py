@@ -14,34 +14,56 @@ UniVLA's and OpenVLA's own training (FSDP1 ``HYBRID_SHARD`` with the same mixed 
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
+from timm.models.vision_transformer import Block as VisionBlock
 from torch import nn
-from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import CheckpointImpl, checkpoint_wrapper
+from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import (
+    CheckpointImpl,
+    CheckpointWrapper,
+    apply_activation_checkpointing,
+    checkpoint_wrapper,
+)
 from torch.distributed.device_mesh import DeviceMesh, init_device_mesh
 from torch.distributed.fsdp import FSDPModule, MixedPrecisionPolicy, fully_shard
 from torch.distributed.tensor import DTensor
 from torch.nn.parallel import DistributedDataParallel
+from transformers.models.llama.modeling_llama import LlamaDecoderLayer
 
 from glad_train.config import Strategy
 from glad_train.errors import ConfigError
 from glad_train.model import GladModel
 from glad_train.train.distributed import DistEnv
 
-__all__ = ["Parallel", "sharded_units"]
+__all__ = ["CHECKPOINTED_TYPES", "UNIT_TYPES", "Parallel", "sharded_units"]
 
 
-def sharded_units(model: GladModel) -> list[nn.Module]:
-    """The FSDP units below the root: every block of both vision towers, then every LLaMA block.
+# The modules that are FSDP units of their own, found by type wherever they sit: a wrapper (peft's LoRA, a
+# checkpoint wrapper) moves them to other paths, never changes what they are.
+UNIT_TYPES: tuple[type[nn.Module], ...] = (VisionBlock, LlamaDecoderLayer)
+CHECKPOINTED_TYPES: tuple[type[nn.Module], ...] = (LlamaDecoderLayer,)
+
+
+def sharded_units(model: nn.Module) -> list[nn.Module]:
+    """The FSDP units below the root, in the model's order: every block of both vision towers, then every LLaMA
+    block (each inside its checkpoint wrapper, where it has one).
 
     The towers' last blocks never run (UniVLA reads the second-to-last); as units of their own they are never
     gathered, where inside the root unit they would be gathered with it at every step.
     """
-    backbone = model.student.vision_backbone
-    towers = (backbone.featurizer, backbone.fused_featurizer)
-    return [*(block for tower in towers for block in tower.blocks), *model.student.language_model.model.layers]
+    units, wrapped = [], set()
+    for module in model.modules():
+        if id(module) in wrapped:
+            continue
+        if isinstance(module, CheckpointWrapper) and isinstance(module._checkpoint_wrapped_module, UNIT_TYPES):
+            wrapped.add(id(module._checkpoint_wrapped_module))
+            units.append(module)
+        elif isinstance(module, UNIT_TYPES):
+            units.append(module)
+    return units
 
 
 @dataclass
@@ -73,10 +95,11 @@ class Parallel:
     def prepare(self, model: GladModel, bf16: bool, activation_checkpointing: bool) -> None:
         """In place, before the weights are loaded and the optimizer made: checkpoint wrappers, then FSDP units."""
         if activation_checkpointing:
-            layers = model.student.language_model.model.layers
-            for index, layer in enumerate(layers):
-                # Non-reentrant: works with keyword arguments, with FSDP's hooks outside the recomputed region.
-                layers[index] = checkpoint_wrapper(layer, checkpoint_impl=CheckpointImpl.NO_REENTRANT)
+            # Non-reentrant: works with keyword arguments, with FSDP's hooks outside the recomputed region.
+            apply_activation_checkpointing(
+                model, checkpoint_wrapper_fn=functools.partial(checkpoint_wrapper, checkpoint_impl=CheckpointImpl.NO_REENTRANT),
+                check_fn=lambda module: isinstance(module, CHECKPOINTED_TYPES),
+            )  # fmt: skip
         if self.mesh is None:
             return
         policy = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32) if bf16 \

@@ -200,3 +200,15 @@ def test_skip_episode_quarantines_and_publishes_the_rest(dataset, tmp_path):
 
     paired = open_paired(str(out), root=str(dataset), camera=WRIST)  # training leaves the episode out
     assert paired.quarantined == {2} and paired.usable([0, 1, 2, 3]) == [0, 1, 3]
+
+
+@pytest.mark.parametrize("device", ["cuda", "cuda:1"])
+def test_a_cuda_device_this_machine_lacks_is_refused_before_any_work(dataset, tmp_path, monkeypatch, device):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 0 if device == "cuda" else 1)
+    out = tmp_path / "s.zarr"
+    result = extract_cli(dataset, out, "--device", device, "--workers", "8")
+    one_line_error(result, f"--device {device}: ", code=2)
+    assert not out.exists()  # nothing recorded: the corrected run on the CPU is not refused
+    assert extract_cli(dataset, out).exit_code == 0

@@ -21,6 +21,11 @@ def invoke(*args: str):
         (["extract", "--teacher", "vggt-9b", "--random-init", "--root", ".", "--out", "s.zarr"], 2, "unknown teacher 'vggt-9b'"),
         (["extract", "--teacher-config", "/no/config.json", "--random-init", "--root", ".", "--out", "s"], 2, "teacher config not found: /no/config.json"),
         (["extract", "--teacher-weights", "/no/model.pt", "--root", ".", "--out", "s"], 2, "teacher weights not found: /no/model.pt"),
+        # A missing file named as --help's example is: a file, not a hub repository to try for half a minute.
+        (["extract", "--teacher-weights", "VGGT-1B/model.safetensors", "--root", ".", "--out", "s"], 2,
+         "teacher weights not found: VGGT-1B/model.safetensors (no such file)"),
+        (["extract", "--teacher", "vggt-9b", "--random-init", "--root", ".", "--out", "s.zarr"], 2,
+         "known: vggt-1b, vggt-tiny, univla-lam, univla-lam-tiny"),
         (["extract", "--random-init", "--window", "0", "--root", ".", "--out", "s"], 2, "window must be >= 1"),
         (["extract", "--random-init", "--layer", "40", "--root", ".", "--out", "s"], 2, "--layer 40 out of range"),
         (["extract", "--random-init", "--root", "."], 2, "Missing option '--out'"),

@@ -146,7 +146,10 @@ def test_verify_and_inspect_cover_both_arrays(both_store):
     assert report["ok"] and sorted(report["arrays"]) == ["features", "latent_actions"]
     assert report["arrays"]["latent_actions"]["recomputed"] == 3
     assert report["arrays"]["latent_actions"]["recompute_max_error"] == 0.0
-    inspected = json.loads(CliRunner().invoke(main, ["inspect", str(both_store), "--array", "latent_actions"]).output)
+    inspected = json.loads(CliRunner().invoke(main, ["inspect", str(both_store), "--array", "latent_actions",
+                                                     "--json"]).output)
+    refused = CliRunner().invoke(main, ["inspect", str(both_store), "--array", "latent_actions", "--png", "p.png"])
+    assert refused.exit_code == 2 and "--array latent_actions has no picture" in refused.output
     assert list(inspected["arrays"]) == ["latent_actions"]
     assert inspected["arrays"]["latent_actions"]["status"]["complete"] is True
 

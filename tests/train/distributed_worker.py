@@ -18,9 +18,19 @@ def run_rank(rank: int, world_size: int, port: int, store: str, base: str) -> No
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world_size),
                       LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world_size))
     torch.set_num_threads(1)
+    import glad_train.train.checkpoint as checkpoints
     from glad_train import pretrain
     from glad_train.train import PretrainRecipe
     from tests.train.conftest import tiny_config
+
+    hashed: list[str] = []  # the checkpoint files this rank checksums when it saves
+    real_hashed = checkpoints._hashed
+
+    def noting(folder, paths):
+        hashed.extend(Path(p).name for p in paths)
+        return real_hashed(folder, paths)
+
+    checkpoints._hashed = noting
 
     # One group for all runs: a recipe that finds it initialised leaves it to us.
     dist.init_process_group("gloo", rank=rank, world_size=world_size)
@@ -47,6 +57,6 @@ def run_rank(rank: int, world_size: int, port: int, store: str, base: str) -> No
                                                  keep_checkpoints=1, **COMMON)),
         }
         torch.save({name: {"history": r.history, "validation": r.validation, "checkpoint": r.checkpoint}
-                    for name, r in runs.items()}, results / f"sharded-rank{rank}.pt")
+                    for name, r in runs.items()} | {"hashed": hashed}, results / f"sharded-rank{rank}.pt")
     finally:
         dist.destroy_process_group()

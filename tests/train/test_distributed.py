@@ -91,6 +91,13 @@ def test_fsdp_on_two_processes_equals_one_process_and_resumes_on_the_same_curve(
     assert shards == [".metadata", "__0_0.distcp", "__1_0.distcp"]
 
 
+def test_each_rank_checksums_the_checkpoint_shards_it_wrote(two_ranks):
+    rank0, rank1 = (set(two_ranks["sharded"][r]["hashed"]) for r in (0, 1))
+    assert rank1 == {"__1_0.distcp"}  # its own shards, nothing else
+    assert "__0_0.distcp" in rank0 and "__1_0.distcp" not in rank0 and "manifest.json" not in rank0
+    assert {".metadata", "state.pt", "config.json"} <= rank0
+
+
 def test_hsdp_with_activation_checkpointing_resumes_an_fsdp_checkpoint(two_ranks, reference):
     hsdp = two_ranks["sharded"][0]["hsdp-resumed"]
     _assert_same_curve(hsdp["history"], reference.history[3:])

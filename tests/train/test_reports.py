@@ -71,8 +71,12 @@ def test_cli_logs_json_lines_in_featcaches_format(train_store, tmp_path, restore
     result = CliRunner().invoke(main, ["--log-format", "json", "pretrain", "--cache", str(train_store), "--out",
                                        str(tmp_path), "--steps", "2", "--batch-size", "2", "--no-progress"])
     assert result.exit_code == 0, result.output
-    assert "step 2: loss" in result.stdout
+    printed = json.loads(result.stdout)  # stdout: the result alone, its final metrics included
+    assert printed["steps"] == 2 and printed["train"]["step"] == 2 and {"loss", "distill"} <= printed["train"].keys()
     ours = [json.loads(line) for line in result.stderr.splitlines() if '"logger": "glad_train"' in line]
-    assert [(r["level"], r["message"].split()[0]) for r in ours] == [("INFO", "step"), ("INFO", "step"),
-                                                                     ("WARNING", "loss_curve.png")]
+    assert [(r["level"], r["message"].split()[0]) for r in ours] == [
+        ("WARNING", "the"),  # the store's features are of a random-weight teacher
+        ("INFO", "actions:"), ("INFO", "step"), ("INFO", "step"), ("INFO", "step"), ("WARNING", "loss_curve.png")]
+    assert "made with random weights" in ours[0]["message"] and "bins" in ours[1]["message"]
+    assert ours[4]["message"].startswith("step 2: loss ")
     assert "WARNING:glad_train" not in result.stderr

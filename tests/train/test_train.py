@@ -105,7 +105,7 @@ def test_latent_actions_from_a_column_train_with_a_tokenizer_folder(train_store,
                                        "--out", str(tmp_path), "--steps", "2", "--batch-size", "2", "--no-progress",
                                        "--no-plot"])
     assert result.exit_code == 0, result.output
-    state = load_checkpoint(json.loads(result.output.strip().splitlines()[-1])["checkpoint"])
+    state = load_checkpoint(json.loads(result.stdout)["checkpoint"])
     assert state["config"]["action_column"] == CODES_COLUMN and state["action_bounds"] is None
 
 
@@ -130,10 +130,12 @@ def test_cli_pretrain_prints_losses_and_where_it_wrote(train_store, tmp_path):
     result = CliRunner().invoke(main, ["pretrain", "--cache", str(train_store), "--out", str(out), "--steps", "2",
                                        "--batch-size", "2", "--no-progress", "--no-plot"])
     assert result.exit_code == 0, result.output
-    assert "step 2: loss" in result.stdout and "distill" in result.stdout
-    paths = json.loads(result.stdout.strip().splitlines()[-1])
-    assert paths == {"checkpoint": str(out / "checkpoints" / "step_00000002"), "metrics": str(out / "metrics.jsonl"),
-                     "loss_curve": None}
+    printed = json.loads(result.stdout)  # one JSON object: nothing else on stdout
+    assert printed["steps"] == 2 and printed["train"]["loss"] > printed["train"]["distill"] > 0
+    assert printed["resumed_from"] is None
+    assert {k: printed[k] for k in ("checkpoint", "metrics", "loss_curve")} == {
+        "checkpoint": str(out / "checkpoints" / "step_00000002"), "metrics": str(out / "metrics.jsonl"),
+        "loss_curve": None}
 
 
 def test_cli_refuses_a_mismatched_store_in_one_line(train_store, other_dataset, tmp_path):
@@ -165,7 +167,9 @@ def test_config_checks_values():
         PretrainConfig(cache="x", preset="univla-7b", tokenizer="llama2")
     with pytest.raises(ConfigError, match="--shard-size is the hsdp shard group"):
         PretrainConfig(cache="x", strategy="fsdp", shard_size=2)
-    assert PretrainConfig(cache="x", action_column="codes").action_mode == "latent"
-    assert PretrainConfig(cache="x").action_mode == "bins"
+    assert PretrainConfig(cache="x", action_column="codes").action_mode(store_has_codes=False) == "latent"
+    assert PretrainConfig(cache="x").action_mode(store_has_codes=False) == "bins"
+    assert PretrainConfig(cache="x").action_mode(store_has_codes=True) == "latent"  # UniVLA's objective
+    assert PretrainConfig(cache="x", actions="bins").action_mode(store_has_codes=True) == "bins"
     assert PretrainConfig(cache="x", optim_preset="paper").optim.lr == 5e-7
     assert PretrainConfig(cache="x", lr=3e-4).optim.lr == 3e-4

@@ -66,7 +66,7 @@ def test_the_loss_target_is_the_cached_target_cropped_to_the_items_box(train_sto
             box, _ = augment.draw(0, index, (224, 224))
             assert batch["boxes"][row].tolist() == pytest.approx(box, abs=0)
         cached = recipe.read_targets(batch)["targets"].clone()
-        fed = recipe._on_device(batch)["targets"]
+        fed = recipe.on_device(batch)["targets"]
         expected = crop_targets(cached, recipe.paired.grid, batch["boxes"])
         assert torch.equal(fed, expected) and not torch.equal(fed, cached)
         # The item's own view: the augmentation of the unaugmented image, by (seed, epoch, frame index).
@@ -93,8 +93,8 @@ def test_eval_crop_changes_the_validation_images_and_targets(train_store, tmp_pa
         assert "boxes" not in a and not torch.equal(a["pixels"], b["pixels"])
         assert torch.equal(b["boxes"], torch.tensor([eval_crop_box()] * len(b["index"]), dtype=torch.float64))
         assert torch.equal(b["pixels"][0], UniVLAAugment(0).eval_view(a["pixels"][0])[0])
-        cached = plain._on_device(a)["targets"]
-        assert torch.equal(cropped._on_device(b)["targets"], crop_targets(cached, plain.paired.grid, b["boxes"]))
+        cached = plain.on_device(a)["targets"]
+        assert torch.equal(cropped.on_device(b)["targets"], crop_targets(cached, plain.paired.grid, b["boxes"]))
         assert plain.evaluate()["distill"] != cropped.evaluate()["distill"]
     finally:
         plain.cleanup()

@@ -1,0 +1,181 @@
+"""GLaD pretraining from cached targets: the UniVLA student, the store's targets beside the dataset's frames, and
+the GLaD objective, on the shared training skeleton (``glad_train.train.trainer``).
+
+The teacher never runs: targets come from the feature store, and nothing here imports featcache's teacher code.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from dataclasses import replace
+from typing import Any
+
+import torch
+
+from featcache.arrays import LATENT_ACTIONS
+from featcache.store import FeatureStore
+from glad_train.config import PretrainConfig
+from glad_train.data import (
+    ActionTokens,
+    BinnedActions,
+    Collate,
+    ColumnCodes,
+    EpochBatchSampler,
+    GladDataset,
+    LatentActions,
+    PairedSpec,
+    StoreCodes,
+    StudentView,
+    TargetReader,
+    UniVLAAugment,
+    action_bounds,
+    check_rows_written,
+    crop_targets,
+    frames_of,
+    load_tokenizer,
+    make_loader,
+    open_latent_actions,
+    open_paired,
+    split_episodes,
+    teacher_crop,
+)
+from glad_train.errors import DataMismatchError
+from glad_train.model import PATCH_GRID, GladModel, GladOutput, make_student, rebuild_buffers
+from glad_train.train.checkpoint import check_resumable
+from glad_train.train.parallel import Parallel
+from glad_train.train.trainer import RunResult, Trainer
+
+__all__ = ["PretrainRecipe", "PretrainResult", "pretrain"]
+
+log = logging.getLogger("glad_train")
+
+_BATCH_KEYS = ("pixels", "input_ids", "attention_mask", "labels", "targets")
+PretrainResult = RunResult
+
+
+class PretrainRecipe(Trainer):
+    title = "pretrain"
+    loss_terms = GladOutput.loss_terms()
+
+    def setup_data(self, checkpoint: dict[str, Any] | None) -> None:
+        cfg = self.config
+        self.paired = paired = open_paired(cfg.cache, cfg.root, cfg.camera, cfg.verify_checksums)
+        if paired.grid != PATCH_GRID:
+            rows, cols = PATCH_GRID
+            raise DataMismatchError(
+                f"store {cfg.cache} holds a {paired.grid[0]}x{paired.grid[1]} teacher grid ({paired.num_patches} "
+                f"patches); the UniVLA student sees {rows}x{cols} patches ({rows * cols} image tokens): extract with "
+                f"--grid {rows}x{cols}"
+            )
+        self.tokenizer = load_tokenizer(cfg.tokenizer)
+        self.actions, codes = self._actions(checkpoint)
+        # What made the cached codes: a resume refuses codes rebuilt since by another model or window.
+        self.codes_identity = None if codes is None else {
+            name: value for name, value in codes.provenance.identity().items() if name.startswith("teacher.")
+        }
+        if codes is not None:
+            left_out = {q.episode for q in codes.quarantine if q.camera == paired.camera}
+            self.paired = paired = replace(paired, quarantined=paired.quarantined | left_out)
+        view = StudentView(teacher_crop(*paired.frame_shape, paired.preprocessing))
+        spec = PairedSpec(paired.root, paired.cache, paired.camera, view, cfg.verify_checksums)
+        train_eps, val_eps = map(paired.usable, split_episodes(len(paired.info.episodes), cfg.val_episodes))
+        if paired.quarantined:
+            log.warning("leaving out quarantined episodes %s (no targets or latent actions for %s)",
+                        sorted(paired.quarantined), paired.camera)
+        train_frames, val_frames = frames_of(paired.info, train_eps), frames_of(paired.info, val_eps)
+        for store in [s for s in (paired.store, codes) if s is not None]:
+            check_rows_written(paired, train_frames, store)
+            check_rows_written(paired, val_frames, store)
+        collate = Collate(self.tokenizer.pad_id)
+        pin = self.env.device.type == "cuda"
+        augment = UniVLAAugment(cfg.seed) if cfg.image_aug == "univla" else None
+        self.sampler = EpochBatchSampler(len(train_frames), cfg.batch_size, cfg.seed, self.env.rank,
+                                         self.env.world_size, with_epoch=augment is not None)
+        self.train_data = GladDataset(spec, train_frames, self.tokenizer, self.actions, with_targets=False,
+                                      augment=augment)
+        self.read_targets = TargetReader(paired.cache, paired.camera, cfg.verify_checksums, pin)
+        self.loader = make_loader(self.train_data, self.sampler, collate, cfg.num_workers, pin)
+        self.val_loader = None
+        if len(val_frames):
+            val_sampler = EpochBatchSampler(len(val_frames), cfg.batch_size, cfg.seed, self.env.rank,
+                                            self.env.world_size, shuffle=False, drop_last=False)
+            val_data = GladDataset(spec, val_frames, self.tokenizer, self.actions, with_targets=False,
+                                   eval_crop=cfg.eval_crop)
+            self.val_loader = make_loader(val_data, val_sampler, collate, 0, pin)
+        self.split = {"train_episodes": train_eps, "val_episodes": val_eps,
+                      "train_frames": len(train_frames), "val_frames": len(val_frames)}
+        if checkpoint is not None:
+            check_resumable(checkpoint, cfg, self.env.world_size, self.tokenizer.fingerprint, self.split,
+                            self.codes_identity, self.action_mode)
+
+    def _actions(self, checkpoint: dict[str, Any] | None) -> tuple[ActionTokens, FeatureStore | None]:
+        """The action tokens, and the store's latent actions where the codes come from there."""
+        cfg = self.config
+        self.action_mode = cfg.action_mode(store_has_codes=LATENT_ACTIONS in self.paired.store.arrays)
+        if self.action_mode == "latent":
+            if cfg.action_column is not None:
+                log.info("actions: latent, four codes per frame from dataset column %r", cfg.action_column)
+                return LatentActions(ColumnCodes(cfg.action_column), self.tokenizer.act_ids), None
+            codes = open_latent_actions(self.paired, cfg.verify_checksums)
+            teacher = codes.provenance.teacher
+            log.info("actions: latent, the codes of store %s (%s, window %d)", cfg.cache, teacher.name,
+                     teacher.params["window"])
+            if not teacher.real_teacher:
+                log.warning("the latent actions of store %s were made with random weights: not a real latent action "
+                            "model (demos only)", cfg.cache)
+            source = StoreCodes(self.paired.cache, self.paired.camera, cfg.verify_checksums)
+            return LatentActions(source, self.tokenizer.act_ids), codes
+        column = cfg.action_column or "action"
+        log.info("actions: OpenVLA's 256 bins of dataset column %r%s", column,
+                 "" if cfg.actions else " (the store holds no latent actions)")
+        # A resumed run keeps its bins even if the dataset's statistics moved since (the dataset grew).
+        low, high = checkpoint["action_bounds"] if checkpoint is not None else action_bounds(self.paired.root, column)
+        return BinnedActions(column, self.tokenizer.bins_start, tuple(low), tuple(high)), None
+
+    def setup_model(self) -> None:
+        cfg = self.config
+        # A resumed run's tensors are in its checkpoint's sharded training state: only the layout is built here (on
+        # the meta device, from the checkpoint's config.json), sharded, then filled by load_training_state.
+        resuming = self.checkpoint_path is not None
+        student = make_student(cfg.preset, self.checkpoint_path or cfg.init_from, self.tokenizer.size,
+                               self.tokenizer.pad_id, layout_only=resuming)
+        if cfg.freeze_vision:
+            student.vision_backbone.requires_grad_(False)
+        with torch.device("meta") if resuming else contextlib.nullcontext():
+            self.model = GladModel(student, self.paired.feature_dim, cfg.align_layer, cfg.distill_weight,
+                                   cfg.distill_loss)
+        use_bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and self.env.device.type == "cuda")
+        self.parallel = Parallel.create(cfg.strategy, self.env, cfg.shard_size)
+        self.parallel.prepare(self.model, bf16=use_bf16, activation_checkpointing=cfg.activation_checkpointing)
+        if resuming:
+            self.model.to_empty(device=self.env.device)
+            rebuild_buffers(self.model.student, self.env.device)
+        elif not self.parallel.sharded:  # fully_shard has moved its units to the mesh's device
+            self.model.to(self.env.device)
+        # bf16 is autocast's on top of FSDP's bf16 parameters too, as OpenVLA trains: it keeps softmax and the
+        # losses in fp32.
+        self.autocast = (lambda: torch.autocast(self.env.device.type, dtype=torch.bfloat16)) if use_bf16 \
+            else contextlib.nullcontext
+
+    def on_device(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        batch = self.read_targets(batch)
+        moved = {k: batch[k].to(self.env.device, non_blocking=True) for k in _BATCH_KEYS}
+        if "boxes" in batch:  # an augmented or centre-cropped image: its target resampled to the region it shows
+            moved["targets"] = crop_targets(moved["targets"], self.paired.grid, batch["boxes"])
+        return moved
+
+    def checkpoint_contents(self) -> dict[str, Any]:
+        bounds = (self.actions.low, self.actions.high) if isinstance(self.actions, BinnedActions) else None
+        return {
+            "tokenizer": self.tokenizer.fingerprint,
+            "action_bounds": bounds,
+            "split": self.split,
+            "latent_actions": self.codes_identity,
+            "action_mode": self.action_mode,
+        }
+
+
+def pretrain(config: PretrainConfig) -> PretrainResult:
+    """Run (or resume) GLaD pretraining as ``config`` describes; return the metrics of this invocation."""
+    return PretrainRecipe(config).run()
