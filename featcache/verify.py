@@ -1,11 +1,13 @@
 """``featcache verify``: every shard of an array recorded, its bytes matching the record, its rows valid (as the
-array's kind defines it: features finite, codes written) outside quarantined episodes; optionally a few random frames recomputed with the teacher and
-compared."""
+array's kind defines it: features finite, codes written) outside quarantined episodes; optionally a few random
+frames recomputed with the teacher and compared. The shard checks are tasks (``check_shard``), run in threads here
+or on the extraction's cluster (``featcache run``)."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -13,9 +15,14 @@ import numpy as np
 
 from featcache.arrays import FEATURES
 from featcache.errors import DatasetChangedError, StoreError
+from featcache.runner.executors import Executor, InProcess
+from featcache.runner.plan import ShardUnit
+from featcache.spec import fingerprint
 from featcache.store import FeatureStore, ShardRecord, open_store
 
-__all__ = ["VerifyReport", "verify_store"]
+__all__ = ["ShardCheck", "VerifyJob", "VerifyReport", "check_shard", "verify_store"]
+
+_THREADS = 4  # shard checks at once in this process: hashing releases the GIL, reading waits on the disk
 
 
 @dataclass
@@ -39,6 +46,49 @@ class VerifyReport:
         return {k: v for k, v in asdict(self).items() if k != "passed"} | {"ok": self.ok}
 
 
+@dataclass(frozen=True)
+class VerifyJob:
+    """What every shard check needs: the store, and which state of its array (a digest of the array's provenance:
+    a grown, quarantined or rebuilt array is another one, opened afresh by the processes that check it)."""
+
+    store: str
+    array: str
+    provenance: str
+
+
+@dataclass(frozen=True)
+class ShardCheck:
+    camera: str
+    shard: int
+    record: ShardRecord | None  # the shard's record, where every check passed
+    problem: str | None = None
+    damaged: bool = False  # its bytes do not match its record
+
+
+@lru_cache(maxsize=4)
+def _opened(job: VerifyJob) -> FeatureStore:
+    return open_store(job.store, array=job.array)
+
+
+def check_shard(job: VerifyJob, unit: ShardUnit) -> ShardCheck:
+    """One shard's checks, wherever it runs (a task of ``featcache.runner.executors``): its bytes against its
+    record, then its rows valid (as the array's kind defines it) outside the episodes quarantined on its camera."""
+    store = _opened(job)
+    camera, shard = unit.camera, unit.shard
+    try:
+        record, rows = store.recorded_rows(camera, shard)
+    except StoreError as err:
+        return ShardCheck(camera, shard, None, str(err), damaged=True)
+    start, stop = record.start, record.stop
+    quarantined = {q["episode"] for q in record.quarantined} | {q.episode for q in store.quarantine if q.camera == camera}
+    expected = ~np.isin(store.episode_index(camera, start, stop), list(quarantined))
+    bad = store.layout.kind.invalid_rows(rows) & expected
+    if bad.any():
+        return ShardCheck(camera, shard, None, f"camera {camera}: shard {shard} of {store.layout.array} holds "
+                          f"{store.layout.kind.invalid} at frames {(start + np.flatnonzero(bad)).tolist()[:8]}")  # fmt: skip
+    return ShardCheck(camera, shard, record)
+
+
 def verify_store(
     path: str | Path,
     recompute: int = 0,
@@ -47,39 +97,39 @@ def verify_store(
     shards: Mapping[str, Iterable[int]] | None = None,
     root: str | None = None,
     array: str = FEATURES,
+    executor: Executor | None = None,
 ) -> VerifyReport:
     """Check one array of a store; ``shards`` limits the checks (and the recomputed frames) to some shards, say those
-    not yet verified. ``root``: the dataset's folder for ``recompute``, where it moved since the store was made."""
+    not yet verified. ``root``: the dataset's folder for ``recompute``, where it moved since the store was made.
+    ``executor``: where the shard checks run (``featcache run`` uses the extraction's cluster); default: threads of
+    this process."""
     store = open_store(path, array=array)
     report = VerifyReport(store=str(path), array=array)
     layout = store.layout
-    episode_of_row = store.episode_index()
-    left_out = {(q.camera, q.episode) for q in store.quarantine}
+    units = []
     for camera in store.cameras:
         done = store.complete_records(camera)
         missing = [s for s in range(layout.num_shards) if s not in done]
         if missing:
             report.problems.append(f"camera {camera}: {len(missing)} of {layout.num_shards} shards not written")
         chosen = sorted(done) if shards is None else sorted(set(shards.get(camera, ())) & set(done))
-        for shard in chosen:
-            report.shards_checked += 1
-            try:
-                record, rows = store.recorded_rows(camera, shard)
-            except StoreError as err:
-                report.problems.append(str(err))
-                report.damaged.setdefault(camera, []).append(shard)
-                continue
-            start, stop = record.start, record.stop
-            quarantined = {q["episode"] for q in record.quarantined} | {e for c, e in left_out if c == camera}
-            expected = ~np.isin(episode_of_row[start:stop], list(quarantined))
-            bad = layout.kind.invalid_rows(rows) & expected
-            if bad.any():
-                report.problems.append(
-                    f"camera {camera}: shard {shard} of {layout.array} holds {layout.kind.invalid} at frames "
-                    f"{(start + np.flatnonzero(bad)).tolist()[:8]}"
-                )
-                continue
-            report.passed.append(record)
+        units += [ShardUnit(camera, shard, done[shard].start, done[shard].stop, array=array) for shard in chosen]
+    job = VerifyJob(str(Path(path).resolve()), array, fingerprint(store.provenance.to_dict()))
+    order = {(unit.camera, unit.shard): position for position, unit in enumerate(units)}
+    checks: list[ShardCheck] = []
+    for unit, outcome in (executor or InProcess(_THREADS)).run(check_shard, job, units, lambda: False):
+        if isinstance(outcome, Exception):  # the task itself failed (a lost worker, a bug): the shard is unchecked
+            outcome = ShardCheck(unit.camera, unit.shard, None, f"shard {unit.shard} of {unit.camera}: not checked "
+                                 f"({type(outcome).__name__}: {outcome})")  # fmt: skip
+        checks.append(outcome)
+    for check in sorted(checks, key=lambda c: order[c.camera, c.shard]):  # store order, whatever finished first
+        report.shards_checked += 1
+        if check.problem is not None:
+            report.problems.append(check.problem)
+            if check.damaged:
+                report.damaged.setdefault(check.camera, []).append(check.shard)
+        else:
+            report.passed.append(check.record)
     if recompute and not report.problems and report.passed:
         _recompute(store, report, recompute, seed, device, root)
     return report
@@ -102,12 +152,11 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
     teacher = teacher_spec.build(device)
     rng = np.random.default_rng(seed)
     quarantined = {(q.camera, q.episode) for q in store.quarantine}
-    episode_of_row = store.episode_index()
     worst = 0.0
     for _ in range(count):
         record = report.passed[int(rng.integers(len(report.passed)))]
         camera, frame = record.camera, int(rng.integers(record.start, record.stop))
-        if (camera, int(episode_of_row[frame])) in quarantined:
+        if (camera, int(store.episode_index(camera, frame, frame + 1)[0])) in quarantined:
             continue
         inputs = teacher_spec.decode(source, camera, frame, frame + 1)
         fresh = teacher_spec.compute(teacher, inputs, 1, np.array([frame]), camera)[0]

@@ -15,7 +15,7 @@ from typing import Any
 from featcache.errors import BadInputError, FeatcacheError, LockHeldError, StoreMismatchError
 from featcache.jobs.spec import JobSpec
 from featcache.runner import ExtractFailed, extract
-from featcache.runner.run import check_device, store_layout, wanted_provenance
+from featcache.runner.run import check_device, make_executor, store_layout, wanted_provenance
 from featcache.sources import open_source
 from featcache.store import StoreLock, StoreWriter, open_existing_store, swap_in, unverified_shards
 from featcache.teachers.registry import resolve_teacher
@@ -118,6 +118,8 @@ def _extract(source, teacher, options, info, result: JobResult) -> Path | None:
         result.problems = list(err.summary.failures)
         return None
     result.extract = summary.to_dict()
+    for camera, shards in summary.recomputed_damaged.items():  # found by extract's own check of the records
+        result.recomputed_damaged[camera] = sorted({*result.recomputed_damaged.get(camera, []), *shards})
     return Path(summary.written_to)
 
 
@@ -133,7 +135,8 @@ def _update(spec: JobSpec, source, teacher, options, info, result: JobResult) ->
         for camera, shards in report.damaged.items():
             for shard in shards:
                 writer.invalidate(camera, shard)
-        result.recomputed_damaged = report.damaged
+        for camera, shards in report.damaged.items():
+            result.recomputed_damaged[camera] = sorted({*result.recomputed_damaged.get(camera, []), *shards})
         log.warning("run: recomputing shards whose bytes fail their checksums: %s", report.damaged)
         if _extract(source, teacher, replace(options, overwrite=target != Path(spec.store)), info, result) is None:
             return
@@ -155,8 +158,9 @@ def _verify(spec: JobSpec, target: Path, array: str, result: JobResult):
         return None
     store = open_existing_store(target, array)
     todo = unverified_shards(store, level)
+    # On the cluster the extraction used (or in this process's threads), shard by shard, like the extraction.
     report = verify_store(target, recompute=spec.verify.recompute_frames, device=spec.extract.device, shards=todo,
-                          array=array)  # fmt: skip
+                          array=array, executor=make_executor(spec.extract))  # fmt: skip
     result.verify = report.to_dict()
     if report.ok:
         writer = StoreWriter(target, array)

@@ -1,6 +1,9 @@
 """Where shard tasks run: in this process, or on a dask.distributed cluster. One interface, one error policy:
 whatever a task raises (a featcache error, CUDA out of memory, a bug, a lost worker) is that task's outcome, and
-the run goes on to summarise; only an interrupt (Ctrl-C) stops it at once."""
+the run goes on to summarise; only an interrupt (Ctrl-C) stops it at once.
+
+A task is a module-level function ``task(job, unit)`` (extraction's ``run_unit``, verification's ``check_shard``):
+dask sends it to the workers by name, with the job and the unit."""
 
 from __future__ import annotations
 
@@ -10,16 +13,17 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from typing import Any, Protocol
 
-from featcache.runner.plan import ExtractJob, ShardReceipt, ShardUnit
+from featcache.runner.plan import ShardUnit
 
-__all__ = ["Executor", "InProcess", "DaskExecutor", "Outcome"]
+__all__ = ["Executor", "InProcess", "DaskExecutor", "Outcome", "Task"]
 
-Outcome = tuple[ShardUnit, ShardReceipt | Exception]
+Task = Callable[[Any, ShardUnit], Any]
+Outcome = tuple[ShardUnit, Any]  # the task's result, or the Exception it raised
 
 
 class Executor(Protocol):
-    def run(self, job: ExtractJob, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
-        """Each unit's receipt or error, in the order they finish; nothing new starts once ``stop_early()``."""
+    def run(self, task: Task, job: Any, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
+        """Each unit's result or error, in the order they finish; nothing new starts once ``stop_early()``."""
         ...
 
 
@@ -30,9 +34,7 @@ class InProcess:
     def __init__(self, threads: int = 1) -> None:
         self.threads = threads
 
-    def run(self, job: ExtractJob, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
-        from featcache.runner import task  # torch and the teacher: only where tasks run
-
+    def run(self, task: Task, job: Any, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
         pending = iter(units)
         with ThreadPoolExecutor(self.threads, thread_name_prefix="featcache-task") as pool:
             running: dict[Future, ShardUnit] = {}
@@ -40,7 +42,7 @@ class InProcess:
             def submit_next() -> None:
                 unit = next(pending, None)
                 if unit is not None and not stop_early():
-                    running[pool.submit(task.run_unit, job, unit)] = unit
+                    running[pool.submit(task, job, unit)] = unit
 
             try:
                 for _ in range(self.threads):
@@ -72,11 +74,9 @@ class DaskExecutor:
         """Local worker processes share the cores; a remote cluster's workers keep their own settings."""
         return None if self.scheduler else max(1, (os.cpu_count() or 1) // self.workers)
 
-    def run(self, job: ExtractJob, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
+    def run(self, task: Task, job: Any, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
         import dask
         from distributed import Client, LocalCluster, as_completed
-
-        from featcache.runner import task
 
         # Importing distributed configures its loggers at INFO; its start-up chatter is not the user's business.
         logging.getLogger("distributed").setLevel(logging.WARNING)
@@ -98,8 +98,9 @@ class DaskExecutor:
                 unit = next(pending, None)
                 if unit is None or stop_early():
                     return None
-                by_key[unit.key] = unit
-                return client.submit(task.run_unit, job, unit, key=unit.key)
+                key = f"{task.__name__}-{unit.key}"
+                by_key[key] = unit
+                return client.submit(task, job, unit, key=key)
 
             initial = [f for f in (submit_next() for _ in range(self.max_in_flight or 2 * slots)) if f is not None]
             flow = as_completed(initial)

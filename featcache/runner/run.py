@@ -36,7 +36,15 @@ from featcache.store.writer import now
 if TYPE_CHECKING:
     from featcache.teachers.base import TeacherRecipe
 
-__all__ = ["ExtractFailed", "ExtractOptions", "ExtractSummary", "extract", "wanted_provenance"]
+__all__ = [
+    "ExtractFailed",
+    "ExtractOptions",
+    "ExtractSummary",
+    "check_device",
+    "extract",
+    "make_executor",
+    "wanted_provenance",
+]
 
 log = logging.getLogger("featcache")
 LOG_EVERY_S = 30.0
@@ -116,7 +124,7 @@ def check_device(options: ExtractOptions) -> None:
         raise BadInputError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
 
 
-def _executor(options: ExtractOptions) -> Executor:
+def make_executor(options: ExtractOptions) -> Executor:
     """``--workers`` unset: one worker per GPU with ``--device cuda``, in-process on the CPU."""
     workers = options.workers
     if workers is None and options.device.startswith("cuda"):
@@ -141,7 +149,7 @@ def extract(
     where the caller has already opened ``source`` (pinned to its commit)."""
     began = time.perf_counter()
     check_device(options)
-    executor = _executor(options)
+    executor = make_executor(options)
     teacher = teacher.for_device(options.device)
     if dataset_info is None:
         dataset = open_source(source)
@@ -198,8 +206,10 @@ def _execute(executor: Executor, job: ExtractJob, units, summary: ExtractSummary
     stop_early = lambda: summary.shards_failed > 0
     order = {(unit.camera, unit.shard): position for position, unit in enumerate(units)}
     failed: list[tuple[int, str]] = []
+    from featcache.runner.task import run_unit  # torch and the teacher: only where tasks run
+
     with tqdm(total=sum(u.frames for u in units), unit="frame", disable=not show_bar, dynamic_ncols=True) as bar:
-        for unit, outcome in executor.run(job, units, stop_early):
+        for unit, outcome in executor.run(run_unit, job, units, stop_early):
             if isinstance(outcome, ShardReceipt):
                 summary.shards_done += 1
                 summary.frames += outcome.frames

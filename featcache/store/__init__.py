@@ -1,7 +1,8 @@
 """The feature store: a versioned Zarr v3 layout (docs/store-format.md), its writer, its reader and its lifecycle.
 
-Imports neither torch nor dask, so training code can read stores with nothing else of featcache. Each name is loaded
-from its submodule on first use: importing one module of the package (its layout, its records) loads no other.
+Imports neither torch nor dask, and of featcache only the array kinds (``featcache.arrays``) and its errors, so
+training code reads stores without the extraction side. Each name is loaded from its submodule on first use:
+importing one module of the package (its layout, its records) loads no other.
 """
 
 from featcache.lazy import lazy_exports

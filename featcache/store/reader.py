@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -86,6 +87,9 @@ class FeatureStore:
         self._done: dict[str, set[int]] = {}
         self._episode_of_row: dict[str, np.ndarray] = {}
         self._open = ShardFiles(_OPEN_SHARDS)
+        # (checksum, size) of each shard file hashed, by (camera, shard, inode, size, mtime_ns): a file closed to
+        # keep at most _OPEN_SHARDS open is not hashed again when reopened unchanged.
+        self._hashed: dict[tuple[str, int, int, int, int], tuple[str, int]] = {}
         self._decoded: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self._direct: dict[str, bool] = {}
         self._codecs: dict[str, ShardCodec] = {}
@@ -214,7 +218,7 @@ class FeatureStore:
         except FileNotFoundError:
             raise StoreError(f"{where} is recorded but its file is gone") from None
         try:
-            found = checksum_fd(shard_file.fd) if verify else None
+            found = self._checksum(camera, shard, shard_file) if verify else None
             pending = self.pending_record(camera, shard)
             record = self.record(camera, shard)
             if record is None:
@@ -232,6 +236,14 @@ class FeatureStore:
             shard_file.close()
             raise
         return shard_file, record
+
+    def _checksum(self, camera: str, shard: int, shard_file: ShardFile) -> tuple[str, int]:
+        """(sha256, size) of an open shard file, hashed once per process for each version of the file."""
+        stat = os.fstat(shard_file.fd)
+        key = (camera, shard, stat.st_ino, stat.st_size, stat.st_mtime_ns)
+        if key not in self._hashed:
+            self._hashed[key] = checksum_fd(shard_file.fd)
+        return self._hashed[key]
 
     def verify_shard(self, camera: str, shard: int) -> ShardRecord:
         """The shard's record; raises ``StoreError`` unless the shard's bytes match it (or its pending successor)."""
@@ -389,6 +401,6 @@ class FeatureStore:
 
 def open_store(path: str | Path, verify_checksums: bool = True, array: str = FEATURES) -> FeatureStore:
     """Open one array of a store for reading (``features``, or ``latent_actions``). Each shard file is checked
-    against its record's sha256 once, when first read (``verify_checksums=False`` skips that, for trusted storage;
-    docs/store-format.md gives its cost)."""
+    against its record's sha256 once per process, when first read, and again only if the file changed
+    (``verify_checksums=False`` skips that, for trusted storage; docs/store-format.md gives its cost)."""
     return FeatureStore(path, verify_checksums=verify_checksums, array=array)

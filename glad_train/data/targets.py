@@ -17,7 +17,7 @@ __all__ = ["TargetReader"]
 
 
 class TargetReader:
-    def __init__(self, cache: str, camera: str, verify_checksums: bool = False, pin_memory: bool = False) -> None:
+    def __init__(self, cache: str, camera: str, verify_checksums: bool = True, pin_memory: bool = False) -> None:
         self.camera, self.pin_memory = camera, pin_memory
         self.store: FeatureStore = open_store(cache, verify_checksums=verify_checksums)
 

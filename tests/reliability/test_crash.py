@@ -1,11 +1,14 @@
-"""A real `featcache extract` killed with SIGKILL again and again, then resumed, makes the same store."""
+"""A real `featcache extract` killed with SIGKILL again and again, then resumed, makes the same store.
+
+Each killed run is a process forked from a warm parent (a forkserver that has imported featcache, torch and the
+fault injection once) rather than a cold interpreter, so the kills cost no start-up."""
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import random
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -38,16 +41,36 @@ def records(out: Path) -> int:
     return len([p for p in out.glob("*/features/_records/*.json") if ".next." not in p.name]) if out.exists() else 0
 
 
-def wait_for(condition, process: subprocess.Popen, timeout: float = 60.0) -> bool:
+def wait_for(condition, process: multiprocessing.Process, timeout: float = 60.0) -> bool:
     """True once ``condition()`` holds; False if the process ended first."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if condition():
             return True
-        if process.poll() is not None:
+        if not process.is_alive():
             return False
         time.sleep(0.01)
     raise AssertionError("timed out waiting for the extract process")
+
+
+def _paused_extract(args: list[str], markers: str, log: str) -> None:
+    """A forked child: ``featcache extract`` as the command line runs it, pausing at every shard write."""
+    sys.path.insert(0, str(INJECT_DIR))
+    from sitecustomize import pause_at_shard_writes
+
+    from featcache.cli import main
+
+    with open(log, "w") as errors:
+        os.dup2(errors.fileno(), 2)
+        pause_at_shard_writes(PAUSE_S, markers)
+        main(args, prog_name="featcache")  # exits with the command's code
+
+
+def warm_parent() -> multiprocessing.context.BaseContext:
+    """A forkserver that imports the command's modules once; every process started from it is forked, warm."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["featcache.cli", "featcache.runner.task", "featcache.teachers.vggt.teacher"])
+    return context
 
 
 @pytest.mark.slow
@@ -55,17 +78,14 @@ def test_sigkill_at_many_moments_then_resume_gives_identical_arrays(dataset, tin
     reference = tmp_path / "reference.zarr"
     run_extract(dataset, tiny_teacher, reference)
     total = records(reference)
-    out, markers = tmp_path / "killed.zarr", tmp_path / "markers"
+    out, markers, log = tmp_path / "killed.zarr", tmp_path / "markers", tmp_path / "stderr.txt"
     markers.mkdir()
-    env = os.environ | {
-        "PYTHONPATH": os.pathsep.join([str(INJECT_DIR), os.environ.get("PYTHONPATH", "")]),
-        "FEATCACHE_TEST_PAUSE_S": str(PAUSE_S),
-        "FEATCACHE_TEST_MARKER_DIR": str(markers),
-    }
+    context = warm_parent()
     rng = random.Random(7)
     kills = {"partial": 0, "unrecorded": 0, "between": 0}
     for attempt in range(12):
-        process = subprocess.Popen(extract_command(dataset, out), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        process = context.Process(target=_paused_extract, args=(extract_command(dataset, out)[1:], str(markers), str(log)))
+        process.start()
         phase = ("partial", "unrecorded", "between")[attempt % 3]
         if phase == "between":  # after some more shards are recorded, at a moment of no particular write
             target = records(out) + rng.randint(1, 2)
@@ -74,10 +94,11 @@ def test_sigkill_at_many_moments_then_resume_gives_identical_arrays(dataset, tin
         else:  # inside a shard write: bytes staged in a .partial file, or written but not yet recorded
             reached = wait_for(lambda phase=phase: any(markers.glob(f"{phase}.*")), process)
         if not reached:
-            assert process.returncode == 0, process.stderr.read().decode()[-3000:]
+            process.join()
+            assert process.exitcode == 0, log.read_text()[-3000:]
             break  # the run finished before this kill point
-        process.send_signal(signal.SIGKILL)
-        process.wait()
+        process.kill()  # SIGKILL
+        process.join()
         for marker in markers.iterdir():
             marker.unlink()
         kills[phase] += 1

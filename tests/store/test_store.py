@@ -204,10 +204,11 @@ def test_a_replaced_shard_stays_readable_through_every_step(writer, monkeypatch)
 
     monkeypatch.setattr(writer_module, "write_json_atomic", crash_on_the_record)
     with pytest.raises(KeyboardInterrupt):
-        writer.write_shard("cam.top", 2, rows(8, 10) + 0)  # same published rows, a new file
+        # Other bytes than the recorded file's, so that which record accepts which file is seen in the rows read.
+        writer.write_shard("cam.top", 2, rows(8, 10) + 100)
     monkeypatch.undo()
     assert (writer.path / LAYOUT.pending_record_path("cam.top", 2)).exists()
-    assert open_store(writer.path).targets("cam.top", [9])[0, 0, 0] == 9  # new file, accepted by the pending record
+    assert open_store(writer.path).targets("cam.top", [9])[0, 0, 0] == 109  # the new file: the pending record's
     assert old_reader.targets("cam.top", [9])[0, 0, 0] == 9  # the file it verified, still open
     writer.recover()
     assert not (writer.path / LAYOUT.pending_record_path("cam.top", 2)).exists()
@@ -300,3 +301,21 @@ def test_rebuild_path_shares_the_store_lock(tmp_path):
     from featcache.store import lock_path
 
     assert lock_path(rebuild_path(tmp_path / "s.zarr")) == lock_path(tmp_path / "s.zarr") == tmp_path / "s.zarr.lock"
+
+
+def test_a_checking_reader_hashes_each_shard_once_however_many_it_keeps_open(writer, monkeypatch):
+    import featcache.store.reader as reader_module
+
+    published(writer)
+    monkeypatch.setattr(reader_module, "_OPEN_SHARDS", 1)  # every other shard's file is closed between reads
+    hashed = []
+    real = reader_module.checksum_fd
+    monkeypatch.setattr(reader_module, "checksum_fd", lambda fd: hashed.append(fd) or real(fd))
+    store = open_store(writer.path)
+    for _ in range(3):  # three epochs over every shard of both cameras
+        for camera in LAYOUT.cameras:
+            assert store.targets(camera, [0, 5, 9])[:, 0, 0].tolist() == [0, 5, 9]
+    assert len(hashed) == 2 * LAYOUT.num_shards
+    flip(writer.path / LAYOUT.shard_key("cam.top", 1), 40)  # changed in place: another mtime, hashed again
+    with pytest.raises(StoreError, match="fails its checksum"):
+        store.targets("cam.top", [5])

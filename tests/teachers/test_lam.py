@@ -152,7 +152,9 @@ def test_released_checkpoint_loads_frozen_in_eval_mode(reference_dir):
 
 def test_dropped_tensors_may_be_absent(reference_dir):
     state = {k: v for k, v in _released_state_dict(reference_dir).items() if not k.startswith(DROPPED_PREFIXES)}
-    load_lam(state, PRESETS["univla-lam"])
+    model = load_lam(state, PRESETS["univla-lam"])
+    loaded = {f"lam.{k}": tuple(v.shape) for k, v in model.state_dict().items()}
+    assert loaded == {k: tuple(v.shape) for k, v in state.items()}  # every kept tensor, and nothing else, is used
 
 
 def test_a_missing_tensor_is_refused_naming_it(reference_dir):

@@ -54,6 +54,12 @@ def _losses(out: Path) -> list[tuple[float, float, float]]:
     return [(r["loss"], r["action_ce"], r["distill"]) for r in read_metrics(out / "metrics.jsonl")]
 
 
+def test_a_store_with_latent_actions_trains_on_them_by_default(codes_store, codes_dataset, tmp_path):
+    default = pretrain(tiny_config(codes_store, tmp_path / "default", root=str(codes_dataset), steps=1))
+    latent = pretrain(tiny_config(codes_store, tmp_path / "latent", root=str(codes_dataset), actions="latent", steps=1))
+    assert default.history[0]["action_ce"] == latent.history[0]["action_ce"]  # UniVLA's objective, unasked
+
+
 def test_training_from_cached_codes_equals_training_from_the_same_codes_as_a_column(codes_store, codes_dataset,
                                                                                    tmp_path):  # fmt: skip
     from_store = pretrain(tiny_config(codes_store, tmp_path / "store", root=str(codes_dataset), actions="latent",
@@ -62,7 +68,7 @@ def test_training_from_cached_codes_equals_training_from_the_same_codes_as_a_col
                                        action_column=CODES_COLUMN, steps=3))  # fmt: skip
     assert len(from_store.history) == 3
     assert _losses(tmp_path / "store") == _losses(tmp_path / "column")
-    other = pretrain(tiny_config(codes_store, tmp_path / "bins", root=str(codes_dataset), steps=3))
+    other = pretrain(tiny_config(codes_store, tmp_path / "bins", root=str(codes_dataset), actions="bins", steps=3))
     assert _losses(tmp_path / "bins") != _losses(tmp_path / "store")  # the codes do decide the action loss
     assert from_column.history and other.history
 
@@ -70,8 +76,9 @@ def test_training_from_cached_codes_equals_training_from_the_same_codes_as_a_col
 def test_a_store_without_latent_actions_is_refused_saying_how_to_make_them(train_store, tmp_path):
     result = CliRunner().invoke(main, ["pretrain", "--cache", str(train_store), "--actions", "latent",
                                        "--out", str(tmp_path)])  # fmt: skip
-    assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
-    assert "holds no latent actions" in result.output and "--teacher univla-lam" in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("Error:")]
+    assert result.exit_code == 2 and len(errors) == 1  # bad input: the store cannot give what was asked for
+    assert "holds no latent actions" in errors[0] and "--teacher univla-lam" in errors[0]
 
 
 def test_unpublished_latent_actions_are_refused(train_store, codes_dataset, tmp_path):

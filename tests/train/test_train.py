@@ -148,8 +148,9 @@ def test_cli_refuses_a_mismatched_store_in_one_line(train_store, other_dataset, 
 
 def test_cli_refuses_a_grid_the_student_cannot_see(index_store, tmp_path):
     result = CliRunner().invoke(main, ["pretrain", "--cache", str(index_store), "--out", str(tmp_path)])
-    assert result.exit_code == 1 and result.output.startswith("Error:")
-    assert "4x4 teacher grid" in result.output and "--grid 16x16" in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("Error:")]
+    assert result.exit_code == 1 and len(errors) == 1
+    assert "4x4 teacher grid" in errors[0] and "--grid 16x16" in errors[0]
 
 
 @pytest.mark.parametrize("args", [["--help"], ["pretrain", "--help"]])

@@ -1,0 +1,41 @@
+"""Verification is shard tasks: run by an executor (featcache run's cluster, or threads here), reported in store
+order whatever finished first, a failed task reported as an unchecked shard, never as a passed one."""
+
+from __future__ import annotations
+
+from featcache.runner.executors import InProcess
+from featcache.store import open_store
+from featcache.verify import verify_store
+from tests.reliability.conftest import TOP, WRIST, run_extract
+
+
+class Backwards(InProcess):
+    """Runs the tasks one at a time, last unit first, and makes the task of one shard fail."""
+
+    def __init__(self, failing: tuple[str, int]) -> None:
+        super().__init__(1)
+        self.failing, self.seen = failing, []
+
+    def run(self, task, job, units, stop_early):
+        for unit in reversed(units):
+            self.seen.append((task.__name__, unit.camera, unit.shard))
+            try:
+                if (unit.camera, unit.shard) == self.failing:
+                    raise ConnectionError("the worker went away")
+                yield unit, task(job, unit)
+            except Exception as err:
+                yield unit, err
+
+
+def test_verification_runs_as_tasks_of_the_executor_given(dataset, tiny_teacher, tmp_path):
+    out = tmp_path / "s.zarr"
+    run_extract(dataset, tiny_teacher, out)
+    executor = Backwards(failing=(WRIST, 0))
+    report = verify_store(out, executor=executor)
+    shards = open_store(out).layout.num_shards
+    assert sorted(executor.seen) == sorted(("check_shard", c, s) for c in (TOP, WRIST) for s in range(shards))
+    assert report.shards_checked == 2 * shards and not report.ok
+    assert report.problems == [f"shard 0 of {WRIST}: not checked (ConnectionError: the worker went away)"]
+    assert [(r.camera, r.shard) for r in report.passed] == [(TOP, s) for s in range(shards)] + [
+        (WRIST, s) for s in range(1, shards)]  # store order
+    assert verify_store(out).ok  # in threads of this process, every shard
