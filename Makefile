@@ -25,7 +25,7 @@ demo: $(STAMP)
 	$(VENV)/bin/featcache verify $(DEMO)/store.zarr --recompute 4
 	FEATCACHE_SAMPLE_DIR=$(abspath $(DEMO)) $(VENV)/bin/featcache run pipelines/sample.toml
 	$(VENV)/bin/glad-train pretrain --cache $(DEMO)/store.zarr --out $(DEMO)/train --steps 30 --batch-size 4 \
-	  --val-episodes 1 --no-progress --actions latent
+	  --val-episodes 1 --no-progress
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(PY) bench/cache_saving.py
 	$(PY) bench/augment_alignment.py
 	$(PY) bench/lam_speed.py
+	$(PY) bench/start_time.py
 	$(PY) bench/gpu_aggregator.py --optional
 
 clean:

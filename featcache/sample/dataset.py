@@ -93,8 +93,11 @@ def _record_episodes(dataset: LeRobotDataset, lengths: Sequence[int], seed: int)
     background = background_frame((height, width))
     first_episode = dataset.meta.total_episodes
     # SVT-AV1 prints some forty lines of settings per video at its default log level; errors only (1), unless the
-    # user chose a level.
+    # user chose a level. The datasets library would draw a progress bar per episode.
     os.environ.setdefault("SVT_LOG", "1")
+    import datasets
+
+    datasets.disable_progress_bars()
     with scheduling_kept():
         _add_episodes(dataset, lengths, seed, first_episode, camera_keys, background)
 
