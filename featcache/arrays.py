@@ -60,7 +60,8 @@ class ArrayKind:
     difference: Callable[[np.ndarray, np.ndarray], float]
     recompute_tolerance: float
     extract_hint: str = ""  # how a store without this array gets one (for the reader's error)
-    # What a reader's raw rows become for their user (e.g. dequantised); None: served as stored.
+    # What a reader's stored rows become for their user (e.g. dequantised); None: served as stored. ``invalid_rows``
+    # and ``difference`` see the stored rows, as the writer and verify do.
     decode: Callable[[np.ndarray], np.ndarray] | None = None
 
     @property

@@ -4,6 +4,7 @@ the repo and says what to do. huggingface_hub and lerobot do the talking; this m
 
 from __future__ import annotations
 
+import logging
 import shlex
 from collections.abc import Iterator
 from pathlib import Path, PurePosixPath
@@ -23,11 +24,22 @@ from huggingface_hub.errors import (
     RevisionResolutionError,
 )
 
-__all__ = ["RepoType", "download_command", "explain", "one_line", "repo_page"]
+__all__ = ["RepoType", "download_command", "explain", "one_line", "repo_page", "route_hub_logs"]
 
 RepoType = Literal["dataset", "model"]
 
 _LOGIN = "log in with `hf auth login` (or set HF_TOKEN)"
+
+
+def route_hub_logs() -> None:
+    """huggingface_hub's messages (its retries, say) through featcache's log handler alone, once each: the library
+    installs a handler of its own on import, which printed every message a second time, as text beside JSON."""
+    from huggingface_hub.utils import logging as hub_logging
+
+    library = hub_logging.get_logger()
+    library.handlers.clear()
+    library.propagate = True
+    library.setLevel(logging.WARNING)
 
 
 def repo_page(repo_id: str, repo_type: RepoType) -> str:

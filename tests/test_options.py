@@ -2,37 +2,57 @@
 
 from __future__ import annotations
 
-from dataclasses import MISSING, fields
-
-import click
 import pytest
+from click.testing import CliRunner
 
 from featcache.cli import main
 from featcache.errors import BadInputError
 from featcache.jobs import load_job_spec
-from featcache.jobs.spec import spec_keys
 from featcache.options import ExtractOptions, SourceOptions, TeacherOptions, VerifyOptions, parse_grid
 
-CLASSES = (SourceOptions, TeacherOptions, ExtractOptions)
+
+@pytest.fixture
+def captured(monkeypatch):
+    """What `featcache extract` hands the Python API, instead of running it."""
+    import featcache.runner
+    import featcache.teachers.registry
+
+    seen = {}
+    monkeypatch.setattr(SourceOptions, "resolve", lambda self: seen.setdefault("source", self))
+    monkeypatch.setattr(featcache.teachers.registry, "resolve_teacher", lambda options: seen.setdefault("teacher", options))
+
+    def extract(source, teacher, options):
+        seen["extract"] = options
+        raise SystemExit(0)
+
+    monkeypatch.setattr(featcache.runner, "extract", extract)
+    return seen
 
 
-def cli_defaults() -> dict[str, object]:
-    command = main.commands["extract"]
-    context = click.Context(command)
-    return {p.name: p.get_default(context) for p in command.params if isinstance(p, click.Option)}
+def test_the_command_line_runs_with_the_api_defaults(captured, tmp_path):
+    result = CliRunner().invoke(main, ["extract", "--root", "ds", "--out", str(tmp_path / "s.zarr")])
+    assert result.exit_code == 0, result.output
+    assert captured["source"] == SourceOptions(root="ds") and captured["teacher"] == TeacherOptions()
+    assert captured["extract"] == ExtractOptions(out=str(tmp_path / "s.zarr"))
 
 
-def test_every_flagged_option_is_on_the_command_line_with_its_default():
-    on_cli = cli_defaults()
-    flagged = {f.name: f for cls in CLASSES for f in fields(cls) if f.metadata.get("flag")}
-    assert set(on_cli) == set(flagged)
-    for name, f in flagged.items():
-        default = None if f.default is MISSING else f.default
-        if name == "grid":
-            default = "x".join(map(str, default))
-        if f.metadata.get("required"):
-            continue
-        assert on_cli[name] == default, name
+def test_a_job_spec_and_the_command_line_with_the_same_settings_agree(captured, tmp_path):
+    spec = tmp_path / "job.toml"
+    spec.write_text(
+        '[source]\nroot = "ds"\ncameras = ["a", "b"]\n'
+        '[teacher]\nname = "vggt-tiny"\nrandom_init = true\nseed = 3\ngrid = [4, 4]\nlayer = 0\nwindow = 2\n'
+        '[store]\npath = "s.zarr"\nframes_per_shard = 8\ncompressor = "zstd"\n'
+        '[cluster]\nworkers = 0\nbatch_size = 2\nthreads_per_worker = 1\n'
+        '[errors]\non_error = "skip-episode"\n'
+    )
+    loaded = load_job_spec(spec)
+    args = ["extract", "--root", str(tmp_path / "ds"), "--camera", "a", "--camera", "b", "--teacher", "vggt-tiny",
+            "--random-init", "--seed", "3", "--grid", "4x4", "--layer", "0", "--window", "2", "--out",
+            str(tmp_path / "s.zarr"), "--frames-per-shard", "8", "--compressor", "zstd", "--workers", "0",
+            "--batch-size", "2", "--threads-per-worker", "1", "--on-error", "skip-episode"]  # fmt: skip
+    assert CliRunner().invoke(main, args).exit_code == 0
+    assert captured["source"] == loaded.source and captured["teacher"] == loaded.teacher
+    assert captured["extract"] == loaded.extract
 
 
 def test_an_empty_job_spec_has_the_api_defaults(tmp_path):
@@ -41,14 +61,6 @@ def test_an_empty_job_spec_has_the_api_defaults(tmp_path):
     loaded = load_job_spec(spec)
     assert loaded.source == SourceOptions() and loaded.teacher == TeacherOptions() and loaded.verify == VerifyOptions()
     assert loaded.extract == ExtractOptions(out=str(tmp_path / "s.zarr"))
-
-
-def test_every_spec_key_is_an_option_field():
-    keys = spec_keys()
-    assert ("store", "path") in keys and ("cluster", "workers") in keys and ("errors", "on_error") in keys
-    sectioned = {(f.metadata["section"], f.metadata.get("key", f.name)) for cls in (*CLASSES, VerifyOptions)
-                 for f in fields(cls) if f.metadata.get("section")}  # fmt: skip
-    assert set(keys) == sectioned
 
 
 def test_spec_values_are_checked_like_options(tmp_path):
@@ -69,8 +81,6 @@ def test_a_bad_grid_is_named():
 
 
 def test_every_precision_the_cli_offers_builds_a_teacher(tiny_teacher):
-    from click.testing import CliRunner
-
     from featcache.teachers.vggt import VGGTTeacher
 
     result = CliRunner().invoke(main, ["extract", "--out", "x.zarr", "--precision", "fp16"])

@@ -74,6 +74,9 @@ def _pin_revision(repo_id: str, revision: str | None) -> str:
     from huggingface_hub import HfApi, constants
     from lerobot.datasets.utils import is_valid_version
 
+    from featcache.hub import route_hub_logs
+
+    route_hub_logs()
     wanted = revision or SUPPORTED_VERSION
     if is_valid_version(wanted) and not constants.is_offline_mode():
         wanted = _version_tag(repo_id, wanted)

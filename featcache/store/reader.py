@@ -309,6 +309,7 @@ class FeatureStore:
 
         Served rows are those of the published state, in shards recorded complete, outside quarantined episodes.
         ``out``: a C-contiguous ``[k, *row_shape]`` array of the array's dtype to fill (a reused or pinned buffer).
+        An array kind with a ``decode`` (featcache.arrays) serves the decoded rows: ``out`` then holds the stored ones.
         """
         self._camera(camera)
         rows = np.asarray(indices, dtype=np.int64).reshape(-1)
@@ -345,7 +346,8 @@ class FeatureStore:
                 self._shard(camera, shard).read_row(within, out[k], self._where(camera, shard))
             else:
                 out[k] = self._decoded_rows(camera, shard)[within]
-        return out
+        decode = self.layout.kind.decode
+        return out if decode is None else decode(out)
 
     def _refuse_quarantined(self, camera: str, rows: np.ndarray) -> None:
         left_out = self._left_out[camera]

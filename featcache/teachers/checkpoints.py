@@ -73,11 +73,17 @@ def pinned_sha256(path: str | Path) -> str:
 def hub_checkpoint(repo_id: str, filename: str = HUB_CHECKPOINT_FILE) -> Path:
     """``model.safetensors`` of hub repo ``repo_id``, downloaded once into the Hugging Face cache (``HF_HUB_CACHE``)
     and found there afterwards, offline too (``HF_HUB_OFFLINE=1``). Only complete files ever reach the cache."""
-    from huggingface_hub import hf_hub_download
+    from huggingface_hub import constants, get_hf_file_metadata, hf_hub_download, hf_hub_url, try_to_load_from_cache
 
-    from featcache.hub import download_command, explain, one_line
+    from featcache.hub import download_command, explain, one_line, route_hub_logs
 
+    route_hub_logs()
     try:
+        if not constants.HF_HUB_OFFLINE and not isinstance(try_to_load_from_cache(repo_id, filename), str):
+            # One request first: a hub that fails says so at once, as for a dataset, instead of after
+            # hf_hub_download's retries (half a minute); a checkpoint already cached is left to those retries, which
+            # fall back on it.
+            get_hf_file_metadata(hf_hub_url(repo_id, filename))
         return Path(hf_hub_download(repo_id, filename))
     except Exception as err:  # the hub's errors are many; the user needs one line
         command = download_command(repo_id, "model", filename=filename)

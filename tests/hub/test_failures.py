@@ -157,3 +157,25 @@ def test_a_python_caller_gets_the_same_line(hub, repos):
     with pytest.raises(TeacherError, match=f"download of teacher checkpoint {WEIGHTS} .* broke off") as failure:
         resolve_teacher("vggt-tiny", weights=WEIGHTS)
     assert "\n" not in str(failure.value)
+
+
+def test_a_failing_hub_is_told_at_once_for_weights_as_for_datasets(hub, repos, tmp_path):
+    hub.fail(repo=WEIGHTS, route="resolve", status=500)
+    failed = featcache(*extract_args(tmp_path / "s.zarr"))
+    assert failed.exit_code == 2 and "the hub failed on teacher checkpoint" in error_line(failed)
+    # One request, as a dataset's: not hf_hub_download's retries (half a minute of back-off without this test's).
+    assert len([r for r in hub.requests if r.route == "resolve"]) == 1
+
+
+def test_the_hubs_messages_are_logged_once(hub, repos, tmp_path, caplog):
+    import logging
+
+    from huggingface_hub.utils import logging as hub_logging
+
+    from featcache.hub import route_hub_logs
+
+    route_hub_logs()
+    library = hub_logging.get_logger()
+    with caplog.at_level(logging.WARNING):
+        hub_logging.get_logger("huggingface_hub.utils._http").warning("Retrying in 1s [Retry 1/5].")
+    assert library.handlers == [] and [r.getMessage() for r in caplog.records] == ["Retrying in 1s [Retry 1/5]."]

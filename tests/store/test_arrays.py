@@ -26,6 +26,7 @@ DEPTH = ArrayKind(
     invalid_rows=lambda r: (r < 0).any(axis=1),
     difference=lambda a, b: float(np.abs(a.astype(int) - b).max()),
     recompute_tolerance=0,
+    decode=lambda rows: rows.astype(np.float32) / 1000,  # stored in millimetres, served in metres
 )
 
 
@@ -52,7 +53,8 @@ def test_a_new_kind_is_one_declaration_from_writing_to_verifying(depth_kind, tmp
     store = open_store(tmp_path / "d.zarr", array=DEPTH.name)
     raw = store.features("cam.top")
     assert raw.dtype == np.int16 and raw.metadata.dimension_names == ("frame", "pixel") and raw.fill_value == -1
-    assert store.targets("cam.wrist", [9, 2]).tolist() == [[9, 9, 9], [2, 2, 2]]
+    np.testing.assert_allclose(store.targets("cam.wrist", [9, 2]), [[0.009] * 3, [0.002] * 3])  # decoded
+    assert store.features("cam.wrist")[9].tolist() == [9, 9, 9]  # the raw array holds what was stored
     blosc = json.loads((tmp_path / "d.zarr/cam.top/depth_test/zarr.json").read_text())["codecs"][0]["configuration"]
     assert blosc["codecs"][1]["configuration"]["typesize"] == 2  # from int16, not a fixed value
     assert verify_store(tmp_path / "d.zarr", array=DEPTH.name).ok
