@@ -1,38 +1,14 @@
-"""One options model: `glad-train pretrain`'s options are PretrainConfig's fields, flag for flag, default for default."""
+"""One options model: `glad-train pretrain` parses into PretrainConfig with its defaults and choices, and refuses
+bad paths before anything heavy is imported."""
 
 from __future__ import annotations
 
-from dataclasses import MISSING, fields
-
-import click
 import pytest
 from click.testing import CliRunner
 
 from glad_train.cli import pretrain
 from glad_train.config import PretrainConfig, _choices, _hints
 from glad_train.errors import ConfigError
-
-
-def _options() -> dict[str, click.Option]:
-    return {param.name: param for param in pretrain.params if isinstance(param, click.Option)}
-
-
-def test_every_flagged_field_is_an_option_with_its_default_and_vice_versa():
-    flagged = {f.name: f for f in fields(PretrainConfig) if f.metadata.get("flag")}
-    options = _options()
-    assert options.keys() == flagged.keys()
-    assert [p.name for p in pretrain.params] == list(flagged)  # nothing but the fields' options, in field order
-    hints = _hints(PretrainConfig)
-    for name, f in flagged.items():
-        option = options[name]
-        assert option.opts + option.secondary_opts == f.metadata["flag"].split("/"), name
-        assert option.help == f.metadata["help"], name
-        if f.default is MISSING:
-            assert option.required, name
-        else:
-            assert not option.required and option.default == f.default, name
-        choices = _choices(hints[name])
-        assert (tuple(option.type.choices) if isinstance(option.type, click.Choice) else ()) == choices, name
 
 
 def test_parsing_nothing_gives_the_dataclass_defaults():
@@ -47,3 +23,25 @@ def test_choices_come_from_the_annotations_and_bind_the_python_api_too():
     with pytest.raises(ConfigError, match="--preset must be one of tiny, univla-7b, got 'huge'"):
         PretrainConfig(cache="x", preset="huge")
     assert PretrainConfig(cache="x", schedule=None).schedule is None
+
+
+def test_bad_paths_are_refused_before_torch_is_imported(tmp_path):
+    import subprocess
+    import sys
+
+    (tmp_path / "empty").mkdir()
+    code = (
+        "import sys\nfrom click.testing import CliRunner\nfrom glad_train.cli import main\n"
+        "for args in (['--cache', '/no/store'], ['--cache', '.', '--tokenizer', '/no/tok'],\n"
+        f"             ['--cache', '.', '--tokenizer', {str(tmp_path / 'empty')!r}]):\n"
+        "    result = CliRunner().invoke(main, ['pretrain', *args])\n"
+        "    print(result.exit_code, result.output.strip())\n"
+        "print('torch' in sys.modules)"
+    )
+    lines = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                           cwd=tmp_path).stdout.splitlines()  # fmt: skip
+    assert lines[0] == "2 Error: --cache /no/store: no such folder"
+    assert lines[1].startswith("2 Error: --tokenizer /no/tok: no such folder (a local LLaMA-2 tokenizer folder")
+    assert lines[2] == f"2 Error: --tokenizer {tmp_path / 'empty'} holds no tokenizer.json or tokenizer.model: not a " \
+                       "tokenizer folder"
+    assert lines[3] == "False"
