@@ -10,6 +10,7 @@ switch), its ``help`` and any further ``click.option`` keywords; its type and ch
 from __future__ import annotations
 
 import functools
+import math
 import types
 from collections.abc import Callable
 from dataclasses import MISSING, Field, asdict, dataclass, field, fields, replace
@@ -173,6 +174,11 @@ class RunConfig:
             value = getattr(self, f.name)
             if choices and value is not None and value not in choices:
                 raise ConfigError(f"{f.metadata['flag']} must be one of {', '.join(choices)}, got {value!r}")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            # NaN passes every comparison below: refuse it (and Inf) for every number, by its flag.
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"{f.metadata.get('flag', f.name)} must be a finite number, got {value}")
         positive = {"steps": self.steps, "batch-size": self.batch_size, "grad-accum": self.grad_accum,
                     "log-every": self.log_every}
         for name, value in positive.items():
@@ -180,7 +186,8 @@ class RunConfig:
                 raise ConfigError(f"--{name} must be >= 1, got {value}")
         non_negative = {"num-workers": self.num_workers, "checkpoint-every": self.checkpoint_every,
                         "keep-checkpoints": self.keep_checkpoints, "eval-every": self.eval_every,
-                        "distill-weight": self.distill_weight, "val-episodes": self.val_episodes}
+                        "distill-weight": self.distill_weight, "val-episodes": self.val_episodes,
+                        "warmup-steps": self.warmup_steps or 0, "weight-decay": self.weight_decay or 0}
         for name, value in non_negative.items():
             if value < 0:
                 raise ConfigError(f"--{name} must be >= 0, got {value}")
@@ -188,6 +195,9 @@ class RunConfig:
             raise ConfigError(f"--val-episodes is a count (>= 1) or a fraction (< 1), got {self.val_episodes}")
         if self.lr is not None and self.lr <= 0:
             raise ConfigError(f"--lr must be > 0, got {self.lr}")
+        if self.clip_grad is not None and self.clip_grad <= 0:
+            # clip_grad_norm_ with a negative bound flips every gradient: gradient ascent.
+            raise ConfigError(f"--clip-grad must be > 0, got {self.clip_grad}")
         if self.align_layer is not None and self.align_layer < 1:
             raise ConfigError(f"--align-layer is a LLaMA block, 1 or more, got {self.align_layer}")
         if self.device != "auto" and self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):

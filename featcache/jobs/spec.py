@@ -3,12 +3,14 @@ names and defaults as ``featcache extract`` and the Python API."""
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import tomllib
+import types
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Union, get_args, get_origin, get_type_hints
 
 from featcache.errors import BadInputError
 from featcache.options import ExtractOptions, SourceOptions, TeacherOptions, VerifyOptions
@@ -42,6 +44,48 @@ def spec_keys() -> dict[tuple[str, str], tuple[str, Any]]:
             if section:
                 keys[(section, f.metadata.get("key", f.name))] = (group, f)
     return keys
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return get_type_hints(cls)
+
+
+_NAMES = {bool: ("true or false", "booleans"), int: ("a whole number", "whole numbers"), float: ("a number", "numbers"),
+          str: ("a string", "strings")}  # fmt: skip
+
+
+def _type_name(kind: Any) -> str:
+    if get_origin(kind) is tuple:
+        return f"a list of {_NAMES.get(get_args(kind)[0], ('', str(get_args(kind)[0])))[1]}"
+    return _NAMES.get(kind, (str(kind),))[0]
+
+
+def _fits(value: Any, kind: Any) -> bool:
+    if get_origin(kind) is tuple:
+        items = get_args(kind)
+        item = items[0]
+        return isinstance(value, list) and all(_fits(v, item) for v in value) and (
+            items[-1] is Ellipsis or len(value) == len(items)
+        )
+    if kind is bool:
+        return isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    return isinstance(value, kind)
+
+
+def _check_type(value: Any, hint: Any, f: Any, where: str) -> None:
+    """Refuse a spec value of another type than its option's, before anything runs: TOML's ``"4"`` is not ``4``,
+    ``true`` is not a worker count, and a string is not a list of cameras."""
+    if "type" in f.metadata:  # an option that parses its own values (a grid: [16, 16] or "16x16")
+        return
+    kinds = [k for k in get_args(hint) if k is not type(None)] if get_origin(hint) in (Union, types.UnionType) else [hint]
+    if not any(_fits(value, kind) for kind in kinds):
+        wanted = " or ".join(_type_name(k) for k in kinds)
+        raise BadInputError(f"{where} must be {wanted}, got {value!r}")
 
 
 def _expand(value: Any, where: str, base: Path, is_path: bool) -> Any:
@@ -80,7 +124,9 @@ def load_job_spec(path: str | Path) -> JobSpec:
                 known = sorted(k for s, k in keys if s == section)
                 raise BadInputError(f"{path}: unknown key {section}.{key}; [{section}] takes {', '.join(known)}")
             group, f = keys[(section, key)]
-            values[group][f.name] = _expand(value, f"{path}: {section}.{key}", path.parent, f.metadata.get("path", False))
+            where = f"{path}: {section}.{key}"
+            _check_type(value, _hints(_OPTION_CLASSES[group])[f.name], f, where)
+            values[group][f.name] = _expand(value, where, path.parent, f.metadata.get("path", False))
     if not values["extract"].get("out"):
         raise BadInputError(f"{path}: [store] path is required")
     try:

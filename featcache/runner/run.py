@@ -6,7 +6,7 @@ import json
 import logging
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from importlib.metadata import version
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -148,6 +148,9 @@ def extract(
     the store's lock throughout (``LockHeldError`` where another process writes it). ``dataset_info``: the source's metadata,
     where the caller has already opened ``source`` (pinned to its commit)."""
     began = time.perf_counter()
+    # One store whatever path names it: a symlink is followed here, once, so the lock, the rebuild beside the store
+    # and the swap are all the real store's (a swap through the link would replace the link, not the store).
+    options = replace(options, out=str(Path(options.out).resolve()))
     check_device(options)
     executor = make_executor(options)
     teacher = teacher.for_device(options.device)

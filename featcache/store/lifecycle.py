@@ -24,7 +24,7 @@ from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, lock_path, rebuil
 from featcache.store.lock import StoreLock
 from featcache.store.provenance import Provenance, known_arrays
 from featcache.store.reader import FeatureStore, open_store, read_provenance
-from featcache.store.records import TEMP_SUFFIX, VERIFY_LEVELS, fsync_path
+from featcache.store.records import TEMP_SUFFIX, VERIFY_LEVELS, checksum_file, fsync_path
 from featcache.store.writer import (
     PARTIAL_SUFFIX,
     StoreWriter,
@@ -234,17 +234,33 @@ def prepare_store(
 
 
 def unverified_shards(store: FeatureStore, level: str) -> dict[str, list[int]]:
-    """Recorded shards, per camera, with no verification record of their current bytes at ``level`` or above."""
+    """Recorded shards, per camera, with no verification record of their current bytes at ``level`` or above.
+
+    A verification record holds only while the shard's file still holds the verified bytes: a file whose size is not
+    its record's, or that changed after it was verified, is re-hashed, and counts as unverified if it differs."""
     wanted = VERIFY_LEVELS.index(level)
     unverified = {}
     for camera in store.cameras:
         shards = []
-        for shard in sorted(store.complete_records(camera)):
+        for shard, record in sorted(store.complete_records(camera).items()):
             verified = store.verified(camera, shard)
-            if verified is None or VERIFY_LEVELS.index(verified.level) < wanted:
+            if verified is None or VERIFY_LEVELS.index(verified.level) < wanted or not _still_verified(
+                store, camera, shard, record
+            ):
                 shards.append(shard)
         unverified[camera] = shards
     return unverified
+
+
+def _still_verified(store: FeatureStore, camera: str, shard: int, record) -> bool:
+    shard_file = store.path / store.layout.shard_key(camera, shard)
+    try:
+        found, verified = shard_file.stat(), (store.path / store.layout.verified_path(camera, shard)).stat()
+    except FileNotFoundError:
+        return False
+    if found.st_size == record.nbytes and found.st_mtime_ns <= verified.st_mtime_ns:
+        return True
+    return checksum_file(shard_file) == (record.checksum, record.nbytes)
 
 
 _RENAME_EXCHANGE = 2

@@ -8,6 +8,7 @@ import json
 import logging
 import os
 import socket
+import threading
 from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
@@ -28,21 +29,24 @@ class StoreLock:
     line of one that takes over a lock file left by a dead one. The file is never removed, so two processes can never
     lock two different files of the same name.
 
-    Re-entrant within a process (``featcache run`` holds it while it calls ``extract``, which takes it too): a second
-    ``flock`` on a new descriptor of the same file would otherwise refuse its own holder.
+    Re-entrant within a thread (``featcache run`` holds it while it calls ``extract``, which takes it too): a second
+    ``flock`` on a new descriptor of the same file would otherwise refuse its own holder. Another thread of the same
+    process is refused as another process is. A store is one store whatever path names it: the lock is that of the
+    store's real path (symlinks resolved).
     """
 
-    _held: dict[Path, list] = {}  # lock file → [descriptor, depth, took_over], in this process
+    _held: dict[Path, list] = {}  # lock file → [descriptor, depth, took_over, holding thread], in this process
 
     def __init__(self, store: str | Path) -> None:
-        self.path = lock_path(store).absolute()
+        self.path = lock_path(Path(store).resolve())
         self.took_over: dict | None = None
         self._entered = False
 
     @classmethod
     def held(cls, store: str | Path) -> bool:
-        """True where this process holds the lock of ``store``."""
-        return lock_path(store).absolute() in cls._held
+        """True where this thread holds the lock of ``store``."""
+        entry = cls._held.get(lock_path(Path(store).resolve()))
+        return entry is not None and entry[3] == threading.get_ident()
 
     def _holder(self) -> dict:
         try:
@@ -55,6 +59,9 @@ class StoreLock:
             raise StoreError(f"lock {self.path} is already acquired by this StoreLock")
         if self.path in self._held:
             entry = self._held[self.path]
+            if entry[3] != threading.get_ident():
+                raise LockHeldError(f"store {self.path.with_suffix('')} is being written by another thread of this "
+                                    f"process (lock {self.path})")  # fmt: skip
             entry[1] += 1
             self.took_over, self._entered = entry[2], True
             return self
@@ -86,7 +93,7 @@ class StoreLock:
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(me).encode(), 0)
         os.fsync(fd)
-        self._held[self.path] = [fd, 1, self.took_over]
+        self._held[self.path] = [fd, 1, self.took_over, threading.get_ident()]
         self._entered = True
         return self
 

@@ -239,13 +239,13 @@ def load_training_state(path: str | Path, model: nn.Module, optimizer: torch.opt
 
 
 def check_resumable(saved: dict[str, Any], config: RunConfig, world_size: int, tokenizer: str,
-                    split: dict[str, Any], latent_actions: dict[str, Any] | None = None,
+                    split: dict[str, Any], inputs: dict[str, dict[str, Any] | None] | None = None,
                     action_mode: str | None = None) -> None:
     """Refuse to resume a checkpoint written with settings that change what is computed.
 
     ``saved``: the checkpoint's ``load_checkpoint``; ``tokenizer``: this run's tokenizer fingerprint; ``split``:
-    this run's episodes and frames; ``latent_actions``: the identity of the store's latent action model, where the
-    codes come from the store.
+    this run's episodes and frames; ``inputs``: the identity of each store array the run reads (``None`` for one it
+    does not read), by array name.
     """
     was, wanted = saved["config"], config.to_dict()
     if was.get("image_aug") is None:  # a checkpoint from before --image-aug trained with its preset's default
@@ -264,10 +264,14 @@ def check_resumable(saved: dict[str, Any], config: RunConfig, world_size: int, t
                            f"{action_mode} (give --actions {saved['action_mode']})")
     if saved["split"] != split:
         differences.append(f"episodes: checkpoint {saved['split']}, now {split}")
-    if saved.get("latent_actions") != latent_actions:
-        was_codes, now_codes = saved.get("latent_actions") or {}, latent_actions or {}
-        changed = sorted(k for k in set(was_codes) | set(now_codes) if was_codes.get(k) != now_codes.get(k))
-        differences.append(f"latent actions: the store's were made by another latent action model since the "
-                           f"checkpoint ({', '.join(changed)})")
+    # Checkpoints before the inputs were recorded as a whole recorded the latent actions' alone.
+    saved_inputs = saved.get("inputs") or {"latent_actions": saved.get("latent_actions")}
+    for name, now in (inputs or {}).items():
+        if name not in saved_inputs or saved_inputs[name] == now:
+            continue
+        was_identity, now_identity = saved_inputs[name] or {}, now or {}
+        changed = sorted(k for k in set(was_identity) | set(now_identity) if was_identity.get(k) != now_identity.get(k))
+        differences.append(f"{name.replace('_', ' ')}: the store's were made otherwise since the checkpoint "
+                           f"({', '.join(changed)}); a resumed run trains on what its checkpoint trained on")
     if differences:
         raise CheckpointError("cannot resume with other settings than the checkpoint's: " + "; ".join(differences))

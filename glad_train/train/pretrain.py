@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from featcache.arrays import LATENT_ACTIONS
+from featcache.arrays import FEATURES, LATENT_ACTIONS
 from featcache.store import FeatureStore
 from glad_train.config import PretrainConfig
 from glad_train.data import (
@@ -70,10 +70,8 @@ class PretrainRecipe(Trainer):
             )
         self.tokenizer = load_tokenizer(cfg.tokenizer)
         self.actions, codes = self._actions(checkpoint)
-        # What made the cached codes: a resume refuses codes rebuilt since by another model or window.
-        self.codes_identity = None if codes is None else {
-            name: value for name, value in codes.provenance.identity().items() if name.startswith("teacher.")
-        }
+        # What made every array the run reads: a resume refuses targets or codes rebuilt since by another teacher.
+        self.inputs = {FEATURES: _rows_identity(paired.store), LATENT_ACTIONS: codes and _rows_identity(codes)}
         if codes is not None:
             left_out = {q.episode for q in codes.quarantine if q.camera == paired.camera}
             self.paired = paired = replace(paired, quarantined=paired.quarantined | left_out)
@@ -107,7 +105,7 @@ class PretrainRecipe(Trainer):
                       "train_frames": len(train_frames), "val_frames": len(val_frames)}
         if checkpoint is not None:
             check_resumable(checkpoint, cfg, self.env.world_size, self.tokenizer.fingerprint, self.split,
-                            self.codes_identity, self.action_mode)
+                            self.inputs, self.action_mode)
 
     def _actions(self, checkpoint: dict[str, Any] | None) -> tuple[ActionTokens, FeatureStore | None]:
         """The action tokens, and the store's latent actions where the codes come from there."""
@@ -171,9 +169,16 @@ class PretrainRecipe(Trainer):
             "tokenizer": self.tokenizer.fingerprint,
             "action_bounds": bounds,
             "split": self.split,
-            "latent_actions": self.codes_identity,
+            "inputs": self.inputs,
             "action_mode": self.action_mode,
         }
+
+
+def _rows_identity(store: FeatureStore) -> dict[str, Any]:
+    """What decides the values of a store array's rows: its teacher and its rows' shape and type (not how they are
+    sharded or compressed)."""
+    values = ("layout.array", "layout.row_shape", "layout.dtype")
+    return {k: v for k, v in store.provenance.identity().items() if k.startswith("teacher.") or k in values}
 
 
 def pretrain(config: PretrainConfig) -> PretrainResult:

@@ -268,3 +268,35 @@ def test_a_rebuild_keeps_the_published_store_until_the_new_one_is_verified(sampl
     result = run_job(spec, rebuild=True)  # resumes the replacement, verifies it, swaps it in
     assert result.status == "updated" and result.extract["shards_skipped"] == 2
     assert open_store(spec.store).is_complete
+
+
+def test_a_byte_flipped_in_a_published_verified_shard_is_found_and_repaired_by_the_next_run(sample_dir):
+    spec = load_job_spec(spec_file(sample_dir))
+    assert run_job(spec).status == "updated"
+    store = open_store(spec.store)
+    good = store.targets("observation.images.top", range(14))
+    shard_file = Path(spec.store) / store.layout.shard_key("observation.images.top", 1)
+    data = bytearray(shard_file.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    shard_file.write_bytes(bytes(data))
+    result = run_job(spec)  # not "up-to-date": its verification records no longer hold for those bytes
+    assert result.status == "updated" and result.recomputed_damaged == {"observation.images.top": [1]}
+    np.testing.assert_array_equal(open_store(spec.store).targets("observation.images.top", range(14)), good)
+    assert run_job(spec).status == "up-to-date"
+
+
+@pytest.mark.parametrize(("body", "message"), [
+    ('[store]\npath = 5\n', "store.path must be a string, got 5"),
+    ('[store]\npath = "s"\n[verify]\nlevel = "recompute"\nrecompute = "4"\n', "verify.recompute must be a whole number, got '4'"),
+    ('[store]\npath = "s"\n[verify]\nlevel = "recompute"\nrecompute = 0\n', "verify.recompute must be a whole number >= 1"),
+    ('[store]\npath = "s"\n[source]\nroot = 3\n', "source.root must be a string, got 3"),
+    ('[store]\npath = "s"\n[teacher]\nseed = "abc"\n', "teacher.seed must be a whole number, got 'abc'"),
+    ('[store]\npath = "s"\n[source]\ncameras = "top"\n', "source.cameras must be a list of strings, got 'top'"),
+    ('[store]\npath = "s"\n[cluster]\nworkers = true\n', "cluster.workers must be a whole number, got True"),
+    ('[store]\npath = "s"\n[cluster]\nbatch_size = 2.5\n', "cluster.batch_size must be a whole number, got 2.5"),
+])  # fmt: skip
+def test_spec_values_of_the_wrong_type_are_refused_before_anything_runs(tmp_path, body, message):
+    spec = tmp_path / "job.toml"
+    spec.write_text(body)
+    result = invoke("run", str(spec))
+    assert result.exit_code == 2 and message in result.output and not (tmp_path / "s").exists()

@@ -111,3 +111,53 @@ def test_injected_read_only(monkeypatch, dataset, tiny_teacher, tmp_path):
     monkeypatch.setattr(Path, "write_bytes", read_only)
     with pytest.raises(StoreError, match="is not writable: Read-only file system"):
         StoreWriter(out)
+
+
+def test_one_store_one_lock_whatever_path_names_it(dataset, tmp_path):
+    import subprocess
+    import sys
+    import threading
+
+    from featcache.errors import LockHeldError
+    from featcache.store import StoreLock, open_store
+    from featcache.teachers.registry import resolve_teacher
+    from tests.reliability.conftest import run_extract
+
+    teacher = resolve_teacher("vggt-tiny", random_init=True, seed=1, grid=(4, 4))
+    real, link = tmp_path / "real.zarr", tmp_path / "lnk.zarr"
+    run_extract(dataset, teacher, real)
+    link.symlink_to(real)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import time; from featcache.store import StoreLock; "
+         f"lock = StoreLock({str(real)!r}).acquire(); print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(LockHeldError, match=f"pid {holder.pid} "):
+            run_extract(dataset, teacher, link)  # through the link: the real store's lock
+    finally:
+        holder.kill()
+        holder.wait()
+    other = resolve_teacher("vggt-tiny", random_init=True, seed=1, grid=(4, 4), layer=0)
+    summary = run_extract(dataset, other, link, overwrite=True)
+    assert summary.published and link.is_symlink() and link.resolve() == real  # the store replaced, not the link
+    assert open_store(real).provenance.teacher.params["layer"] == 0
+    # Within a process, another thread is refused as another process is; the holding thread re-enters.
+    refused = []
+    with StoreLock(real), StoreLock(link):
+        thread = threading.Thread(target=lambda: refused.append(_try_lock(real)))
+        thread.start()
+        thread.join()
+    assert refused == ["refused"]
+
+
+def _try_lock(store) -> str:
+    from featcache.errors import LockHeldError
+    from featcache.store import StoreLock
+
+    try:
+        with StoreLock(store):
+            return "held"
+    except LockHeldError:
+        return "refused"

@@ -121,3 +121,16 @@ def test_episodes_quarantined_in_the_codes_are_left_out(train_store, codes_datas
         StoreWriter(store, "latent_actions").add_quarantine([QuarantineEntry(TOP, 1, "test")])
     result = pretrain(tiny_config(store, tmp_path / "run", steps=1, root=str(codes_dataset), actions="latent"))
     assert load_checkpoint(result.checkpoint)["split"]["train_episodes"] == [0, 2, 3]
+
+
+def test_a_resume_refuses_features_rebuilt_by_another_teacher(train_store, tmp_path):
+    from glad_train.errors import CheckpointError
+
+    store = Path(shutil.copytree(train_store, tmp_path / "s.zarr"))
+    pretrain(tiny_config(store, tmp_path / "run", steps=1))
+    attribute = json.loads((store / "zarr.json").read_text())
+    attribute["attributes"]["featcache"]["arrays"]["features"]["teacher"]["layer"] = 0  # another layer's targets
+    (store / "zarr.json").write_text(json.dumps(attribute))
+    with pytest.raises(CheckpointError, match=r"features: the store's were made otherwise since the checkpoint "
+                       r"\(teacher.layer\)"):
+        pretrain(tiny_config(store, tmp_path / "run", steps=2, resume="latest"))

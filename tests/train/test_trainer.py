@@ -40,11 +40,33 @@ def test_a_resumed_run_with_nothing_left_stops_before_evaluating_and_exporting(t
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == files
 
 
-def test_a_non_finite_loss_stops_the_run_before_its_step_and_before_any_checkpoint(train_store, tmp_path):
-    with pytest.raises(TrainingDivergedError, match=r"step 1: loss is nan, grad_norm is nan; stopped before its "
-                       r"optimizer step, nothing of it saved \(newest checkpoint: none\)"):
-        pretrain(tiny_config(train_store, tmp_path, steps=3, distill_weight=math.nan, checkpoint_every=1))
-    assert not (tmp_path / "checkpoints").exists()
+def test_non_finite_targets_stop_the_run_before_the_step_and_before_any_checkpoint(train_store, tmp_path,
+                                                                                   monkeypatch):  # fmt: skip
+    real = PretrainRecipe.on_device
+
+    def poisoned(self, batch):
+        moved = real(self, batch)
+        if self.state.step == 1:  # the second step's targets: a store that served NaN
+            moved["targets"] = torch.full_like(moved["targets"], math.nan)
+        return moved
+
+    monkeypatch.setattr(PretrainRecipe, "on_device", poisoned)
+    with pytest.raises(TrainingDivergedError, match=r"step 2: loss is nan, distill is nan, grad_norm is nan; stopped "
+                       r"before its optimizer step, nothing of it saved \(newest checkpoint: .*step_00000001\)"):
+        pretrain(tiny_config(train_store, tmp_path, steps=3, checkpoint_every=1))
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["step_00000001"]
+
+
+@pytest.mark.parametrize(("option", "value", "message"), [
+    ("distill_weight", math.nan, "--distill-weight must be a finite number, got nan"),
+    ("lr", math.inf, "--lr must be a finite number, got inf"),
+    ("val_episodes", math.nan, "--val-episodes must be a finite number, got nan"),
+    ("clip_grad", -1.0, "--clip-grad must be > 0, got -1.0"),
+    ("warmup_steps", -5, "--warmup-steps must be >= 0, got -5"),
+])  # fmt: skip
+def test_numeric_options_are_checked(train_store, tmp_path, option, value, message):
+    with pytest.raises(ConfigError, match=message):
+        tiny_config(train_store, tmp_path, **{option: value})
 
 
 def test_a_failed_start_leaves_the_out_folder_usable(train_store, tmp_path):
