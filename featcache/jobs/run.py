@@ -17,7 +17,7 @@ from featcache.jobs.spec import JobSpec
 from featcache.runner import ExtractFailed, extract
 from featcache.runner.run import check_device, make_executor, store_layout, wanted_provenance
 from featcache.sources import open_source
-from featcache.store import StoreLock, StoreWriter, open_existing_store, swap_in, unverified_shards
+from featcache.store import StoreLock, StoreWriter, open_existing_store, recover_swap, swap_in, unverified_shards
 from featcache.teachers.registry import resolve_teacher
 from featcache.verify import verify_store
 
@@ -82,6 +82,7 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
         source, info = dataset.spec, dataset.info  # pinned to the commit it opened
         if info.num_frames == 0:
             raise BadInputError(f"dataset {info.root} has no frames")
+        recover_swap(spec.store)
         existing = open_existing_store(spec.store, teacher.array)
         if existing is not None and not rebuild:
             wanted = wanted_provenance(info, teacher, store_layout(info, teacher, options))

@@ -82,7 +82,8 @@ def _check_type(value: Any, hint: Any, f: Any, where: str) -> None:
     ``true`` is not a worker count, and a string is not a list of cameras."""
     if "type" in f.metadata:  # an option that parses its own values (a grid: [16, 16] or "16x16")
         return
-    kinds = [k for k in get_args(hint) if k is not type(None)] if get_origin(hint) in (Union, types.UnionType) else [hint]
+    optional = get_origin(hint) in (Union, types.UnionType)
+    kinds = [k for k in get_args(hint) if k is not type(None)] if optional else [hint]
     if not any(_fits(value, kind) for kind in kinds):
         wanted = " or ".join(_type_name(k) for k in kinds)
         raise BadInputError(f"{where} must be {wanted}, got {value!r}")

@@ -93,12 +93,15 @@ class DaskExecutor:
         try:
             pending = iter(units)
             by_key: dict[str, ShardUnit] = {}
+            # Keys name the job too (its store, teacher, dataset): two runs sharing a scheduler never share a task,
+            # and so never take each other's results for their own shards.
+            job_token = dask.base.tokenize(job)
 
             def submit_next() -> Any:
                 unit = next(pending, None)
                 if unit is None or stop_early():
                     return None
-                key = f"{task.__name__}-{unit.key}"
+                key = f"{task.__name__}-{job_token}-{unit.key}"
                 by_key[key] = unit
                 return client.submit(task, job, unit, key=key)
 

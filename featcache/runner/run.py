@@ -31,6 +31,7 @@ from featcache.store import (
     prepare_store,
     swap_in,
 )
+from featcache.store.records import read_record
 from featcache.store.writer import now
 
 if TYPE_CHECKING:
@@ -192,7 +193,7 @@ def extract(
         )
         log.info("extract: %d shards to compute, %d already done, store %s", len(units), summary.shards_skipped,
                  options.out)  # fmt: skip
-        _execute(executor, job, units, summary, options.progress, began)
+        _execute(executor, job, prepared.writer.layout, units, summary, options.progress, began)
         _finish(prepared, summary, options.publish and not summary.shards_failed)
     summary.seconds = round(time.perf_counter() - began, 3)
     summary.frames_per_second = round(summary.frames / max(summary.seconds, 1e-9), 2)
@@ -203,7 +204,8 @@ def extract(
     return summary
 
 
-def _execute(executor: Executor, job: ExtractJob, units, summary: ExtractSummary, progress: bool | None, began: float):
+def _execute(executor: Executor, job: ExtractJob, layout: StoreLayout, units, summary: ExtractSummary,
+             progress: bool | None, began: float):  # fmt: skip
     show_bar = sys.stderr.isatty() if progress is None else progress
     last_log = time.perf_counter()
     stop_early = lambda: summary.shards_failed > 0
@@ -213,6 +215,8 @@ def _execute(executor: Executor, job: ExtractJob, units, summary: ExtractSummary
 
     with tqdm(total=sum(u.frames for u in units), unit="frame", disable=not show_bar, dynamic_ncols=True) as bar:
         for unit, outcome in executor.run(run_unit, job, units, stop_early):
+            if isinstance(outcome, ShardReceipt) and not _recorded(job, layout, unit, outcome):
+                outcome = StoreError(f"reported written ({outcome.checksum[:19]}…), but the store holds no such record")
             if isinstance(outcome, ShardReceipt):
                 summary.shards_done += 1
                 summary.frames += outcome.frames
@@ -230,6 +234,13 @@ def _execute(executor: Executor, job: ExtractJob, units, summary: ExtractSummary
     summary.failures = [message for _, message in sorted(failed)]
 
 
+def _recorded(job: ExtractJob, layout: StoreLayout, unit, receipt: ShardReceipt) -> bool:
+    """Whether the shard a task reports written is recorded in this run's store with the bytes it reports: a result
+    that is not this run's (a task of another run on a shared scheduler) is never counted."""
+    record = read_record(Path(job.store) / layout.record_path(unit.camera, unit.shard))
+    return record is not None and record.checksum == receipt.checksum
+
+
 def _finish(prepared: PreparedStore, summary: ExtractSummary, publish: bool) -> None:
     """Merge every quarantined episode the shard records name into the store's list (never dropping one); publish a
     complete store, and swap a complete replacement into place."""
@@ -241,13 +252,14 @@ def _finish(prepared: PreparedStore, summary: ExtractSummary, publish: bool) -> 
         for q in record.quarantined
     ]
     summary.quarantined = [asdict(q) for q in writer.add_quarantine(recorded)]
-    if publish and writer.store.layout_complete():
+    # Told before a swap: the writer's view is of the replacement's folder, which the swap moves away.
+    summary.complete = writer.store.layout_complete()
+    if publish and summary.complete:
         writer.publish()
         summary.published = True
         if prepared.replacing:
             swap_in(prepared.path, prepared.final, writer.array)
             summary.written_to = str(prepared.final)
-    summary.complete = writer.store.layout_complete()
 
 
 def _write_summary(path: Path, summary: ExtractSummary) -> None:

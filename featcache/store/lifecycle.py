@@ -9,6 +9,8 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import errno
+import json
+import logging
 import os
 import shutil
 import uuid
@@ -24,7 +26,7 @@ from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, lock_path, rebuil
 from featcache.store.lock import StoreLock
 from featcache.store.provenance import Provenance, known_arrays
 from featcache.store.reader import FeatureStore, open_store, read_provenance
-from featcache.store.records import TEMP_SUFFIX, VERIFY_LEVELS, checksum_file, fsync_path
+from featcache.store.records import TEMP_SUFFIX, VERIFY_LEVELS, checksum_file, fsync_path, write_json_atomic
 from featcache.store.writer import (
     PARTIAL_SUFFIX,
     StoreWriter,
@@ -40,11 +42,15 @@ __all__ = [
     "create_store",
     "open_existing_store",
     "prepare_store",
+    "recover_swap",
     "swap_in",
     "unverified_shards",
 ]
 
+log = logging.getLogger("featcache")
+
 STAGING_SUFFIX = ".creating"
+OLD_SUFFIX = ".old"  # a replaced store, beside the store, until it is deleted
 
 
 def _require_lock(path: Path) -> None:
@@ -197,8 +203,10 @@ def prepare_store(
     """
     path = Path(path)
     _require_lock(path)
+    recover_swap(path)
     existing = open_existing_store(path, wanted.layout.array)
-    if rebuild and not rebuild_identical and existing is not None and _holds_these_rows(existing, wanted, fingerprint_of):
+    if rebuild and not rebuild_identical and existing is not None and _holds_these_rows(existing, wanted,
+                                                                                       fingerprint_of):  # fmt: skip
         rebuild = False  # nothing to replace: the same settings, the same dataset; resumed and grown as it is
     if path.exists():
         _check_other_arrays(path, wanted, fingerprint_of, strict=rebuild)
@@ -326,11 +334,64 @@ def swap_in(built: str | Path, path: str | Path, array: str = FEATURES) -> None:
     built, path = Path(built), Path(path)
     _require_lock(path)
     _carry_other_arrays(built, path, array)
+    old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{OLD_SUFFIX}")
+    # Names the replacement until the swap is over: after a crash, recover_swap tells by it whether what sits under
+    # the rebuild's name is the replacement (not swapped yet) or the store it replaced (swapped).
+    write_json_atomic(_swap_marker(path), {"replacement": _store_ids(built)})
     if _exchange(built, path):
-        old = built
+        os.rename(built, old)
     else:
-        old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.old")
-        os.rename(path, old)
+        os.rename(path, old)  # a crash here leaves no store: recover_swap finishes the swap from the rebuild
         os.rename(built, path)
     fsync_path(path.parent)
-    shutil.rmtree(old, ignore_errors=True)
+    _swap_marker(path).unlink()
+    _remove_old(old)
+
+
+def _swap_marker(path: Path) -> Path:
+    return path.with_name(f".{path.name}.swapping.json")
+
+
+def _store_ids(path: Path) -> dict[str, str | None]:
+    _, arrays = read_provenance(path)
+    return {name: p.store_id for name, p in known_arrays(arrays).items()}
+
+
+def _remove_old(old: Path) -> None:
+    try:
+        shutil.rmtree(old)
+    except OSError as err:  # the swap is done; the copy is removed by the next writer's recover_swap
+        log.warning("could not remove the replaced store %s (%s); the next run removes it", old, err.strerror or err)
+
+
+def recover_swap(path: str | Path) -> None:
+    """Finish or undo a swap a crash cut short, under the store's lock, before anything looks at the store.
+
+    The store is there: what is left of the stores it replaced is removed. It is not (the two-rename fallback was cut
+    between its renames): a complete replacement beside it is put in place; failing that, the store it replaced
+    goes back."""
+    path = Path(path)
+    _require_lock(path)
+    marker, rebuilt = _swap_marker(path), rebuild_path(path)
+    if marker.is_file():
+        swapped = path.exists() and _store_ids(path) == json.loads(marker.read_text())["replacement"]
+        if swapped and rebuilt.exists():  # cut between the exchange and the old store's rename
+            os.rename(rebuilt, path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{OLD_SUFFIX}"))
+        marker.unlink()
+    olds = sorted(path.parent.glob(f".{path.name}.*{OLD_SUFFIX}"))
+    if not path.exists():
+        if (rebuilt / "zarr.json").is_file() and all(s.layout_complete() for s in _stores(rebuilt)):
+            os.rename(rebuilt, path)
+            log.warning("finished the swap of %s that a crash cut short: its replacement is in place", path)
+        elif olds:
+            os.rename(olds.pop(), path)
+            log.warning("undid the swap of %s that a crash cut short: the store it was replacing is back", path)
+        fsync_path(path.parent)
+    for old in olds:
+        _remove_old(old)
+
+
+def _stores(path: Path) -> list[FeatureStore]:
+    """Every known array of the store at ``path``."""
+    _, arrays = read_provenance(path)
+    return [open_store(path, array=name) for name in known_arrays(arrays)]

@@ -258,3 +258,24 @@ def test_tasks_in_flight_stay_bounded_whatever_the_dataset_size(sample_dataset, 
         run(sample_dataset, tiny_teacher, tmp_path / f"s{shard_size}.zarr", threads_per_worker=2,
             frames_per_shard=shard_size)  # fmt: skip
         assert state["most"] == 2
+
+
+def test_a_task_result_that_is_not_this_runs_shard_is_never_counted(sample_dataset, tiny_teacher, tmp_path,
+                                                                     monkeypatch):  # fmt: skip
+    """As a task of another run sharing a dask scheduler would: it returns a receipt, but wrote nothing here."""
+    import featcache.runner.task as task
+    from featcache.runner import ExtractFailed
+    from featcache.runner.plan import ShardReceipt
+
+    real = task.run_unit
+
+    def someone_elses(job, unit):
+        if unit.shard == 1:
+            return ShardReceipt(unit.camera, unit.shard, unit.frames, 0.0, "sha256:" + "0" * 64, [])
+        return real(job, unit)
+
+    monkeypatch.setattr(task, "run_unit", someone_elses)
+    with pytest.raises(ExtractFailed, match="reported written .* but the store holds no such record") as failed:
+        run(sample_dataset, tiny_teacher, tmp_path / "s.zarr")
+    summary = failed.value.summary
+    assert summary.shards_failed >= 1 and not summary.published and not open_store(tmp_path / "s.zarr").is_complete

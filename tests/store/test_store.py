@@ -4,6 +4,7 @@ or unwritten row."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import warnings
 
@@ -319,3 +320,63 @@ def test_a_checking_reader_hashes_each_shard_once_however_many_it_keeps_open(wri
     flip(writer.path / LAYOUT.shard_key("cam.top", 1), 40)  # changed in place: another mtime, hashed again
     with pytest.raises(StoreError, match="fails its checksum"):
         store.targets("cam.top", [5])
+
+
+def _replacement(writer):
+    """A complete, published replacement of ``writer``'s store, built where a rebuild is built."""
+    replacement = published(create_store(rebuild_path(writer.path), provenance(layer=0), np.zeros(10, np.int64),
+                                         np.arange(10)))  # fmt: skip
+    return replacement.provenance.store_id
+
+
+def _crash_at_rename(monkeypatch, number: int) -> None:
+    """The ``number``-th ``os.rename`` of the swap dies (a kill), the ones before it done."""
+    import featcache.store.lifecycle as lifecycle
+
+    real, calls = os.rename, []
+
+    def rename(source, destination):
+        calls.append(source)
+        if len(calls) == number:
+            raise KeyboardInterrupt
+        return real(source, destination)
+
+    monkeypatch.setattr(lifecycle.os, "rename", rename)
+
+
+@pytest.mark.parametrize("exchange", [True, False], ids=["exchange", "two renames"])
+def test_a_swap_cut_short_is_finished_by_the_next_writer(writer, monkeypatch, exchange):
+    import featcache.store.lifecycle as lifecycle
+
+    published(writer)
+    new_id = _replacement(writer)
+    if not exchange:
+        monkeypatch.setattr(lifecycle, "_exchange", lambda a, b: False)
+    # exchange: killed before the old store leaves the rebuild's name; two renames: between them, no store at all
+    _crash_at_rename(monkeypatch, 1 if exchange else 2)
+    with StoreLock(writer.path), pytest.raises(KeyboardInterrupt):
+        swap_in(rebuild_path(writer.path), writer.path)
+    monkeypatch.undo()
+    assert writer.path.exists() == exchange
+    with StoreLock(writer.path):
+        lifecycle.recover_swap(writer.path)
+    assert open_store(writer.path).provenance.store_id == new_id and open_store(writer.path).is_complete
+    assert sorted(p.name for p in writer.path.parent.iterdir()) == ["s.zarr", "s.zarr.lock"]  # no old copy, no marker
+
+
+def test_a_swap_cut_short_with_no_whole_replacement_gives_the_old_store_back(writer, monkeypatch):
+    import featcache.store.lifecycle as lifecycle
+
+    published(writer)
+    old_id = writer.provenance.store_id
+    _replacement(writer)
+    monkeypatch.setattr(lifecycle, "_exchange", lambda a, b: False)
+    _crash_at_rename(monkeypatch, 2)
+    with StoreLock(writer.path), pytest.raises(KeyboardInterrupt):
+        swap_in(rebuild_path(writer.path), writer.path)
+    monkeypatch.undo()
+    (rebuild_path(writer.path) / LAYOUT.record_path("cam.top", 0)).unlink()  # the replacement is not whole
+    with StoreLock(writer.path):
+        lifecycle.recover_swap(writer.path)
+    back = open_store(writer.path)
+    assert back.provenance.store_id == old_id and back.targets("cam.top", [3])[0, 0, 0] == 3
