@@ -15,6 +15,7 @@ from typing import Any
 
 from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.errors import StoreError
+from featcache.spec import fingerprint
 from featcache.store.layout import FORMAT_NAME, FORMAT_VERSION, READABLE_VERSIONS, StoreLayout
 
 __all__ = [
@@ -123,12 +124,15 @@ class DatasetState:
 
 @dataclass(frozen=True)
 class Published:
-    """What readers are served."""
+    """What readers are served. ``checks``: per camera, digests of what a reader trusts besides the shards, taken at
+    publication (``metadata_checks``): the array's metadata (but its shape, which growth changes) and the published
+    rows' episode and frame indices. ``None`` in stores published before they were recorded."""
 
     num_frames: int
     num_episodes: int
     fingerprint: str
     published_at: str
+    checks: dict[str, dict[str, str]] | None = None
 
 
 @dataclass(frozen=True)
@@ -170,6 +174,9 @@ class Provenance:
         """Parse a stored provenance, refusing what is not one or what this featcache cannot read."""
         if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
             raise StoreError(f"{where} is a Zarr store but not a featcache store")
+        if "digest" in data and data["digest"] != provenance_digest(data):
+            raise StoreError(f"{where}: its provenance is damaged (zarr.json's entry differs from its digest); "
+                             "rebuild the store (--overwrite, or featcache run --rebuild)")  # fmt: skip
         version = data.get("format_version")
         if version not in READABLE_VERSIONS:
             readable = " and ".join(str(v) for v in READABLE_VERSIONS)
@@ -191,6 +198,7 @@ class Provenance:
             raise StoreError(f"{where}: its provenance is damaged ({type(err).__name__}: {err})") from None
 
     def to_dict(self) -> dict[str, Any]:
+        """The stored form; ``store_attribute`` adds its ``digest``."""
         return {
             "format": FORMAT_NAME,
             "format_version": self.format_version,
@@ -257,14 +265,24 @@ def known_arrays(arrays: dict[str, Provenance | OpaqueArray]) -> dict[str, Prove
     return {name: p for name, p in arrays.items() if isinstance(p, Provenance)}
 
 
+def provenance_digest(entry: dict[str, Any]) -> str:
+    """The digest of a stored provenance entry, but its own ``digest``: one flipped bit anywhere in it is seen."""
+    return fingerprint({k: v for k, v in entry.items() if k != "digest"})
+
+
+def _with_digest(entry: dict[str, Any]) -> dict[str, Any]:
+    return entry | {"digest": provenance_digest(entry)}
+
+
 def store_attribute(arrays: dict[str, Provenance | OpaqueArray]) -> dict[str, Any]:
     """The root ``featcache`` attribute of a store holding ``arrays``: always the current version (opaque arrays'
-    entries as they were)."""
+    entries as they were), each known array's entry with its digest."""
     return {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "arrays": {
-            name: (replace(p, format_version=FORMAT_VERSION) if isinstance(p, Provenance) else p).to_dict()
+            name: _with_digest(replace(p, format_version=FORMAT_VERSION).to_dict()) if isinstance(p, Provenance)
+            else p.to_dict()
             for name, p in sorted(arrays.items())
         },
-    }
+    }  # fmt: skip

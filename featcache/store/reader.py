@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -14,6 +16,7 @@ import zarr
 
 from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.errors import MissingArrayError, MissingRowsError, StoreError
+from featcache.spec import fingerprint
 from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, PROVENANCE_ATTR, StoreLayout
 from featcache.store.provenance import (
     OpaqueArray,
@@ -61,6 +64,26 @@ def read_provenance(path: Path) -> tuple[zarr.Group, dict[str, Provenance | Opaq
     return root, parse_store_attribute(root.attrs.get(PROVENANCE_ATTR), where=str(path))
 
 
+def _metadata_digest(metadata: bytes) -> str:
+    """An array's metadata, but its shape (growth changes only that): dtype, codecs, chunks, fill value, endianness."""
+    return fingerprint({k: v for k, v in json.loads(metadata).items() if k != "shape"})
+
+
+def metadata_checks(store: FeatureStore, camera: str, num_frames: int) -> dict[str, str]:
+    """What a reader of ``camera`` checks at open besides the shards: the array's metadata, and the episode and frame
+    index of the first ``num_frames`` rows (by value: a grown index keeps the digest of its published rows)."""
+    metadata = (store.path / store.layout.array_path(camera) / "zarr.json").read_bytes()
+    return {
+        "metadata": _metadata_digest(metadata),
+        EPISODE_INDEX: _values_digest(store._index(camera, EPISODE_INDEX)[:num_frames]),
+        FRAME_INDEX: _values_digest(store._index(camera, FRAME_INDEX)[:num_frames]),
+    }
+
+
+def _values_digest(values: np.ndarray) -> str:
+    return "sha256:" + hashlib.sha256(np.ascontiguousarray(values, dtype="<i8").tobytes()).hexdigest()
+
+
 class FeatureStore:
     """A read-only view of one array of a store (``features``, the default, or ``latent_actions``). ``targets``
     serves only published rows of shards recorded complete, outside quarantined episodes, from shard files checked
@@ -85,7 +108,6 @@ class FeatureStore:
         self.layout: StoreLayout = self.provenance.layout
         self._arrays: dict[str, zarr.Array] = {}
         self._done: dict[str, set[int]] = {}
-        self._episode_of_row: dict[str, np.ndarray] = {}
         self._open = ShardFiles(_OPEN_SHARDS)
         # (checksum, size) of each shard file hashed, by (camera, shard, inode, size, mtime_ns): a file closed to
         # keep at most _OPEN_SHARDS open is not hashed again when reopened unchanged.
@@ -97,6 +119,36 @@ class FeatureStore:
             camera: {q.episode: q.error for q in self.provenance.quarantine if q.camera == camera}
             for camera in self.cameras
         }
+        self._indices: dict[tuple[str, str], np.ndarray] = {}
+        self._check_metadata()
+
+    def _check_metadata(self) -> None:
+        """Refuse, naming the file, a store whose array metadata or index arrays are not those it was published with
+        (an endianness flipped, an index rewritten): the shards' checksums cannot see those."""
+        published = self.provenance.published
+        if published is None or not published.checks:
+            return
+        for camera in self.cameras:
+            recorded = published.checks.get(camera)
+            if recorded is None:
+                raise StoreError(f"store {self.path}: its publication records no checks for camera {camera}")
+            found = metadata_checks(self, camera, published.num_frames)
+            for name, digest in recorded.items():
+                if found.get(name) != digest:
+                    what = self.layout.array_path(camera) + "/zarr.json" if name == "metadata" else f"{camera}/{name}"
+                    raise StoreError(f"store {self.path}: {what} is not what was published (its digest differs); "
+                                     "rebuild the store (--overwrite, or featcache run --rebuild)")  # fmt: skip
+
+    def _index(self, camera: str, name: str) -> np.ndarray:
+        """A camera's whole episode or frame index, read once."""
+        key = (self._camera(camera), name)
+        if key not in self._indices:
+            try:
+                self._indices[key] = self._array(camera, name)[:]
+            except Exception as err:  # a damaged chunk fails in the codec, in several ways
+                raise StoreError(f"store {self.path}: {camera}/{name} cannot be read ({type(err).__name__}: {err}); "
+                                 "rebuild the store (--overwrite, or featcache run --rebuild)") from None  # fmt: skip
+        return self._indices[key]
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -134,10 +186,10 @@ class FeatureStore:
 
     def episode_index(self, camera: str | None = None, start: int = 0, stop: int | None = None) -> np.ndarray:
         """Each row's episode, for rows ``[start, stop)`` (all by default) of ``camera`` (the first by default)."""
-        return self._array(camera or self.cameras[0], EPISODE_INDEX)[start:stop]
+        return self._index(camera or self.cameras[0], EPISODE_INDEX)[start:stop]
 
     def frame_index(self, camera: str | None = None) -> np.ndarray:
-        return self._array(camera or self.cameras[0], FRAME_INDEX)[:]
+        return self._index(camera or self.cameras[0], FRAME_INDEX)
 
     def _file(self, relative: str) -> Path:
         return self.path / relative
@@ -353,9 +405,7 @@ class FeatureStore:
         left_out = self._left_out[camera]
         if not left_out:
             return
-        if camera not in self._episode_of_row:
-            self._episode_of_row[camera] = self.episode_index(camera)
-        hit = sorted(set(self._episode_of_row[camera][rows].tolist()) & set(left_out))
+        hit = sorted(set(self.episode_index(camera)[rows].tolist()) & set(left_out))
         if hit:
             raise MissingRowsError(
                 f"store {self.path}: camera {camera}: episode {hit[0]} is quarantined ({left_out[hit[0]]})"

@@ -30,7 +30,7 @@ from featcache.store.provenance import (
     merge_quarantine,
     store_attribute,
 )
-from featcache.store.reader import FeatureStore, read_provenance
+from featcache.store.reader import FeatureStore, metadata_checks, read_provenance
 from featcache.store.records import (
     TEMP_SUFFIX,
     ShardRecord,
@@ -333,6 +333,7 @@ class StoreWriter:
         if not self.store.layout_complete():
             raise StoreError(f"store {self.path} is not complete; it cannot be published")
         dataset = self.provenance.dataset
-        published = Published(self.layout.num_frames, dataset.num_episodes, dataset.fingerprint, now())
+        checks = {camera: metadata_checks(self.store, camera, self.layout.num_frames) for camera in self.layout.cameras}
+        published = Published(self.layout.num_frames, dataset.num_episodes, dataset.fingerprint, now(), checks)
         self._set_provenance(replace(self.provenance, published=published))
         return published

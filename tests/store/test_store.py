@@ -233,6 +233,7 @@ def _single_array_attribute(root: zarr.Group, version: int) -> dict:
     """The root attribute as versions 1 and 2 wrote it: the features' provenance itself, its layout's row sizes
     named."""
     features = dict(root.attrs[PROVENANCE_ATTR]["arrays"]["features"]) | {"format_version": version}
+    del features["digest"]  # versions 1 and 2 wrote none
     layout = dict(features["layout"])
     del layout["array"]
     layout["num_patches"], layout["feature_dim"] = layout.pop("row_shape")
@@ -380,3 +381,38 @@ def test_a_swap_cut_short_with_no_whole_replacement_gives_the_old_store_back(wri
         lifecycle.recover_swap(writer.path)
     back = open_store(writer.path)
     assert back.provenance.store_id == old_id and back.targets("cam.top", [3])[0, 0, 0] == 3
+
+
+def test_a_flipped_field_in_the_root_metadata_is_refused(writer):
+    published(writer)
+    metadata = writer.path / "zarr.json"
+    text = metadata.read_text()
+    assert '"frames_per_shard": 4' in text
+    metadata.write_text(text.replace('"frames_per_shard": 4', '"frames_per_shard": 5'))  # rows would shift
+    with pytest.raises(StoreError, match="its provenance is damaged .*differs from its digest"):
+        open_store(writer.path)
+
+
+def test_an_array_metadata_or_index_not_as_published_is_refused_naming_the_file(writer, tmp_path):
+    published(writer)
+    pristine = tmp_path / "pristine.zarr"
+    shutil.copytree(writer.path, pristine)
+    array_metadata = writer.path / "cam.wrist" / "features" / "zarr.json"
+    array_metadata.write_text(array_metadata.read_text().replace('"little"', '"big"'))  # byte-swapped rows
+    with pytest.raises(StoreError, match="cam.wrist/features/zarr.json is not what was published"):
+        open_store(writer.path)
+    shutil.rmtree(writer.path)
+    shutil.copytree(pristine, writer.path)
+    index = zarr.open_array(writer.path / "cam.wrist" / "episode_index", mode="r+")
+    index[3:6] = 7  # rows of another (quarantined, say) episode
+    with pytest.raises(StoreError, match="cam.wrist/episode_index is not what was published"):
+        open_store(writer.path)
+    assert open_store(pristine).targets("cam.wrist", [3])[0, 0, 0] == 3
+
+
+def test_a_damaged_index_chunk_is_one_line_naming_the_array(writer):
+    published(writer)
+    for chunk in (writer.path / "cam.top" / "frame_index").rglob("c/*"):
+        chunk.write_bytes(b"\x00garbage" * 4)
+    with pytest.raises(StoreError, match="cam.top/frame_index cannot be read"):
+        open_store(writer.path)

@@ -106,7 +106,7 @@ def test_a_resume_refuses_codes_rebuilt_by_another_window(train_store, codes_dat
     resumed = pretrain(tiny_config(store, tmp_path / "run", steps=2, resume="latest", **config))
     assert resumed.history[-1]["step"] == 2
     attribute = json.loads((store / "zarr.json").read_text())
-    attribute["attributes"]["featcache"]["arrays"]["latent_actions"]["teacher"]["window"] = 5
+    _rewrite(attribute, "latent_actions", "window", 5)  # as a rebuild with another window would leave it
     (store / "zarr.json").write_text(json.dumps(attribute))
     with pytest.raises(CheckpointError, match=r"latent actions: .* \(teacher.window\)"):
         pretrain(tiny_config(store, tmp_path / "run", steps=3, resume="latest", **config))
@@ -129,8 +129,17 @@ def test_a_resume_refuses_features_rebuilt_by_another_teacher(train_store, tmp_p
     store = Path(shutil.copytree(train_store, tmp_path / "s.zarr"))
     pretrain(tiny_config(store, tmp_path / "run", steps=1))
     attribute = json.loads((store / "zarr.json").read_text())
-    attribute["attributes"]["featcache"]["arrays"]["features"]["teacher"]["layer"] = 0  # another layer's targets
+    _rewrite(attribute, "features", "layer", 0)  # another layer's targets
     (store / "zarr.json").write_text(json.dumps(attribute))
     with pytest.raises(CheckpointError, match=r"features: the store's were made otherwise since the checkpoint "
                        r"\(teacher.layer\)"):
         pretrain(tiny_config(store, tmp_path / "run", steps=2, resume="latest"))
+
+
+def _rewrite(attribute: dict, array: str, field: str, value) -> None:
+    """Change a teacher field of an array's provenance as a rebuild would: its digest made anew."""
+    from featcache.store.provenance import provenance_digest
+
+    entry = attribute["attributes"]["featcache"]["arrays"][array]
+    entry["teacher"][field] = value
+    entry["digest"] = provenance_digest(entry)
