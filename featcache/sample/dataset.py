@@ -156,11 +156,17 @@ def _checked_lengths(lengths: Sequence[int]) -> list[int]:
     return lengths
 
 
+# SVT-AV1, lerobot's default encoder, dies of a floating-point exception (the process, not an error) on frames
+# narrower than about 28 pixels; 32 is the smallest size tried here that encodes.
+MIN_IMAGE_SIDE = 32
+
+
 def _checked_image_size(image_size: Sequence[int]) -> tuple[int, int]:
     sizes = tuple(image_size)
-    if len(sizes) != 2 or min(sizes) < 1:
+    if len(sizes) != 2 or min(sizes) < MIN_IMAGE_SIDE:
         shown = "x".join(str(size) for size in sizes)
-        raise BadInputError(f"--image-size must be HEIGHTxWIDTH with both >= 1, got {shown or 'nothing'}")
+        raise BadInputError(f"--image-size must be HEIGHTxWIDTH with both >= {MIN_IMAGE_SIDE} (the sample's videos "
+                            f"cannot be smaller), got {shown or 'nothing'}")  # fmt: skip
     height, width = sizes
     return height, width
 

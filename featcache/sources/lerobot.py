@@ -41,6 +41,9 @@ def _check_layout(root: Path) -> dict[str, Any]:
     match = _VERSION.match(version)
     if not match:
         raise SourceError(f"{info_path} has no readable codebase_version ({version!r})")
+    if int(match[1]) > 3:
+        raise SourceError(f"{root} is a LeRobot {version} dataset; this featcache reads {SUPPORTED_VERSION} (a newer "
+                          "featcache may read it)")  # fmt: skip
     if (int(match[1]), int(match[2])) < (3, 0):
         raise SourceError(
             f"{root} is a LeRobot {version} dataset; featcache reads {SUPPORTED_VERSION}. Convert it with "

@@ -31,6 +31,7 @@ import torch
 import torch.distributed as dist
 import torch.distributed.checkpoint as dcp
 from torch import nn
+from torch.distributed.checkpoint.api import CheckpointException
 from torch.distributed.checkpoint.state_dict import (
     StateDictOptions,
     get_model_state_dict,
@@ -233,7 +234,10 @@ def load_training_state(path: str | Path, model: nn.Module, optimizer: torch.opt
     try:
         with _single_process_quiet():
             dcp.load(tensors, checkpoint_id=Path(path) / TRAIN_DIR, no_dist=not dist.is_initialized())
-    except Exception as err:  # DCP wraps each rank's failure in its own exception type
+    except CheckpointException as err:  # each rank's failure, in a BaseException that `except Exception` misses
+        failures = "; ".join(f"rank {rank}: {type(e).__name__}: {e}" for rank, (e, _) in sorted(err.failures.items()))
+        raise CheckpointError(f"cannot load the training state of {path}: {' '.join(failures.split())}") from err
+    except Exception as err:
         raise CheckpointError(f"cannot load the training state of {path}: {' '.join(str(err).split())}") from err
     set_state_dict(model, optimizer, model_state_dict=tensors["model"], optim_state_dict=tensors["optimizer"])
 

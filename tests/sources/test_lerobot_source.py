@@ -75,6 +75,15 @@ def test_a_v2_dataset_is_refused_with_the_conversion_command(sample_dataset, tmp
         open_source(SourceSpec(root=str(old)))
 
 
+def test_a_newer_dataset_layout_is_refused_not_read_as_v3(sample_dataset, tmp_path):
+    new = tmp_path / "new"
+    shutil.copytree(sample_dataset / "meta", new / "meta")
+    info = json.loads((new / "meta" / "info.json").read_text())
+    (new / "meta" / "info.json").write_text(json.dumps(info | {"codebase_version": "v4.0"}))
+    with pytest.raises(SourceError, match=r"LeRobot v4\.0 dataset; this featcache reads v3\.0"):
+        open_source(SourceSpec(root=str(new)))
+
+
 def test_presets_name_bridge_and_libero_and_options_override_them():
     presets = dataset_presets()
     assert {"bridge", "libero"} <= set(presets)

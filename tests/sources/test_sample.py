@@ -183,13 +183,14 @@ def test_appending_empty_or_non_positive_lengths_is_refused_before_touching_the_
     assert LeRobotDatasetMetadata(REPO_ID, root=root).total_episodes == len(LENGTHS)
 
 
-@pytest.mark.parametrize(("image_size", "shown"), [((0, 128), "0x128"), ((96, -4), "96x-4"), ((0, 0), "0x0")])
-def test_a_non_positive_image_size_is_refused_naming_the_option(tmp_path, image_size, shown):
+@pytest.mark.parametrize(("image_size", "shown"), [((0, 128), "0x128"), ((96, -4), "96x-4"), ((8, 8), "8x8")])
+def test_an_image_size_the_videos_cannot_take_is_refused_naming_the_option(tmp_path, image_size, shown):
     root = tmp_path / "none"
 
-    with pytest.raises(BadInputError) as caught:
+    with pytest.raises(BadInputError) as caught:  # 8x8 killed the process with SIGFPE in the encoder
         write_sample_dataset(root, lengths=[3], image_size=image_size)
-    assert str(caught.value) == f"--image-size must be HEIGHTxWIDTH with both >= 1, got {shown}"
+    assert str(caught.value) == (f"--image-size must be HEIGHTxWIDTH with both >= 32 (the sample's videos cannot be "
+                                 f"smaller), got {shown}")
     assert not root.exists()
 
 

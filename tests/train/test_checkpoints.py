@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 from glad_train import pretrain
 from glad_train.errors import CheckpointError, ConfigError
@@ -86,3 +87,20 @@ def test_prune_keeps_the_newest_and_clears_interrupted_saves(tmp_path):
     removed = prune_checkpoints(tmp_path, keep=2)
     assert sorted(p.name for p in removed) == [".step_00000004.writing", "step_00000001"]
     assert sorted(p.name for p in folder.iterdir()) == ["step_00000002", "step_00000003"]
+
+
+def test_a_training_state_dcp_cannot_load_is_a_checkpoint_error(one_step, monkeypatch):
+    """DCP reports a rank's failure as a CheckpointException, a BaseException that ``except Exception`` misses."""
+    import torch.distributed.checkpoint as dcp
+    from torch.distributed.checkpoint.api import CheckpointException
+
+    from glad_train.train.checkpoint import load_training_state
+
+    def fails(*args, **kwargs):
+        raise CheckpointException("rank 0 failed", {0: (RuntimeError("size mismatch for student.align"), [])})
+
+    monkeypatch.setattr(dcp, "load", fails)
+    with pytest.raises(CheckpointError, match="cannot load the training state of .*: rank 0: RuntimeError: size "
+                       "mismatch for student.align$"):
+        layer = torch.nn.Linear(1, 1)
+        load_training_state(one_step / "checkpoints" / "step_00000001", layer, torch.optim.AdamW(layer.parameters()))
