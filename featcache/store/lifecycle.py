@@ -179,9 +179,15 @@ def _resumable_rebuild(target: Path, wanted: Provenance, fingerprint_of: Callabl
         if staged is not None and not staged.provenance.identity_differences(wanted):
             _check_dataset(staged, wanted, fingerprint_of, "")
             return staged
-    except StoreError:
+    except StoreMismatchError:  # not a store, or one of another dataset: not this rebuild's
         pass
-    shutil.rmtree(target, ignore_errors=True)
+    # Any other error (the disk failing to read it) goes up: a replacement is never deleted for a read error.
+    try:
+        shutil.rmtree(target)
+    except FileNotFoundError:
+        pass
+    except OSError as err:
+        raise storage_error("remove the stale replacement", target, err) from err
     return None
 
 

@@ -120,6 +120,9 @@ class FeatureStore:
             for camera in self.cameras
         }
         self._indices: dict[tuple[str, str], np.ndarray] = {}
+        if self.published is not None and not 0 <= self.published.num_frames <= self.layout.num_frames:
+            raise StoreError(f"store {self.path}: its provenance is damaged (published {self.published.num_frames} "
+                             f"frames of {self.layout.num_frames})")  # fmt: skip
         self._check_metadata()
 
     def _check_metadata(self) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import threading
 from dataclasses import asdict, dataclass, field
@@ -27,6 +28,8 @@ __all__ = [
 # What a verification record vouches for, weakest first: nothing; the bytes against the shard's record and every row
 # valid; also some rows recomputed with the teacher.
 VERIFY_LEVELS = ("none", "checksums", "recompute")
+log = logging.getLogger("featcache")
+
 CHECKSUM_ALGORITHM = "sha256"
 TEMP_SUFFIX = ".tmp"
 
@@ -114,7 +117,11 @@ def write_json_atomic(path: Path, data: dict) -> None:
 def _read(kind: type, path: Path):
     try:
         return kind(**json.loads(path.read_text()))
-    except (FileNotFoundError, json.JSONDecodeError, TypeError):
+    except FileNotFoundError:
+        return None
+    except (json.JSONDecodeError, TypeError, UnicodeDecodeError):
+        # Unreadable is unrecorded: the shard is never served, and the next run recomputes it. Said, not silent.
+        log.warning("record %s is damaged: its shard counts as not written (the next run recomputes it)", path)
         return None
 
 

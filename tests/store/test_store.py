@@ -416,3 +416,42 @@ def test_a_damaged_index_chunk_is_one_line_naming_the_array(writer):
         chunk.write_bytes(b"\x00garbage" * 4)
     with pytest.raises(StoreError, match="cam.top/frame_index cannot be read"):
         open_store(writer.path)
+
+
+def test_a_damaged_record_is_said_and_its_shard_is_not_served(writer, caplog):
+    import logging
+
+    published(writer)
+    (writer.path / LAYOUT.record_path("cam.top", 1)).write_text('{"camera": "cam.top", "shard": ')
+    with caplog.at_level(logging.WARNING, logger="featcache"):
+        with pytest.raises(MissingRowsError, match="shard 1 of cam.top has no completion record"):
+            open_store(writer.path).targets("cam.top", [5])
+    assert any("is damaged: its shard counts as not written" in r.getMessage() for r in caplog.records)
+
+
+def test_a_rebuild_that_cannot_be_read_is_never_deleted(writer, monkeypatch):
+    import featcache.store.lifecycle as lifecycle
+
+    published(writer)
+    _replacement(writer)
+    def unreadable(path, array):
+        raise StoreError(f"cannot open store {path}: Input/output error")
+
+    monkeypatch.setattr(lifecycle, "open_existing_store", unreadable)
+    with StoreLock(writer.path), pytest.raises(StoreError, match="Input/output error"):
+        lifecycle._resumable_rebuild(rebuild_path(writer.path), provenance(layer=0), lambda n: "f1")
+    assert (rebuild_path(writer.path) / "zarr.json").is_file()
+
+
+def test_a_published_frame_count_beyond_the_array_is_refused(writer):
+    from featcache.store.provenance import provenance_digest
+
+    published(writer)
+    root = zarr.open_group(writer.path, mode="r+")
+    attribute = root.attrs[PROVENANCE_ATTR]
+    entry = attribute["arrays"]["features"]
+    entry["published"]["num_frames"] = 99
+    entry["digest"] = provenance_digest(entry)
+    root.attrs[PROVENANCE_ATTR] = attribute
+    with pytest.raises(StoreError, match=r"its provenance is damaged \(published 99 frames of 10\)"):
+        open_store(writer.path)
