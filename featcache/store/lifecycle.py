@@ -86,7 +86,7 @@ def clean_leftovers(path: str | Path) -> int:
         leftover.unlink(missing_ok=True)
     stagings = list(path.parent.glob(f".{path.name}.*{STAGING_SUFFIX}"))
     for staging in stagings:
-        shutil.rmtree(staging, ignore_errors=True)
+        _remove_old(staging)  # a half-built store: a failure to remove it is said, and retried next time
     if (path / "zarr.json").is_file():
         try:
             _, arrays = read_provenance(path)
@@ -113,7 +113,7 @@ def create_store(
             os.rename(staging, path)
             fsync_path(path.parent)
         except OSError as err:
-            shutil.rmtree(staging, ignore_errors=True)
+            _remove_old(staging)  # the error that matters is the one raised below; this one is logged
             raise storage_error("create store", path, err) from err
         return StoreWriter(path, provenance.layout.array)
 
@@ -364,10 +364,14 @@ def _store_ids(path: Path) -> dict[str, str | None]:
 
 
 def _remove_old(old: Path) -> None:
+    """Remove a folder beside the store that is no store's any more (a replaced store, a half-built one); a failure
+    is logged, not hidden, and the next writer tries again (``clean_leftovers``, ``recover_swap``)."""
     try:
         shutil.rmtree(old)
-    except OSError as err:  # the swap is done; the copy is removed by the next writer's recover_swap
-        log.warning("could not remove the replaced store %s (%s); the next run removes it", old, err.strerror or err)
+    except FileNotFoundError:
+        pass
+    except OSError as err:
+        log.warning("could not remove %s (%s); the next run tries again", old, err.strerror or err)
 
 
 def recover_swap(path: str | Path) -> None:
