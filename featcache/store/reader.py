@@ -311,10 +311,17 @@ class FeatureStore:
         from the very bytes checked against that record."""
         shard_file, record = self.open_shard_file(camera, shard, verify=True)
         try:
-            rows = self.codec(camera).decode(shard, shard_file.read_all())
+            rows = self._decode(camera, shard, shard_file.read_all())
         finally:
             shard_file.close()
         return record, rows[: record.stop - record.start]
+
+    def _decode(self, camera: str, shard: int, data: bytes) -> np.ndarray:
+        try:
+            return self.codec(camera).decode(shard, data)
+        except Exception as err:  # bytes no checksum vouched for (--no-verify-checksums): the codecs fail many ways
+            raise StoreError(f"{self._where(camera, shard)} cannot be decoded ({type(err).__name__}: "
+                             f"{' '.join(str(err).split())}); check it with featcache verify") from None  # fmt: skip
 
     def codec(self, camera: str) -> ShardCodec:
         if camera not in self._codecs:
@@ -345,7 +352,7 @@ class FeatureStore:
     def _decoded_rows(self, camera: str, shard: int) -> np.ndarray:
         key = (camera, shard)
         if key not in self._decoded:
-            self._decoded[key] = self.codec(camera).decode(shard, self._shard(camera, shard).read_all())
+            self._decoded[key] = self._decode(camera, shard, self._shard(camera, shard).read_all())
             while len(self._decoded) > _DECODED_SHARDS:
                 self._decoded.popitem(last=False)
         self._decoded.move_to_end(key)

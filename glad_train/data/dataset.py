@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from featcache.images import to_rgb
 from featcache.store import FeatureStore, open_store
 from glad_train.data.actions import ActionTokens
 from glad_train.data.augment import UniVLAAugment, crop_targets
@@ -63,9 +64,11 @@ def action_bounds(root: str, column: str = "action") -> tuple[tuple[float, ...],
 
 
 def _uint8_hwc(image: torch.Tensor) -> np.ndarray:
-    if image.dtype != torch.uint8:  # lerobot returns PNG-in-parquet frames as float in [0, 1]
+    """A frame as lerobot gives it (``[C, H, W]``, float in [0, 1] for PNG-in-parquet) as ``[H, W, 3]`` uint8 RGB,
+    whatever its channels (gray, RGBA): the same rule featcache extracted it with."""
+    if image.dtype != torch.uint8:
         image = (image.clamp(0, 1) * 255).round().to(torch.uint8)
-    return image.permute(1, 2, 0).numpy()
+    return to_rgb(image.permute(1, 2, 0).numpy())
 
 
 class GladDataset(Dataset):

@@ -212,3 +212,12 @@ def test_a_cuda_device_this_machine_lacks_is_refused_before_any_work(dataset, tm
     one_line_error(result, f"--device {device}: ", code=2)
     assert not out.exists()  # nothing recorded: the corrected run on the CPU is not refused
     assert extract_cli(dataset, out).exit_code == 0
+
+
+def test_out_naming_the_current_folder_is_one_line_and_writes_nothing(dataset, tmp_path, monkeypatch):
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    result = extract_cli(dataset, Path("."))
+    one_line_error(result, f"{here} exists and is not a featcache store", "choose another --out", code=2)
+    assert list(here.iterdir()) == [] and not (tmp_path / ".lock").exists()

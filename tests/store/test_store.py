@@ -455,3 +455,15 @@ def test_a_published_frame_count_beyond_the_array_is_refused(writer):
     root.attrs[PROVENANCE_ATTR] = attribute
     with pytest.raises(StoreError, match=r"its provenance is damaged \(published 99 frames of 10\)"):
         open_store(writer.path)
+
+
+def test_a_damaged_compressed_shard_read_without_checksums_is_one_line(tmp_path):
+    layout = StoreLayout(cameras=("cam.top", "cam.wrist"), num_frames=10, row_shape=(4, 6), frames_per_shard=4,
+                         compressor="zstd")  # fmt: skip
+    writer = published(create_store(tmp_path / "z.zarr", provenance(layout), np.zeros(10, np.int64), np.arange(10)))
+    shard = writer.path / layout.shard_key("cam.top", 1)
+    data = bytearray(shard.read_bytes())
+    data[8:20] = b"\xff" * 12  # the compressed frame's bytes, not its index
+    shard.write_bytes(bytes(data))
+    with pytest.raises(StoreError, match=r"shard 1 of cam.top cannot be decoded \(.*\); check it with featcache verify"):
+        open_store(writer.path, verify_checksums=False).targets("cam.top", [5])
