@@ -43,7 +43,9 @@ class DatasetMetadata:
         try:
             table = pa.concat_tables([pq.read_table(path) for path in paths], promote_options="default")
         except Exception as err:  # pyarrow's errors for corrupt files vary by what is broken
-            raise SourceError(f"cannot read LeRobot dataset {root}: its episode metadata: {err}") from None
+            # pyarrow's messages span lines (thrift's, then its own): one line, as every error here.
+            detail = " ".join(str(err).split())
+            raise SourceError(f"cannot read LeRobot dataset {root}: its episode metadata: {detail}") from None
         kept = [name for name in table.column_names if not name.startswith("stats/")]
         rows = table.select(kept).to_pandas().sort_values("episode_index").to_dict("records")
         return cls(root, info, tuple(rows))

@@ -221,3 +221,14 @@ def test_out_naming_the_current_folder_is_one_line_and_writes_nothing(dataset, t
     result = extract_cli(dataset, Path("."))
     one_line_error(result, f"{here} exists and is not a featcache store", "choose another --out", code=2)
     assert list(here.iterdir()) == [] and not (tmp_path / ".lock").exists()
+
+
+def test_a_corrupt_episodes_parquet_is_one_line(dataset, tmp_path):
+    (episodes,) = (dataset / "meta" / "episodes").glob("*/*.parquet")
+    data = bytearray(episodes.read_bytes())
+    data[4:200] = b"x" * 196  # its first page: pyarrow's message for it spans two lines
+    episodes.write_bytes(bytes(data))
+    result = extract_cli(dataset, tmp_path / "s.zarr")
+    one_line_error(result, f"cannot read LeRobot dataset {dataset}: its episode metadata: ", code=2)
+    assert result.output.strip().splitlines()[-1].startswith("Error:")  # nothing of the message on a line after it
+    assert not (tmp_path / "s.zarr").exists()
