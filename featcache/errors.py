@@ -6,6 +6,7 @@ __all__ = [
     "FeatcacheError",
     "BadInputError",
     "LockHeldError",
+    "DamagedStoreError",
     "DatasetChangedError",
     "TeacherError",
     "NonFiniteTargetsError",
@@ -60,6 +61,11 @@ class StoreMismatchError(StoreError):
     """An existing store was made from other settings than the ones asked for."""
 
     exit_code = 2
+
+
+class DamagedStoreError(StoreMismatchError):
+    """A folder featcache wrote whose provenance or metadata cannot be trusted: readers refuse it; ``--overwrite``
+    (``featcache run --rebuild``) replaces it."""
 
 
 class DatasetChangedError(StoreMismatchError):

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from featcache.errors import BadInputError, FeatcacheError, LockHeldError, StoreMismatchError
+from featcache.errors import BadInputError, DamagedStoreError, FeatcacheError, LockHeldError, StoreMismatchError
 from featcache.jobs.spec import JobSpec
 from featcache.runner import ExtractFailed, extract
 from featcache.runner.run import check_device, make_executor, store_layout, wanted_provenance
@@ -83,7 +83,12 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
         if info.num_frames == 0:
             raise BadInputError(f"dataset {info.root} has no frames")
         recover_swap(spec.store)
-        existing = open_existing_store(spec.store, teacher.array)
+        try:
+            existing = open_existing_store(spec.store, teacher.array)
+        except DamagedStoreError:
+            if not rebuild:
+                raise
+            existing = None  # --rebuild replaces it whole
         if existing is not None and not rebuild:
             wanted = wanted_provenance(info, teacher, store_layout(info, teacher, options))
             differences = existing.provenance.identity_differences(wanted)

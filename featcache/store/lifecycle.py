@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from featcache.arrays import FEATURES
-from featcache.errors import DatasetChangedError, MissingArrayError, StoreError, StoreMismatchError
-from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, lock_path, rebuild_path
+from featcache.errors import DamagedStoreError, DatasetChangedError, MissingArrayError, StoreError, StoreMismatchError
+from featcache.store.layout import EPISODE_INDEX, FORMAT_NAME, FRAME_INDEX, RECORDS, lock_path, rebuild_path
 from featcache.store.lock import StoreLock
 from featcache.store.provenance import Provenance, known_arrays
 from featcache.store.reader import FeatureStore, open_store, read_provenance
@@ -69,7 +69,20 @@ def open_existing_store(path: str | Path, array: str = FEATURES) -> FeatureStore
     except MissingArrayError:
         return None
     except StoreError as err:
+        if _written_by_featcache(path):
+            raise DamagedStoreError(f"store {path} is damaged ({err}); replace it with --overwrite (featcache "
+                                    "extract) or --rebuild (featcache run)") from None  # fmt: skip
         raise _not_a_store(path, err) from None
+
+
+def _written_by_featcache(path: Path) -> bool:
+    """A folder featcache wrote, whatever is damaged in it: its root metadata names the format, or its arrays hold
+    shard records. Anything else is never replaced."""
+    try:
+        named = FORMAT_NAME in (path / "zarr.json").read_text(errors="replace")
+    except OSError:
+        named = False
+    return named or any(path.glob(f"*/*/{RECORDS}"))
 
 
 def _not_a_store(path: Path, err: StoreError) -> StoreMismatchError:
@@ -210,13 +223,18 @@ def prepare_store(
     path = Path(path)
     _require_lock(path)
     recover_swap(path)
-    existing = open_existing_store(path, wanted.layout.array)
+    try:
+        existing, damaged = open_existing_store(path, wanted.layout.array), False
+    except DamagedStoreError:
+        if not rebuild:
+            raise
+        existing, damaged = None, True  # replaced whole: nothing of it is trusted, nothing of it is carried
     if rebuild and not rebuild_identical and existing is not None and _holds_these_rows(existing, wanted,
                                                                                        fingerprint_of):  # fmt: skip
         rebuild = False  # nothing to replace: the same settings, the same dataset; resumed and grown as it is
-    if path.exists():
+    if path.exists() and not damaged:
         _check_other_arrays(path, wanted, fingerprint_of, strict=rebuild)
-    target = rebuild_path(path) if rebuild and existing is not None else path
+    target = rebuild_path(path) if rebuild and (existing is not None or damaged) else path
     if target != path:
         existing = _resumable_rebuild(target, wanted, fingerprint_of)
     elif existing is not None:
@@ -307,7 +325,11 @@ def _link_or_copy(source: str, destination: str) -> None:
 def _carry_other_arrays(built: Path, path: Path, array: str) -> None:
     """Give the replacement of ``array`` every other array of the store at ``path``, as it is now: its files
     hard-linked (its shard files are never written in place, only replaced by rename), its provenance copied."""
-    _, old = read_provenance(path)
+    try:
+        _, old = read_provenance(path)
+    except StoreError as err:  # a damaged store being replaced (--overwrite): none of its arrays is trusted
+        log.warning("store %s is damaged (%s): none of its arrays is carried into its replacement", path, err)
+        return
     _, new = read_provenance(built)
     carried = {name: provenance for name, provenance in old.items() if name != array}
     if not carried:

@@ -300,3 +300,15 @@ def test_spec_values_of_the_wrong_type_are_refused_before_anything_runs(tmp_path
     spec.write_text(body)
     result = invoke("run", str(spec))
     assert result.exit_code == 2 and message in result.output and not (tmp_path / "s").exists()
+
+
+def test_a_damaged_store_is_refused_naming_the_fix_and_replaced_by_rebuild(sample_dir):
+    path = spec_file(sample_dir)
+    spec = load_job_spec(path)
+    assert run_job(spec).status == "updated"
+    metadata = Path(spec.store) / "zarr.json"
+    metadata.write_text(metadata.read_text().replace('"frames_per_shard": 4', '"frames_per_shard": 5'))
+    refused = invoke("run", str(path))
+    assert refused.exit_code == 2 and "is damaged" in refused.output and "--rebuild" in refused.output
+    assert run_job(spec, rebuild=True).status == "updated" and open_store(spec.store).is_complete
+    assert run_job(spec).status == "up-to-date"

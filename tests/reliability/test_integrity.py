@@ -118,3 +118,21 @@ def test_a_grid_finer_than_the_teachers_patches_is_refused(sample_dataset, tmp_p
     ])  # fmt: skip
     assert result.exit_code == 2 and "--grid 40x40 is larger than the teacher's patch grid 30x37" in result.output  # 64x80 frames: a 420x518 crop
     assert not (tmp_path / "s.zarr").exists()
+
+
+def test_a_store_with_damaged_provenance_is_refused_then_replaced_by_overwrite(dataset, tiny_teacher, tmp_path):
+    from featcache.errors import DamagedStoreError
+    from tests.reliability.conftest import run_extract
+
+    out = tmp_path / "s.zarr"
+    run_extract(dataset, tiny_teacher, out)
+    metadata = out / "zarr.json"
+    metadata.write_text(metadata.read_text().replace('"frames_per_shard": 4', '"frames_per_shard": 5'))
+    with pytest.raises(DamagedStoreError, match="is damaged .*replace it with --overwrite"):
+        run_extract(dataset, tiny_teacher, out)
+    result = extract_cli(dataset, out)  # the command line: one line, exit 2
+    assert len([line for line in result.output.splitlines() if line.startswith("Error:")]) == 1
+    assert result.exit_code == 2 and "replace it with --overwrite" in result.output
+    summary = run_extract(dataset, tiny_teacher, out, overwrite=True)
+    assert summary.published and summary.complete and open_store(out).is_complete
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no rebuild or old copy left
