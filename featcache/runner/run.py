@@ -22,6 +22,7 @@ from featcache.sources.base import DatasetInfo, SourceSpec
 from featcache.sources.lerobot import open_source
 from featcache.store import (
     DatasetState,
+    FeatureStore,
     PreparedStore,
     Provenance,
     QuarantineEntry,
@@ -31,7 +32,6 @@ from featcache.store import (
     prepare_store,
     swap_in,
 )
-from featcache.store.records import read_record
 from featcache.store.writer import now
 
 if TYPE_CHECKING:
@@ -193,7 +193,7 @@ def extract(
         )
         log.info("extract: %d shards to compute, %d already done, store %s", len(units), summary.shards_skipped,
                  options.out)  # fmt: skip
-        _execute(executor, job, prepared.writer.layout, units, summary, options.progress, began)
+        _execute(executor, job, prepared.writer.store, units, summary, options.progress, began)
         _finish(prepared, summary, options.publish and not summary.shards_failed)
     summary.seconds = round(time.perf_counter() - began, 3)
     summary.frames_per_second = round(summary.frames / max(summary.seconds, 1e-9), 2)
@@ -204,18 +204,18 @@ def extract(
     return summary
 
 
-def _execute(executor: Executor, job: ExtractJob, layout: StoreLayout, units, summary: ExtractSummary,
+def _execute(executor: Executor, job: ExtractJob, store: FeatureStore, units, summary: ExtractSummary,
              progress: bool | None, began: float):  # fmt: skip
     show_bar = sys.stderr.isatty() if progress is None else progress
     last_log = time.perf_counter()
-    stop_early = lambda: summary.shards_failed > 0
+    stop_early = lambda: summary.shards_failed > 0  # noqa: E731 - fail fast: start nothing new after a failure
     order = {(unit.camera, unit.shard): position for position, unit in enumerate(units)}
     failed: list[tuple[int, str]] = []
     from featcache.runner.task import run_unit  # torch and the teacher: only where tasks run
 
     with tqdm(total=sum(u.frames for u in units), unit="frame", disable=not show_bar, dynamic_ncols=True) as bar:
         for unit, outcome in executor.run(run_unit, job, units, stop_early):
-            if isinstance(outcome, ShardReceipt) and not _recorded(job, layout, unit, outcome):
+            if isinstance(outcome, ShardReceipt) and not _recorded(store, unit, outcome):
                 outcome = StoreError(f"reported written ({outcome.checksum[:19]}…), but the store holds no such record")
             if isinstance(outcome, ShardReceipt):
                 summary.shards_done += 1
@@ -234,10 +234,10 @@ def _execute(executor: Executor, job: ExtractJob, layout: StoreLayout, units, su
     summary.failures = [message for _, message in sorted(failed)]
 
 
-def _recorded(job: ExtractJob, layout: StoreLayout, unit, receipt: ShardReceipt) -> bool:
+def _recorded(store: FeatureStore, unit, receipt: ShardReceipt) -> bool:
     """Whether the shard a task reports written is recorded in this run's store with the bytes it reports: a result
     that is not this run's (a task of another run on a shared scheduler) is never counted."""
-    record = read_record(Path(job.store) / layout.record_path(unit.camera, unit.shard))
+    record = store.record(unit.camera, unit.shard)
     return record is not None and record.checksum == receipt.checksum
 
 

@@ -1,8 +1,7 @@
 """The feature store: a versioned Zarr v3 layout (docs/store-format.md), its writer, its reader and its lifecycle.
 
 Imports neither torch nor dask, and of featcache only the array kinds (``featcache.arrays``), its errors and its
-fingerprints, so
-training code reads stores without the extraction side. Each name is loaded from its submodule on first use:
+fingerprints, so training code reads stores without the extraction side. Each name is loaded from its submodule on first use:
 importing one module of the package (its layout, its records) loads no other.
 """
 

@@ -26,7 +26,7 @@ from featcache.store.layout import EPISODE_INDEX, FORMAT_NAME, FRAME_INDEX, RECO
 from featcache.store.lock import StoreLock
 from featcache.store.provenance import Provenance, known_arrays
 from featcache.store.reader import FeatureStore, open_store, read_provenance
-from featcache.store.records import TEMP_SUFFIX, VERIFY_LEVELS, checksum_file, fsync_path, write_json_atomic
+from featcache.store.records import TEMP_SUFFIX, VERIFY_LEVELS, fsync_path, still_holds, write_json_atomic
 from featcache.store.writer import (
     PARTIAL_SUFFIX,
     StoreWriter,
@@ -286,13 +286,8 @@ def unverified_shards(store: FeatureStore, level: str) -> dict[str, list[int]]:
 
 def _still_verified(store: FeatureStore, camera: str, shard: int, record) -> bool:
     shard_file = store.path / store.layout.shard_key(camera, shard)
-    try:
-        found, verified = shard_file.stat(), (store.path / store.layout.verified_path(camera, shard)).stat()
-    except FileNotFoundError:
-        return False
-    if found.st_size == record.nbytes and found.st_mtime_ns <= verified.st_mtime_ns:
-        return True
-    return checksum_file(shard_file) == (record.checksum, record.nbytes)
+    verified = store.path / store.layout.verified_path(camera, shard)
+    return still_holds(shard_file, ((record.checksum, record.nbytes),), verified)
 
 
 _RENAME_EXCHANGE = 2

@@ -89,7 +89,8 @@ class FeatureStore:
     serves only published rows of shards recorded complete, outside quarantined episodes, from shard files checked
     against their records (unless told not to). Each array is published, grown and quarantined on its own."""
 
-    def __init__(self, path: str | Path, verify_checksums: bool = True, array: str = FEATURES) -> None:
+    def __init__(self, path: str | Path, verify_checksums: bool = True, array: str = FEATURES,
+                 check_metadata: bool = True) -> None:  # fmt: skip
         self.path = Path(path)
         self.verify_checksums = verify_checksums
         self._root, held = read_provenance(self.path)
@@ -123,7 +124,8 @@ class FeatureStore:
         if self.published is not None and not 0 <= self.published.num_frames <= self.layout.num_frames:
             raise StoreError(f"store {self.path}: its provenance is damaged (published {self.published.num_frames} "
                              f"frames of {self.layout.num_frames})")  # fmt: skip
-        self._check_metadata()
+        if check_metadata:
+            self._check_metadata()
 
     def _check_metadata(self) -> None:
         """Refuse, naming the file, a store whose array metadata or index arrays are not those it was published with
@@ -188,8 +190,12 @@ class FeatureStore:
         return self._array(camera, self.layout.array)
 
     def episode_index(self, camera: str | None = None, start: int = 0, stop: int | None = None) -> np.ndarray:
-        """Each row's episode, for rows ``[start, stop)`` (all by default) of ``camera`` (the first by default)."""
-        return self._index(camera or self.cameras[0], EPISODE_INDEX)[start:stop]
+        """Each row's episode, for rows ``[start, stop)`` (all by default) of ``camera`` (the first by default): from
+        the index read at open, or, where it was not (a writer's view), only those rows."""
+        camera = camera or self.cameras[0]
+        if (self._camera(camera), EPISODE_INDEX) not in self._indices and (start, stop) != (0, None):
+            return self._array(camera, EPISODE_INDEX)[start:stop]
+        return self._index(camera, EPISODE_INDEX)[start:stop]
 
     def frame_index(self, camera: str | None = None) -> np.ndarray:
         return self._index(camera or self.cameras[0], FRAME_INDEX)

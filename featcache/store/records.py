@@ -22,6 +22,7 @@ __all__ = [
     "fsync_path",
     "read_record",
     "read_verified",
+    "still_holds",
     "write_json_atomic",
 ]
 
@@ -123,6 +124,20 @@ def _read(kind: type, path: Path):
         # Unreadable is unrecorded: the shard is never served, and the next run recomputes it. Said, not silent.
         log.warning("record %s is damaged: its shard counts as not written (the next run recomputes it)", path)
         return None
+
+
+def still_holds(path: Path, accepted: tuple[tuple[str, int], ...], since: Path) -> bool:
+    """Whether the file at ``path`` holds one of the ``accepted`` (checksum, size) versions, the first its own record's.
+    Trusted without reading while its size is that first one's and it has not changed since ``since`` (a record, a
+    verification record) was written: a shard is renamed into place before any record of it is written, and never
+    written in place. Re-hashed otherwise; False where either file is gone."""
+    try:
+        found, reference = path.stat(), since.stat()
+    except FileNotFoundError:
+        return False
+    if found.st_size == accepted[0][1] and found.st_mtime_ns <= reference.st_mtime_ns:
+        return True
+    return checksum_file(path) in accepted
 
 
 def read_record(path: Path) -> ShardRecord | None:

@@ -37,6 +37,7 @@ from featcache.store.records import (
     VerifiedRecord,
     checksum_file,
     fsync_path,
+    still_holds,
     write_json_atomic,
 )
 
@@ -139,7 +140,7 @@ class StoreWriter:
     def __init__(self, path: str | Path, array: str = FEATURES) -> None:
         self.path = Path(path)
         self.array = array
-        self.store = FeatureStore(self.path, verify_checksums=True, array=array)
+        self.store = self._view()
         # Version 2 differs from 3 only in its root attribute, which the first change rewrites; version 1 kept
         # its records elsewhere.
         if self.store.provenance.format_version < 2:
@@ -148,6 +149,11 @@ class StoreWriter:
                 "featcache writes only the current version; rebuild it (--overwrite, or featcache run --rebuild)"
             )
         self._probe_writable()
+
+    def _view(self) -> FeatureStore:
+        # The lock holder opened the store and checked its metadata and indices (``prepare_store``); a writer, one
+        # per shard task, does not read them all again: it reads the rows it needs.
+        return FeatureStore(self.path, verify_checksums=True, array=self.array, check_metadata=False)
 
     @property
     def layout(self) -> StoreLayout:
@@ -173,7 +179,7 @@ class StoreWriter:
             write_store_attribute(self.path, arrays | {self.array: provenance})
         except OSError as err:
             raise storage_error("update the provenance of", self.path, err) from err
-        self.store = FeatureStore(self.path, verify_checksums=True, array=self.array)
+        self.store = self._view()
 
     def recorded_rows(self, camera: str, shard: int, stop: int) -> np.ndarray:
         """Rows of a recorded shard up to global frame ``stop``, from its file checked against its record: what a
@@ -264,15 +270,7 @@ class StoreWriter:
         for camera in self.layout.cameras:
             for shard, record in sorted(self.store.records(camera).items()):
                 shard_file = self.path / self.layout.shard_key(camera, shard)
-                record_file = self.path / self.layout.record_path(camera, shard)
-                try:
-                    found, recorded = shard_file.stat(), record_file.stat()
-                except FileNotFoundError:
-                    damaged.setdefault(camera, []).append(shard)
-                    continue
-                if found.st_size == record.nbytes and found.st_mtime_ns <= recorded.st_mtime_ns:
-                    continue
-                if checksum_file(shard_file) not in record.versions:
+                if not still_holds(shard_file, record.versions, self.path / self.layout.record_path(camera, shard)):
                     damaged.setdefault(camera, []).append(shard)
         for camera, shards in damaged.items():
             for shard in shards:

@@ -66,22 +66,17 @@ def test_a_folder_that_is_not_a_dataset_is_named(tmp_path):
         open_source(SourceSpec(root=str(tmp_path / "nothing")))
 
 
-def test_a_v2_dataset_is_refused_with_the_conversion_command(sample_dataset, tmp_path):
-    old = tmp_path / "old"
-    shutil.copytree(sample_dataset / "meta", old / "meta")
-    info = json.loads((old / "meta" / "info.json").read_text())
-    (old / "meta" / "info.json").write_text(json.dumps(info | {"codebase_version": "v2.1"}))
-    with pytest.raises(SourceError, match=r"LeRobot v2\.1 dataset; featcache reads v3\.0.*convert_dataset_v21_to_v30"):
-        open_source(SourceSpec(root=str(old)))
-
-
-def test_a_newer_dataset_layout_is_refused_not_read_as_v3(sample_dataset, tmp_path):
-    new = tmp_path / "new"
-    shutil.copytree(sample_dataset / "meta", new / "meta")
-    info = json.loads((new / "meta" / "info.json").read_text())
-    (new / "meta" / "info.json").write_text(json.dumps(info | {"codebase_version": "v4.0"}))
-    with pytest.raises(SourceError, match=r"LeRobot v4\.0 dataset; this featcache reads v3\.0"):
-        open_source(SourceSpec(root=str(new)))
+@pytest.mark.parametrize(("version", "message"), [
+    ("v2.1", r"LeRobot v2\.1 dataset; featcache reads v3\.0.*convert_dataset_v21_to_v30"),
+    ("v4.0", r"LeRobot v4\.0 dataset; this featcache reads v3\.0"),  # newer: refused, not read as v3.0
+])  # fmt: skip
+def test_a_dataset_of_another_layout_version_is_refused_saying_what_to_do(sample_dataset, tmp_path, version, message):
+    other = tmp_path / "other"
+    shutil.copytree(sample_dataset / "meta", other / "meta")
+    info = json.loads((other / "meta" / "info.json").read_text())
+    (other / "meta" / "info.json").write_text(json.dumps(info | {"codebase_version": version}))
+    with pytest.raises(SourceError, match=message):
+        open_source(SourceSpec(root=str(other)))
 
 
 def test_presets_name_bridge_and_libero_and_options_override_them():
