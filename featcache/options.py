@@ -33,6 +33,7 @@ __all__ = [
 ]
 
 ON_ERROR = ("fail", "skip-episode")
+DEFAULT_WORKER_FAILURES = 3
 _LAYOUT_DEFAULTS = {f.name: f.default for f in fields(StoreLayout)}
 
 
@@ -155,7 +156,13 @@ class ExtractOptions(_Options):
     scheduler: str | None = _option(None, "Join an existing dask cluster: tcp://HOST:PORT.", "--scheduler", "cluster")
     device: str = _option("cpu", "cpu, cuda or cuda:N.", "--device", "cluster")
     max_in_flight: int | None = _option(None, "Tasks in flight at once (default: two per task thread).", None, "cluster")
-    worker_failures: int = _option(3, "Times a task may lose its worker before the run gives up on it.", None, "cluster")
+    worker_failures: int | None = _option(
+        None,
+        f"Times a task may lose its worker before the run gives up on it (default {DEFAULT_WORKER_FAILURES}). On an "
+        "existing cluster (scheduler) that is the scheduler's own setting (distributed.scheduler.allowed-failures): "
+        "a value here that differs from it is refused.",
+        None, "cluster",
+    )  # fmt: skip
     on_error: str = _option(
         "fail", "fail: stop at the first bad episode; skip-episode: quarantine it (recorded in the store) and go on.",
         "--on-error", "errors", choices=ON_ERROR,
@@ -178,6 +185,10 @@ class ExtractOptions(_Options):
             (self.threads_per_worker >= 1, f"--threads-per-worker must be >= 1, got {self.threads_per_worker}"),
             (self.frames_per_shard >= 1, f"--frames-per-shard must be >= 1, got {self.frames_per_shard}"),
             (self.workers is None or self.workers >= 0, f"--workers must be >= 0, got {self.workers}"),
+            (self.max_in_flight is None or self.max_in_flight >= 1,
+             f"cluster.max_in_flight must be >= 1, got {self.max_in_flight}"),
+            (self.worker_failures is None or self.worker_failures >= 0,
+             f"cluster.worker_failures must be >= 0, got {self.worker_failures}"),
             (self.device in ("cpu", "cuda") or self.device.startswith("cuda:"),
              f"--device must be cpu, cuda or cuda:N, got {self.device!r}"),
             (self.on_error in ON_ERROR, f"--on-error must be one of {', '.join(ON_ERROR)}, got {self.on_error!r}"),

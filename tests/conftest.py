@@ -45,6 +45,18 @@ def tiny_teacher():
     return resolve_teacher("vggt-tiny", random_init=True, seed=1, grid=(4, 4))
 
 
+@pytest.fixture(scope="session")
+def lam_config_file(tmp_path_factory) -> Path:
+    """The small latent action model's configuration (``tests.helpers.tiny_lam_config``) as a file."""
+    import json
+
+    from tests.helpers import tiny_lam_config
+
+    path = tmp_path_factory.mktemp("lam") / "lam.json"
+    path.write_text(json.dumps(tiny_lam_config().to_dict()))
+    return path
+
+
 @pytest.fixture(autouse=True)
 def _scheduling_unchanged(request):
     """Fail a test that leaves this process in another CPU scheduling policy (real-time policies set by a video

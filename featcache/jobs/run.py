@@ -17,6 +17,7 @@ from featcache.jobs.spec import JobSpec
 from featcache.runner import ExtractFailed, extract
 from featcache.runner.run import check_device, make_executor, store_layout, wanted_provenance
 from featcache.sources import open_source
+from featcache.sources.content import content_check
 from featcache.store import StoreLock, StoreWriter, open_existing_store, recover_swap, swap_in, unverified_shards
 from featcache.teachers.registry import resolve_teacher
 from featcache.verify import verify_store
@@ -103,6 +104,7 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
             and existing.is_complete
             and existing.published.fingerprint == info.fingerprint
             and not any(unverified_shards(existing, spec.verify.level).values())
+            and content_check(info, update_cache=True)(Path(spec.store)) is None
         ):
             result.status = "up-to-date"
             log.info("run: store %s is up to date with its dataset and verified; nothing to do", spec.store)
@@ -116,7 +118,9 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
     return result
 
 
-def _extract(source, teacher, options, info, result: JobResult) -> Path | None:
+def _extract(source, teacher, options, info, result: JobResult) -> tuple[Path, list[str]] | None:
+    """The folder the shards went to, and the arrays written there (the spec's, and any other array of the store
+    that a rebuild recomputed)."""
     try:
         summary = extract(source, teacher, options, dataset_info=info)
     except ExtractFailed as err:
@@ -126,37 +130,43 @@ def _extract(source, teacher, options, info, result: JobResult) -> Path | None:
     result.extract = summary.to_dict()
     for camera, shards in summary.recomputed_damaged.items():  # found by extract's own check of the records
         result.recomputed_damaged[camera] = sorted({*result.recomputed_damaged.get(camera, []), *shards})
-    return Path(summary.written_to)
+    return Path(summary.written_to), [teacher.array, *summary.rebuilt_arrays]
 
 
 def _update(spec: JobSpec, source, teacher, options, info, result: JobResult) -> None:
-    target = _extract(source, teacher, options, info, result)
-    if target is None:
+    extracted = _extract(source, teacher, options, info, result)
+    if extracted is None:
         return
-    report = _verify(spec, target, teacher.array, result)
-    damaged = sum(len(shards) for shards in report.damaged.values()) if report else 0
-    if damaged and damaged == len(report.problems):
+    target, arrays = extracted
+    reports = {array: _verify(spec, target, array) for array in arrays}
+    damaged = {array: report.damaged for array, report in reports.items() if report and report.damaged}
+    if damaged and all(sum(map(len, report.damaged.values())) == len(report.problems) for report in
+                       (reports[array] for array in damaged)):  # fmt: skip
         # Shards whose bytes no longer match their records: forget them, compute them again, verify again.
-        writer = StoreWriter(target, teacher.array)
-        for camera, shards in report.damaged.items():
-            for shard in shards:
-                writer.invalidate(camera, shard)
-        for camera, shards in report.damaged.items():
-            result.recomputed_damaged[camera] = sorted({*result.recomputed_damaged.get(camera, []), *shards})
-        log.warning("run: recomputing shards whose bytes fail their checksums: %s", report.damaged)
+        for array, shards_of in damaged.items():
+            writer = StoreWriter(target, array)
+            for camera, shards in shards_of.items():
+                for shard in shards:
+                    writer.invalidate(camera, shard)
+                result.recomputed_damaged[camera] = sorted({*result.recomputed_damaged.get(camera, []), *shards})
+        log.warning("run: recomputing shards whose bytes fail their checksums: %s", damaged)
         if _extract(source, teacher, replace(options, overwrite=target != Path(spec.store)), info, result) is None:
             return
-        report = _verify(spec, target, teacher.array, result)
-    if report is not None and not report.ok:
-        result.problems = list(report.problems)
+        reports = {array: _verify(spec, target, array) for array in arrays}
+    first = reports[arrays[0]]  # the spec's array's; the others' problems are reported with it
+    result.verify = first.to_dict() if first is not None else None
+    problems = [problem for report in reports.values() if report is not None for problem in report.problems]
+    if problems:
+        result.problems = problems
         return
-    result.published = asdict(StoreWriter(target, teacher.array).publish())
+    published = [StoreWriter(target, array).publish() for array in arrays]
+    result.published = asdict(published[0])
     if target != Path(spec.store):
-        swap_in(target, spec.store, teacher.array)
+        swap_in(target, spec.store)
     log.info("run: published %s: %d frames", Path(spec.store), result.published["num_frames"])
 
 
-def _verify(spec: JobSpec, target: Path, array: str, result: JobResult):
+def _verify(spec: JobSpec, target: Path, array: str):
     """Verify every shard of ``target``'s ``array`` without a verification record at the spec's level; record
     those that pass."""
     level = spec.verify.level
@@ -167,7 +177,6 @@ def _verify(spec: JobSpec, target: Path, array: str, result: JobResult):
     # On the cluster the extraction used (or in this process's threads), shard by shard, like the extraction.
     report = verify_store(target, recompute=spec.verify.recompute_frames, device=spec.extract.device, shards=todo,
                           array=array, executor=make_executor(spec.extract))  # fmt: skip
-    result.verify = report.to_dict()
     if report.ok:
         writer = StoreWriter(target, array)
         for record in report.passed:

@@ -13,12 +13,15 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from typing import Any, Protocol
 
+from featcache.errors import BadInputError
+from featcache.options import DEFAULT_WORKER_FAILURES
 from featcache.runner.plan import ShardUnit
 
 __all__ = ["Executor", "InProcess", "DaskExecutor", "Outcome", "Task"]
 
 Task = Callable[[Any, ShardUnit], Any]
 Outcome = tuple[ShardUnit, Any]  # the task's result, or the Exception it raised
+log = logging.getLogger("featcache")
 
 
 class Executor(Protocol):
@@ -74,15 +77,31 @@ class DaskExecutor:
         """Local worker processes share the cores; a remote cluster's workers keep their own settings."""
         return None if self.scheduler else max(1, (os.cpu_count() or 1) // self.workers)
 
+    def _check_failures_allowed(self, client: Any) -> None:
+        """A joined cluster's scheduler decides how often a task may lose its worker; refuse asking for another
+        number rather than pretend it holds."""
+        allowed = client.run_on_scheduler(_allowed_failures)
+        if self.worker_failures is not None and self.worker_failures != allowed:
+            client.close()
+            raise BadInputError(
+                f"cluster.worker_failures = {self.worker_failures}, but the scheduler at {self.scheduler} allows "
+                f"{allowed} (its distributed.scheduler.allowed-failures, set where the scheduler runs); leave "
+                "worker_failures unset, or set it to the scheduler's value"
+            )
+        log.info("cluster: the scheduler at %s lets a task lose its worker %d times", self.scheduler, allowed)
+
     def run(self, task: Task, job: Any, units: list[ShardUnit], stop_early: Callable[[], bool]) -> Iterator[Outcome]:
         import dask
         from distributed import Client, LocalCluster, as_completed
 
         # Importing distributed configures its loggers at INFO; its start-up chatter is not the user's business.
         logging.getLogger("distributed").setLevel(logging.WARNING)
-        with dask.config.set({"distributed.scheduler.allowed-failures": self.worker_failures}):
+        failures = DEFAULT_WORKER_FAILURES if self.worker_failures is None else self.worker_failures
+        # Read by the scheduler when it starts: it holds for a cluster started here, not for one joined.
+        with dask.config.set({"distributed.scheduler.allowed-failures": failures}):
             if self.scheduler:
                 cluster, client = None, Client(self.scheduler, timeout="30s")
+                self._check_failures_allowed(client)
                 slots = max(sum(client.nthreads().values()), 1)
             else:
                 cluster = LocalCluster(
@@ -121,3 +140,7 @@ class DaskExecutor:
             client.close()
             if cluster is not None:
                 cluster.close()
+
+
+def _allowed_failures(dask_scheduler: Any) -> int:
+    return dask_scheduler.allowed_failures

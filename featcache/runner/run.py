@@ -19,6 +19,7 @@ from featcache.options import ExtractOptions
 from featcache.runner.executors import DaskExecutor, Executor, InProcess
 from featcache.runner.plan import ExtractJob, ShardReceipt, plan_units
 from featcache.sources.base import DatasetInfo, SourceSpec
+from featcache.sources.content import content_check
 from featcache.sources.lerobot import open_source
 from featcache.store import (
     DatasetState,
@@ -33,6 +34,7 @@ from featcache.store import (
     swap_in,
 )
 from featcache.store.writer import now
+from featcache.teachers.registry import spec_from_provenance
 
 if TYPE_CHECKING:
     from featcache.teachers.base import TeacherRecipe
@@ -70,6 +72,8 @@ class ExtractSummary:
     written_to: str = ""  # the store, or the replacement being built beside it (--overwrite, not yet swapped in)
     # Recorded shards whose bytes no longer matched their records: forgotten, and recomputed by this run.
     recomputed_damaged: dict[str, list[int]] = field(default_factory=dict)
+    # The store's other arrays, rebuilt by this run since the dataset they were made from changed.
+    rebuilt_arrays: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -145,16 +149,17 @@ def extract(
     source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions, dataset_info: DatasetInfo | None = None
 ) -> ExtractSummary:
     """Compute every shard of ``teacher``'s array (VGGT's ``features``, or the LAM's ``latent_actions``) not yet in
-    the store at ``options.out``; a rerun skips finished shards, and the store's other array is left as it is. Holds
-    the store's lock throughout (``LockHeldError`` where another process writes it). ``dataset_info``: the source's metadata,
-    where the caller has already opened ``source`` (pinned to its commit)."""
+    the store at ``options.out``; a rerun skips finished shards, and the store's other arrays are left as they are.
+    A rebuild (``options.overwrite``) of a store whose dataset changed rebuilds its other arrays too, each with the
+    teacher its provenance names. Holds the store's lock throughout (``LockHeldError`` where another process writes
+    it). ``dataset_info``: the source's metadata, where the caller has already opened ``source`` (pinned to its
+    commit)."""
     began = time.perf_counter()
     # One store whatever path names it: a symlink is followed here, once, so the lock, the rebuild beside the store
     # and the swap are all the real store's (a swap through the link would replace the link, not the store).
     options = replace(options, out=str(Path(options.out).resolve()))
     check_device(options)
     executor = make_executor(options)
-    teacher = teacher.for_device(options.device)
     if dataset_info is None:
         dataset = open_source(source)
         dataset.fetch()
@@ -162,38 +167,18 @@ def extract(
     info = dataset_info
     if info.num_frames == 0:
         raise BadInputError(f"dataset {info.root} has no frames")
-    teacher.check_frames(info.frame_shapes)
-    layout = store_layout(info, teacher, options)
-    summary = ExtractSummary(store=str(options.out), frames_total=layout.num_frames * len(layout.cameras))
+    summary = ExtractSummary(store=str(options.out))
     with StoreLock(options.out):
-        prepared = prepare_store(
-            options.out, wanted_provenance(info, teacher, layout), info.frame_indices(), info.fingerprint_of,
-            rebuild=options.overwrite, rebuild_identical=options.rebuild_identical,
-        )  # fmt: skip
-        summary.grew_from_frames, summary.written_to = prepared.grew_from_frames, str(prepared.path)
-        summary.recomputed_damaged = prepared.writer.forget_damaged()
-        if summary.recomputed_damaged:
-            log.warning("extract: recomputing shards whose bytes no longer match their records: %s",
-                        summary.recomputed_damaged)
-        written = {
-            camera: {shard: (r.start, r.stop) for shard, r in prepared.writer.store.records(camera).items()}
-            for camera in layout.cameras
-        }
-        units = plan_units(layout, written)
-        summary.shards_skipped = layout.num_shards * len(layout.cameras) - len(units)
-        job = ExtractJob(
-            source=source,
-            dataset_fingerprint=info.fingerprint,
-            teacher=teacher,
-            store=str(prepared.path.resolve()),
-            batch_size=options.batch_size,
-            device=options.device,
-            torch_threads=executor.torch_threads() if isinstance(executor, DaskExecutor) else None,
-            on_error=options.on_error,
-        )
-        log.info("extract: %d shards to compute, %d already done, store %s", len(units), summary.shards_skipped,
-                 options.out)  # fmt: skip
-        _execute(executor, job, prepared.writer.store, units, summary, options.progress, began)
+        prepared = [_extract_array(executor, source, teacher, options, info, summary, began)]
+        for name, provenance in prepared[0].stale.items():
+            if summary.shards_failed:
+                break
+            log.warning("extract: the dataset of store %s changed: rebuilding its %s array too", options.out, name)
+            other = spec_from_provenance(provenance.teacher.to_dict())
+            layout = provenance.layout
+            other_options = replace(options, frames_per_shard=layout.frames_per_shard, compressor=layout.compressor)
+            prepared.append(_extract_array(executor, source, other, other_options, info, summary, began))
+            summary.rebuilt_arrays.append(name)
         _finish(prepared, summary, options.publish and not summary.shards_failed)
     summary.seconds = round(time.perf_counter() - began, 3)
     summary.frames_per_second = round(summary.frames / max(summary.seconds, 1e-9), 2)
@@ -202,6 +187,48 @@ def extract(
     if summary.shards_failed:
         raise ExtractFailed(summary)
     return summary
+
+
+def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions,
+                   info: DatasetInfo, summary: ExtractSummary, began: float) -> PreparedStore:  # fmt: skip
+    """Prepare ``teacher``'s array of the store and compute its shards left, adding to ``summary``."""
+    teacher = teacher.for_device(options.device)
+    teacher.check_frames(info.frame_shapes)
+    layout = store_layout(info, teacher, options)
+    summary.frames_total += layout.num_frames * len(layout.cameras)
+    prepared = prepare_store(
+        options.out, wanted_provenance(info, teacher, layout), info.frame_indices(), info.fingerprint_of,
+        rebuild=options.overwrite, rebuild_identical=options.rebuild_identical,
+        content_changed=content_check(info, update_cache=True),
+    )  # fmt: skip
+    if summary.grew_from_frames is None:
+        summary.grew_from_frames = prepared.grew_from_frames
+    summary.written_to = str(prepared.path)
+    damaged = prepared.writer.forget_damaged()
+    if damaged:
+        log.warning("extract: recomputing shards whose bytes no longer match their records: %s", damaged)
+    for camera, shards in damaged.items():
+        summary.recomputed_damaged[camera] = sorted({*summary.recomputed_damaged.get(camera, []), *shards})
+    written = {
+        camera: {shard: (r.start, r.stop) for shard, r in prepared.writer.store.records(camera).items()}
+        for camera in layout.cameras
+    }
+    units = plan_units(layout, written)
+    summary.shards_skipped += layout.num_shards * len(layout.cameras) - len(units)
+    job = ExtractJob(
+        source=source,
+        dataset_fingerprint=info.fingerprint,
+        teacher=teacher,
+        store=str(prepared.path.resolve()),
+        batch_size=options.batch_size,
+        device=options.device,
+        torch_threads=executor.torch_threads() if isinstance(executor, DaskExecutor) else None,
+        on_error=options.on_error,
+    )
+    log.info("extract: %s: %d shards to compute, %d already done, store %s", teacher.array, len(units),
+             layout.num_shards * len(layout.cameras) - len(units), options.out)  # fmt: skip
+    _execute(executor, job, prepared.writer.store, units, summary, options.progress, began)
+    return prepared
 
 
 def _execute(executor: Executor, job: ExtractJob, store: FeatureStore, units, summary: ExtractSummary,
@@ -241,25 +268,30 @@ def _recorded(store: FeatureStore, unit, receipt: ShardReceipt) -> bool:
     return record is not None and record.checksum == receipt.checksum
 
 
-def _finish(prepared: PreparedStore, summary: ExtractSummary, publish: bool) -> None:
-    """Merge every quarantined episode the shard records name into the store's list (never dropping one); publish a
-    complete store, and swap a complete replacement into place."""
-    writer = prepared.writer
-    recorded = [
-        QuarantineEntry(camera, int(q["episode"]), q["error"])
-        for camera in writer.layout.cameras
-        for record in writer.store.complete_records(camera).values()
-        for q in record.quarantined
-    ]
-    summary.quarantined = [asdict(q) for q in writer.add_quarantine(recorded)]
-    # Told before a swap: the writer's view is of the replacement's folder, which the swap moves away.
-    summary.complete = writer.store.layout_complete()
+def _finish(prepared: list[PreparedStore], summary: ExtractSummary, publish: bool) -> None:
+    """Merge every quarantined episode the shard records name into each array's list (never dropping one); publish
+    the arrays once all are complete, and swap a complete replacement into place."""
+    for position, array in enumerate(prepared):
+        writer = array.writer
+        recorded = [
+            QuarantineEntry(camera, int(q["episode"]), q["error"])
+            for camera in writer.layout.cameras
+            for record in writer.store.complete_records(camera).values()
+            for q in record.quarantined
+        ]
+        merged = writer.add_quarantine(recorded)
+        if position == 0:  # the array asked for; the others' are in their provenance
+            summary.quarantined = [asdict(q) for q in merged]
+    # Told before a swap: the writers' view is of the replacement's folder, which the swap moves away.
+    summary.complete = all(array.writer.store.layout_complete() for array in prepared)
     if publish and summary.complete:
-        writer.publish()
+        for array in prepared:
+            array.writer.publish()
         summary.published = True
-        if prepared.replacing:
-            swap_in(prepared.path, prepared.final, writer.array)
-            summary.written_to = str(prepared.final)
+        main = prepared[0]
+        if main.replacing:
+            swap_in(main.path, main.final)
+            summary.written_to = str(main.final)
 
 
 def _write_summary(path: Path, summary: ExtractSummary) -> None:

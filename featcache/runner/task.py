@@ -15,6 +15,7 @@ import torch
 from featcache.errors import SourceError
 from featcache.runner.plan import ExtractJob, ShardReceipt, ShardUnit
 from featcache.sources.base import SourceSpec, segments
+from featcache.sources.content import unit_entry
 from featcache.sources.lerobot import LeRobotSource, open_source
 from featcache.store.writer import StoreWriter
 from featcache.teachers.base import TeacherRecipe
@@ -67,15 +68,24 @@ def _device(requested: str) -> str:
 
 
 def _decode_segments(
-    job: ExtractJob, source: LeRobotSource, unit: ShardUnit
+    job: ExtractJob, source: LeRobotSource, unit: ShardUnit, sources: dict[str, list]
 ) -> tuple[list[tuple[int, int, Any]], list[dict[str, Any]]]:
     """The teacher's inputs for each episode run in the shard's new rows, as ``(offset in shard, rows, inputs)``;
-    with ``skip-episode``, the episodes that cannot be decoded instead, with their errors."""
+    with ``skip-episode``, the episodes that cannot be decoded instead, with their errors. Each file decoded from is
+    hashed into ``sources`` first."""
     decoded, quarantined = [], []
     for segment in segments(source.info.episodes, unit.first_new, unit.stop):
         begin, end = segment.episode.start + segment.first, segment.episode.start + segment.stop
+        content = source.info.episode_files[segment.episode.index][unit.camera]
         try:
+            try:
+                sources[content] = unit_entry(source.root, content)
+                unhashable = None
+            except (OSError, SourceError) as err:
+                unhashable = err  # decoding says what is wrong with the file, where it can
             inputs = job.teacher.decode(source, unit.camera, begin, end)
+            if unhashable is not None:
+                raise SourceError(f"cannot hash {content} (episode {segment.episode.index}): {unhashable}")
         except SourceError as err:
             if job.on_error != "skip-episode":
                 raise
@@ -85,9 +95,12 @@ def _decode_segments(
     return decoded, quarantined
 
 
-def compute_shard(job: ExtractJob, unit: ShardUnit, writer: StoreWriter) -> tuple[np.ndarray, list[dict[str, Any]]]:
+def compute_shard(
+    job: ExtractJob, unit: ShardUnit, writer: StoreWriter
+) -> tuple[np.ndarray, list[dict[str, Any]], dict[str, list]]:
     """The shard's rows ``[frames, *row_shape]`` (rows kept from before the store grew copied from the verified
-    shard, rows of quarantined episodes the fill value), and the quarantined episodes (kept ones included)."""
+    shard, rows of quarantined episodes the fill value), the quarantined episodes (kept ones included), and the
+    dataset files the rows were decoded from (``ShardRecord.sources``)."""
     if job.torch_threads and torch.get_num_threads() != job.torch_threads:
         torch.set_num_threads(job.torch_threads)
     source = _source(job.source, job.dataset_fingerprint)
@@ -95,10 +108,13 @@ def compute_shard(job: ExtractJob, unit: ShardUnit, writer: StoreWriter) -> tupl
     layout = writer.layout
     rows = np.full((unit.stop - unit.start, *layout.row_shape), layout.kind.fill_value, dtype=layout.dtype)
     quarantined: list[dict[str, Any]] = []
+    sources: dict[str, list] = {}
     if unit.kept:
         rows[: unit.kept] = writer.recorded_rows(unit.camera, unit.shard, unit.first_new)
-        quarantined += writer.store.record(unit.camera, unit.shard).quarantined
-    decoded, newly_quarantined = _decode_segments(job, source, unit)
+        kept = writer.store.record(unit.camera, unit.shard)
+        quarantined += kept.quarantined
+        sources |= kept.sources
+    decoded, newly_quarantined = _decode_segments(job, source, unit, sources)
     quarantined += newly_quarantined
     if decoded:
         frames = np.concatenate([np.arange(count) + unit.start + offset for offset, count, _ in decoded])
@@ -108,12 +124,12 @@ def compute_shard(job: ExtractJob, unit: ShardUnit, writer: StoreWriter) -> tupl
         for offset, count, _ in decoded:
             rows[offset : offset + count] = computed[position : position + count]
             position += count
-    return rows, quarantined
+    return rows, quarantined, sources
 
 
 def run_unit(job: ExtractJob, unit: ShardUnit) -> ShardReceipt:
     began = time.perf_counter()
     writer = StoreWriter(job.store, job.teacher.array)
-    rows, quarantined = compute_shard(job, unit, writer)
-    record = writer.write_shard(unit.camera, unit.shard, rows, quarantined)
+    rows, quarantined, sources = compute_shard(job, unit, writer)
+    record = writer.write_shard(unit.camera, unit.shard, rows, quarantined, sources)
     return ShardReceipt(unit.camera, unit.shard, unit.frames, time.perf_counter() - began, record.checksum, quarantined)

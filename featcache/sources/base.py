@@ -38,6 +38,8 @@ class DatasetInfo:
     header_fingerprint: str  # fps, codebase version, camera features
     episode_fingerprints: tuple[str, ...] = field(repr=False, default=())
     frame_shapes: dict[str, tuple[int, int]] = field(default_factory=dict, compare=False)  # camera → (height, width)
+    # Per episode, camera → what its frames are decoded from (``featcache.sources.content``): what content checks name.
+    episode_files: tuple[dict[str, str], ...] = field(repr=False, compare=False, default=())
 
     @property
     def fingerprint(self) -> str:
@@ -112,6 +114,7 @@ def segments(episodes: tuple[Episode, ...], start: int, stop: int) -> list[Segme
     while start < stop:
         episode = episodes[position]
         end = min(stop, episode.stop)
-        out.append(Segment(episode, start - episode.start, end - episode.start))
+        if end > start:  # an episode without frames has no run
+            out.append(Segment(episode, start - episode.start, end - episode.start))
         start, position = end, position + 1
     return out

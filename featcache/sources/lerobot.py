@@ -16,6 +16,7 @@ import pyarrow.parquet as pq
 
 from featcache.errors import SourceError
 from featcache.sources.base import DatasetInfo, Episode, SourceSpec
+from featcache.sources.content import column_unit
 from featcache.sources.decode import decode_png, decode_video_run
 from featcache.sources.metadata import DatasetMetadata
 from featcache.spec import fingerprint
@@ -208,6 +209,9 @@ class LeRobotSource:
             camera_storage={c: "video" if c in meta.video_keys else "image" for c in cameras},
             frame_shapes={c: _height_width(meta.features[c]) for c in cameras},
             episodes=tuple(episodes),
+            episode_files=tuple(
+                {camera: self._unit_of(camera, episode.index) for camera in meta.camera_keys} for episode in episodes
+            ),
             header_fingerprint=fingerprint(header),
             episode_fingerprints=tuple(fingerprints),
         )
@@ -232,6 +236,18 @@ class LeRobotSource:
         except Exception as err:  # the hub's errors are many; the user needs one line
             raise _failure(err, self.info.repo_id, self.spec.revision) from err
 
+    def _file_of(self, camera: str, episode: int) -> Path:
+        """The file (relative to the root) holding ``camera``'s frames of ``episode``."""
+        if camera in self.meta.video_keys:
+            return self.meta.video_file(episode, camera)
+        return self.meta.data_file(episode)
+
+    def _unit_of(self, camera: str, episode: int) -> str:
+        """What ``camera``'s frames of ``episode`` are decoded from (``featcache.sources.content``): its video file,
+        or the camera's column of its data file."""
+        relative = str(self._file_of(camera, episode))
+        return relative if camera in self.meta.video_keys else column_unit(relative, camera)
+
     def frame_shape(self, camera: str) -> tuple[int, int]:
         return _height_width(self.meta.features[camera])
 
@@ -241,7 +257,7 @@ class LeRobotSource:
             raise SourceError(f"episode {episode.index} has {episode.length} frames; asked for [{first}, {stop})")
         what = f"episode {episode.index}, camera {camera}"
         if self.info.camera_storage[camera] == "video":
-            path = self.root / self.meta.video_file(episode.index, camera)
+            path = self.root / self._file_of(camera, episode.index)
             row = self.meta.episodes[episode.index]
             start_time = float(row[f"videos/{camera}/from_timestamp"]) + first / self.info.fps
             frames = decode_video_run(path, start_time, self.info.fps, stop - first, what, first, episode.length)
@@ -256,7 +272,7 @@ class LeRobotSource:
         return frames
 
     def _image_frames(self, camera: str, episode: Episode, first: int, stop: int, what: str) -> np.ndarray:
-        path = self.root / self.meta.data_file(episode.index)
+        path = self.root / self._file_of(camera, episode.index)
         try:
             table = pq.read_table(
                 path,

@@ -17,6 +17,7 @@ _EXPORTS = {
     "create_store": "lifecycle",
     "open_existing_store": "lifecycle",
     "prepare_store": "lifecycle",
+    "recorded_sources": "lifecycle",
     "recover_swap": "lifecycle",
     "swap_in": "lifecycle",
     "unverified_shards": "lifecycle",

@@ -14,8 +14,8 @@ import logging
 import os
 import shutil
 import uuid
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Collection
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,7 @@ from featcache.arrays import FEATURES
 from featcache.errors import DamagedStoreError, DatasetChangedError, MissingArrayError, StoreError, StoreMismatchError
 from featcache.store.layout import EPISODE_INDEX, FORMAT_NAME, FRAME_INDEX, RECORDS, lock_path, rebuild_path
 from featcache.store.lock import StoreLock
-from featcache.store.provenance import Provenance, known_arrays
+from featcache.store.provenance import DatasetState, Provenance, known_arrays
 from featcache.store.reader import FeatureStore, open_store, read_provenance
 from featcache.store.records import TEMP_SUFFIX, VERIFY_LEVELS, fsync_path, still_holds, write_json_atomic
 from featcache.store.writer import (
@@ -42,6 +42,7 @@ __all__ = [
     "create_store",
     "open_existing_store",
     "prepare_store",
+    "recorded_sources",
     "recover_swap",
     "swap_in",
     "unverified_shards",
@@ -137,6 +138,9 @@ class PreparedStore:
     path: Path  # where shards go: the store itself, or the replacement built beside it
     final: Path  # the store readers open
     grew_from_frames: int | None = None
+    # The store's other arrays, made from the dataset before it changed: rebuilt into the same replacement, or not
+    # carried into it.
+    stale: dict[str, Provenance] = field(default_factory=dict)
 
     @property
     def replacing(self) -> bool:
@@ -153,25 +157,45 @@ def _check_dataset(store: FeatureStore, wanted: Provenance, fingerprint_of: Call
         )
 
 
-def _check_other_arrays(path: Path, wanted: Provenance, fingerprint_of: Callable[[int], str], strict: bool) -> None:
-    """A store's arrays are of one dataset: refuse a dataset that is not the same as, or grown from, the one each
-    other array was made from. Not ``strict``: an earlier state of it, still in that array's history, will do."""
-    name = wanted.layout.array
+def _of_another_dataset(path: Path, wanted: Provenance, fingerprint_of: Callable[[int], str],
+                        strict: bool) -> dict[str, Provenance]:  # fmt: skip
+    """The store's other arrays made from a dataset that is not the same as, or grown from, ``wanted``'s. Not
+    ``strict``: an earlier state of it, still in that array's history, will do."""
     _, arrays = read_provenance(path)
+    others = {}
     for other, provenance in known_arrays(arrays).items():
         recorded = provenance.dataset
-        if other == name:
+        if other == wanted.layout.array:
             continue
         if wanted.dataset.num_episodes >= recorded.num_episodes:
             same = fingerprint_of(recorded.num_episodes) == recorded.fingerprint
         else:
             same = not strict and wanted.dataset.version in recorded.history
         if not same:
-            raise DatasetChangedError(
-                f"dataset {wanted.dataset.root} ({wanted.dataset.num_episodes} episodes) is not the one the {other} "
-                f"array of store {path} was made from ({recorded.num_episodes} episodes, fingerprint "
-                f"{recorded.fingerprint[:19]}…): a store's arrays are of one dataset; choose another --out"
-            )
+            others[other] = provenance
+    return others
+
+
+def _same_dataset(recorded: DatasetState, wanted: DatasetState) -> bool:
+    """Whether ``wanted`` is where ``recorded``'s dataset is now (its content may have changed since)."""
+    return recorded.root == wanted.root or (recorded.repo_id == wanted.repo_id and not wanted.repo_id.startswith("local/"))
+
+
+def _check_other_arrays(path: Path, wanted: Provenance, fingerprint_of: Callable[[int], str], strict: bool,
+                        skip: set[str]) -> None:  # fmt: skip
+    """A store's arrays are of one dataset: refuse a dataset that is not the one each other array (but those in
+    ``skip``) was made from."""
+    for other, provenance in _of_another_dataset(path, wanted, fingerprint_of, strict).items():
+        if other in skip:
+            continue
+        recorded = provenance.dataset
+        raise DatasetChangedError(
+            f"dataset {wanted.dataset.root} ({wanted.dataset.num_episodes} episodes) is not the one the {other} "
+            f"array of store {path} was made from ({recorded.num_episodes} episodes, fingerprint "
+            f"{recorded.fingerprint[:19]}…): a store's arrays are of one dataset; rebuild them with --rebuild "
+            "(featcache run) or --overwrite (featcache extract), which recompute every array of the store, or "
+            "choose another --out"
+        )
 
 
 def _holds_these_rows(store: FeatureStore, wanted: Provenance, fingerprint_of: Callable[[int], str]) -> bool:
@@ -185,13 +209,20 @@ def _holds_these_rows(store: FeatureStore, wanted: Provenance, fingerprint_of: C
     return True
 
 
-def _resumable_rebuild(target: Path, wanted: Provenance, fingerprint_of: Callable[[int], str]) -> FeatureStore | None:
-    """A replacement left by a rebuild that was cut short, if it is one for ``wanted``; anything else there goes."""
+def _resumable_rebuild(target: Path, wanted: Provenance, fingerprint_of: Callable[[int], str],
+                       content_changed: Callable[[Path], str | None]) -> FeatureStore | None:  # fmt: skip
+    """A replacement left by a rebuild that was cut short, if it is one for ``wanted`` (``None``, with the
+    replacement kept, where it holds only other arrays rebuilt for the same dataset: ``wanted``'s is added to it);
+    anything else there goes."""
     try:
         staged = open_existing_store(target, wanted.layout.array)
         if staged is not None and not staged.provenance.identity_differences(wanted):
             _check_dataset(staged, wanted, fingerprint_of, "")
-            return staged
+            if content_changed(target) is None:
+                return staged
+        elif staged is None and (target / "zarr.json").is_file():
+            if not _of_another_dataset(target, wanted, fingerprint_of, strict=True) and content_changed(target) is None:
+                return None
     except StoreMismatchError:  # not a store, or one of another dataset: not this rebuild's
         pass
     # Any other error (the disk failing to read it) goes up: a replacement is never deleted for a read error.
@@ -211,14 +242,17 @@ def prepare_store(
     fingerprint_of: Callable[[int], str],
     rebuild: bool = False,
     rebuild_identical: bool = False,
+    content_changed: Callable[[Path], str | None] = lambda path: None,
 ) -> PreparedStore:
     """Create, resume or grow the array ``wanted`` describes in the store at ``path`` (adding it to a store that
     holds only the other array); with ``rebuild``, the same for a replacement beside it (resumed if a rebuild was
     cut short; unless ``rebuild_identical``, only where the array there differs from ``wanted``), which ``swap_in``
-    puts in place, with the store's other array, once it is complete.
+    puts in place, with the store's other arrays, once it is complete.
 
-    An array made with other settings is refused naming each field; so is a dataset whose first episodes changed,
-    or one that is not the dataset of the store's other array.
+    ``content_changed(store)`` says what changed in the dataset files a store's rows were decoded from (``None``:
+    nothing). An array made with other settings is refused naming each field; so is a dataset whose first episodes
+    or content changed, or one that is not the dataset of the store's other arrays. With ``rebuild``, those other
+    arrays are ``PreparedStore.stale`` instead: the caller rebuilds them into the same replacement.
     """
     path = Path(path)
     _require_lock(path)
@@ -229,32 +263,46 @@ def prepare_store(
         if not rebuild:
             raise
         existing, damaged = None, True  # replaced whole: nothing of it is trusted, nothing of it is carried
-    if rebuild and not rebuild_identical and existing is not None and _holds_these_rows(existing, wanted,
-                                                                                       fingerprint_of):  # fmt: skip
+    readable = path.exists() and not damaged
+    changed = content_changed(path) if readable else None
+    stale: dict[str, Provenance] = {}
+    if rebuild and readable:
+        _, arrays = read_provenance(path)
+        others = {name: p for name, p in known_arrays(arrays).items() if name != wanted.layout.array}
+        stale = others if changed else _of_another_dataset(path, wanted, fingerprint_of, strict=True)
+        stale = {name: p for name, p in stale.items() if _same_dataset(p.dataset, wanted.dataset)}
+    if rebuild and not rebuild_identical and not changed and not stale and existing is not None and (
+        _holds_these_rows(existing, wanted, fingerprint_of)
+    ):
         rebuild = False  # nothing to replace: the same settings, the same dataset; resumed and grown as it is
-    if path.exists() and not damaged:
-        _check_other_arrays(path, wanted, fingerprint_of, strict=rebuild)
-    target = rebuild_path(path) if rebuild and (existing is not None or damaged) else path
-    if target != path:
-        existing = _resumable_rebuild(target, wanted, fingerprint_of)
-    elif existing is not None:
+    target = rebuild_path(path) if rebuild and (existing is not None or damaged or stale) else path
+    if target == path and existing is not None:
         differences = existing.provenance.identity_differences(wanted)
         if differences:
             raise StoreMismatchError(
                 f"store {path} was made with other settings ({'; '.join(differences)}); "
                 "replace it with --overwrite (featcache extract) or --rebuild (featcache run), or choose another --out"
             )
-        # A replacement being resumed was checked by _resumable_rebuild already.
         _check_dataset(existing, wanted, fingerprint_of, "recompute the store with --overwrite (featcache extract) or "
                        "--rebuild (featcache run)")  # fmt: skip
+    if readable:
+        # A rebuild recomputes the other arrays of a dataset that changed, never those of another dataset.
+        _check_other_arrays(path, wanted, fingerprint_of, strict=rebuild, skip=set(stale))
+    if changed and not rebuild:
+        raise DatasetChangedError(
+            f"dataset {wanted.dataset.root}: {changed} since store {path} was made from it; recompute the store with "
+            "--overwrite (featcache extract) or --rebuild (featcache run)"
+        )
+    if target != path:  # checked there, before anything is kept or removed
+        existing = _resumable_rebuild(target, wanted, fingerprint_of, content_changed)
     if existing is None and not target.exists():
-        return PreparedStore(create_store(target, wanted, *frame_indices), target, path)
+        return PreparedStore(create_store(target, wanted, *frame_indices), target, path, stale=stale)
     clean_leftovers(target)
     if existing is None:
         add_array(target, wanted, *frame_indices)
-        return PreparedStore(StoreWriter(target, wanted.layout.array), target, path)
+        return PreparedStore(StoreWriter(target, wanted.layout.array), target, path, stale=stale)
     writer = StoreWriter(target, wanted.layout.array)
-    prepared = PreparedStore(writer, target, path)
+    prepared = PreparedStore(writer, target, path, stale=stale)
     if wanted.dataset.num_episodes > existing.provenance.dataset.num_episodes:
         prepared.grew_from_frames = writer.layout.num_frames
         writer.grow(wanted, *frame_indices)
@@ -263,6 +311,20 @@ def prepare_store(
     ):
         writer.set_dataset(wanted.dataset)
     return prepared
+
+
+def recorded_sources(path: str | Path) -> dict[str, set[tuple]]:
+    """Every dataset file the shards of every array of the store at ``path`` were decoded from, with the
+    ``(size, mtime_ns, sha256)`` entries their records give it (``ShardRecord.sources``)."""
+    _, arrays = read_provenance(Path(path))
+    found: dict[str, set[tuple]] = {}
+    for name in known_arrays(arrays):
+        store = open_store(path, array=name)
+        for camera in store.cameras:
+            for record in store.records(camera).values():
+                for relative, entry in record.sources.items():
+                    found.setdefault(relative, set()).add(tuple(entry))
+    return found
 
 
 def unverified_shards(store: FeatureStore, level: str) -> dict[str, list[int]]:
@@ -317,16 +379,20 @@ def _link_or_copy(source: str, destination: str) -> None:
         shutil.copy2(source, destination)
 
 
-def _carry_other_arrays(built: Path, path: Path, array: str) -> None:
-    """Give the replacement of ``array`` every other array of the store at ``path``, as it is now: its files
-    hard-linked (its shard files are never written in place, only replaced by rename), its provenance copied."""
+def _carry_other_arrays(built: Path, path: Path, drop: Collection[str]) -> None:
+    """Give the replacement every array of the store at ``path`` that it does not hold itself, but those in
+    ``drop``, as it is now: its files hard-linked (its shard files are never written in place, only replaced by
+    rename), its provenance copied."""
     try:
         _, old = read_provenance(path)
     except StoreError as err:  # a damaged store being replaced (--overwrite): none of its arrays is trusted
         log.warning("store %s is damaged (%s): none of its arrays is carried into its replacement", path, err)
         return
     _, new = read_provenance(built)
-    carried = {name: provenance for name, provenance in old.items() if name != array}
+    carried = {name: provenance for name, provenance in old.items() if name not in new and name not in drop}
+    for name in sorted(set(old) - set(new) - set(carried)):
+        log.warning("store %s: its %s array was made from the dataset before it changed; it is not carried into "
+                    "the store's replacement", path, name)
     if not carried:
         return
     try:
@@ -347,16 +413,17 @@ def _carry_other_arrays(built: Path, path: Path, array: str) -> None:
         raise storage_error("carry the other arrays into", built, err) from err
 
 
-def swap_in(built: str | Path, path: str | Path, array: str = FEATURES) -> None:
-    """Put a complete replacement of the store's ``array`` in place of the store at ``path`` (with the store's other
-    array carried over unchanged), then delete the old store.
+def swap_in(built: str | Path, path: str | Path, drop: Collection[str] = ()) -> None:
+    """Put a complete replacement in place of the store at ``path`` (with each array of the store it does not hold
+    carried over unchanged, but those in ``drop``: made from the dataset before it changed), then delete the old
+    store.
 
     One atomic exchange where the filesystem offers it: a reader opening ``path`` finds the old store or the new one,
     never neither. Elsewhere, two renames, with a moment between them when ``path`` is absent.
     """
     built, path = Path(built), Path(path)
     _require_lock(path)
-    _carry_other_arrays(built, path, array)
+    _carry_other_arrays(built, path, drop)
     old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{OLD_SUFFIX}")
     # Names the replacement until the swap is over: after a crash, recover_swap tells by it whether what sits under
     # the rebuild's name is the replacement (not swapped yet) or the store it replaced (swapped).

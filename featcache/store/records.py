@@ -50,6 +50,9 @@ class ShardRecord:
     # replacement may still verify and read it, since it holds the same published rows.
     replaces: dict | None = None
     store_id: str | None = None
+    # What the rows were decoded from, as it was just before (``featcache.sources.content``): {a dataset file, or
+    # one column of one: [size, mtime_ns, sha256]} (empty in stores written before content was recorded).
+    sources: dict[str, list] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)

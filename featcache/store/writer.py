@@ -190,11 +190,13 @@ class StoreWriter:
         return rows[: stop - record.start]
 
     def write_shard(
-        self, camera: str, shard: int, features: np.ndarray, quarantined: list[dict] = ()
+        self, camera: str, shard: int, features: np.ndarray, quarantined: list[dict] = (),
+        sources: dict[str, list] | None = None,
     ) -> ShardRecord:
         """Write a shard's rows ``[frames, *row_shape]``, make them durable, then record the shard complete.
 
         ``quarantined``: ``{"episode", "error"}`` of episodes whose rows here are left unwritten (fill) on purpose.
+        ``sources``: the dataset files the rows were decoded from (``ShardRecord.sources``).
         Every other row must be valid for the array's kind (finite features, written codes): a shard holding an
         invalid one is refused, naming its frames, and nothing of it is written.
         """
@@ -219,7 +221,7 @@ class StoreWriter:
             record = ShardRecord(
                 camera, shard, start, stop, nbytes, checksum, now(), list(quarantined),
                 replaces={"checksum": previous.checksum, "nbytes": previous.nbytes} if previous else None,
-                store_id=self.provenance.store_id,
+                store_id=self.provenance.store_id, sources=dict(sources or {}),
             )  # fmt: skip
             pending = self.path / self.layout.pending_record_path(camera, shard)
             if previous is not None:

@@ -16,6 +16,7 @@ import torch
 from torch.utils.data import Dataset
 
 from featcache.images import to_rgb
+from featcache.sources import SourceSpec, open_source
 from featcache.store import FeatureStore, open_store
 from glad_train.data.actions import ActionTokens
 from glad_train.data.augment import UniVLAAugment, crop_targets
@@ -46,10 +47,16 @@ def _local_repo_id(root: str) -> str:
 
 
 def _open_lerobot(root: str) -> Any:
+    """lerobot's dataset of the folder at ``root``, for its episodes with frames: lerobot counts an episode without
+    rows as missing from the folder, and would go to the hub for it. Its rows are then the dataset's own, in order."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    return LeRobotDataset(_local_repo_id(root), root=root, video_backend=VIDEO_BACKEND,
-                          return_uint8=True)
+    episodes = [e.index for e in open_source(SourceSpec(root=root)).info.episodes if e.length > 0]
+    try:
+        return LeRobotDataset(_local_repo_id(root), root=root, episodes=episodes, video_backend=VIDEO_BACKEND,
+                              return_uint8=True)  # fmt: skip
+    except Exception as err:  # lerobot's errors for a folder it cannot read are many kinds; one line
+        raise DataMismatchError(f"lerobot cannot read the dataset at {root}: {' '.join(str(err).split())}") from None
 
 
 def action_bounds(root: str, column: str = "action") -> tuple[tuple[float, ...], tuple[float, ...]]:

@@ -11,6 +11,7 @@ import numpy as np
 from featcache.arrays import LATENT_ACTIONS
 from featcache.errors import MissingArrayError, MissingRowsError
 from featcache.sources import DatasetInfo, SourceSpec, open_source
+from featcache.sources.content import content_check
 from featcache.store import FeatureStore, open_store
 from glad_train.errors import ConfigError, DataMismatchError
 
@@ -104,6 +105,12 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
         raise DataMismatchError(
             f"store {cache} was not made from the dataset at {root} ({'; '.join(differences)}); "
             "extract a store from this dataset, or give the --root it was made from"
+        )
+    changed = content_check(info, update_cache=False)(Path(cache))  # a reader: hashes what changed, records nothing
+    if changed:
+        raise DataMismatchError(
+            f"dataset {root}: {changed} since store {cache} was made from it, so its targets are not of these images; "
+            "recompute the store with `featcache run SPEC --rebuild` (or `featcache extract --overwrite`)"
         )
     if not store.provenance.teacher.real_teacher:
         log.warning("the features of store %s were made with random weights (--random-init): not a real teacher "

@@ -16,9 +16,12 @@ from click.testing import CliRunner
 from featcache.cli import main
 from featcache.errors import BadInputError, LockHeldError
 from featcache.jobs import load_job_spec, run_job
+from featcache.runner import ExtractOptions, extract
 from featcache.sample import append_sample_episodes, write_sample_dataset
+from featcache.sources import SourceSpec, open_source
 from featcache.store import StoreLock, lock_path, open_store, rebuild_path, unverified_shards
 from featcache.teachers.registry import resolve_teacher
+from tests.helpers import lock_held_elsewhere, rename_task, tiny_lam_config
 
 REPO = Path(__file__).resolve().parents[2]
 CAMERAS = {"observation.images.top": "video", "observation.images.wrist": "image"}
@@ -74,8 +77,6 @@ def test_a_second_run_is_a_no_op(sample_dir):
 
 
 def test_a_run_with_nothing_to_do_imports_neither_torch_nor_lerobot(sample_dir):
-    import subprocess
-    import sys
 
     spec = spec_file(sample_dir)
     assert run_job(load_job_spec(spec)).status == "updated"
@@ -119,27 +120,12 @@ def test_changed_old_episodes_are_refused_unless_rebuild(sample_dir):
     assert rebuilt.exit_code == 0, rebuilt.output
 
 
-def hold_lock(store: str) -> subprocess.Popen:
-    """Another process that holds the store's lock until killed."""
-    holder = subprocess.Popen(
-        [sys.executable, "-c", f"import sys, time; from featcache.store import StoreLock; StoreLock({store!r}).acquire(); "
-         "print('held', flush=True); time.sleep(60)"],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    assert holder.stdout.readline().strip() == "held"
-    return holder
-
-
 def test_a_concurrent_run_is_refused_with_the_lock_code(sample_dir):
     path = spec_file(sample_dir)
     store = load_job_spec(path).store
     summary = sample_dir / "summary.json"
-    holder = hold_lock(store)
-    try:
+    with lock_held_elsewhere(store) as holder:
         result = invoke("run", str(path), "--summary", str(summary))
-    finally:
-        holder.kill()
-        holder.wait()
     assert result.exit_code == 75
     assert f"being written by another process: pid {holder.pid}" in result.output
     assert json.loads(summary.read_text())["status"] == "lock-held"
@@ -148,13 +134,8 @@ def test_a_concurrent_run_is_refused_with_the_lock_code(sample_dir):
 
 def test_a_lock_held_by_another_live_process_is_refused(sample_dir):
     store = str(sample_dir / "store.zarr")
-    holder = hold_lock(store)
-    try:
-        with pytest.raises(LockHeldError, match=f"pid {holder.pid}"):
-            StoreLock(store).acquire()
-    finally:
-        holder.kill()
-        holder.wait()
+    with lock_held_elsewhere(store) as holder, pytest.raises(LockHeldError, match=f"pid {holder.pid}"):
+        StoreLock(store).acquire()
     with StoreLock(store) as lock:  # the kernel released the dead holder's lock
         assert lock.took_over["pid"] == holder.pid
 
@@ -312,3 +293,23 @@ def test_a_damaged_store_is_refused_naming_the_fix_and_replaced_by_rebuild(sampl
     assert refused.exit_code == 2 and "is damaged" in refused.output and "--rebuild" in refused.output
     assert run_job(spec, rebuild=True).status == "updated" and open_store(spec.store).is_complete
     assert run_job(spec).status == "up-to-date"
+
+
+def test_a_rebuild_recomputes_verifies_and_publishes_every_array_of_a_changed_dataset(sample_dir):
+    path, store_path = spec_file(sample_dir), sample_dir / "store.zarr"
+    assert invoke("run", str(path)).exit_code == 0
+    lam_config = sample_dir / "lam.json"
+    lam_config.write_text(json.dumps(tiny_lam_config().to_dict()))
+    lam = resolve_teacher("univla-lam", config=lam_config, random_init=True, seed=2)
+    extract(SourceSpec(root=str(sample_dir / "dataset")), lam, ExtractOptions(out=str(store_path), progress=False))
+    rename_task(sample_dir / "dataset", 0, "stack the blocks")
+    refused = invoke("run", str(path))
+    assert refused.exit_code == 2 and "its first 3 episodes are no longer those" in refused.output
+    rebuilt = invoke("run", str(path), "--rebuild")
+    assert rebuilt.exit_code == 0, rebuilt.output
+    assert json.loads(rebuilt.stdout)["extract"]["rebuilt_arrays"] == ["latent_actions"]
+    fingerprint = open_source(SourceSpec(root=str(sample_dir / "dataset"))).info.fingerprint
+    for array in ("features", "latent_actions"):
+        store = open_store(store_path, array=array)
+        assert store.published.fingerprint == fingerprint and not any(unverified_shards(store, "checksums").values())
+    assert json.loads(invoke("run", str(path)).stdout)["status"] == "up-to-date"

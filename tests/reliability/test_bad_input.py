@@ -78,6 +78,13 @@ def damage_after_partial_run(monkeypatch, dataset, tiny_teacher, tmp_path, damag
     return out, before
 
 
+def extract_damaged(dataset: Path, out: Path, damaged: Path):
+    """The run after a file the store's shards were decoded from was damaged: refused as changed content (exit 2,
+    naming the file, nothing touched); then the rebuild, which decodes the damaged file."""
+    one_line_error(extract_cli(dataset, out), "changed since store", str(damaged.relative_to(dataset)), code=2)
+    return extract_cli(dataset, out, "--overwrite")
+
+
 def assert_untouched(out: Path, before: dict) -> None:
     assert {k: v for k, v in written_state(out).items() if k in before} == before
     assert_records_match_bytes(out)
@@ -90,7 +97,7 @@ def test_truncated_mp4(monkeypatch, dataset, tiny_teacher, tmp_path):
         path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
     out, before = damage_after_partial_run(monkeypatch, dataset, tiny_teacher, tmp_path, truncate)
-    result = extract_cli(dataset, out)
+    result = extract_damaged(dataset, out, video_file(dataset))
     one_line_error(result, str(video_file(dataset)), "episode", f"camera {TOP}")
     assert_untouched(out, before)
 
@@ -103,14 +110,14 @@ def test_corrupt_mp4_header(monkeypatch, dataset, tiny_teacher, tmp_path):
         path.write_bytes(bytes(data))
 
     out, before = damage_after_partial_run(monkeypatch, dataset, tiny_teacher, tmp_path, scramble)
-    one_line_error(extract_cli(dataset, out), f"cannot decode {video_file(dataset)}", "episode")
+    one_line_error(extract_damaged(dataset, out, video_file(dataset)), f"cannot decode {video_file(dataset)}", "episode")
     assert_untouched(out, before)
 
 
 def test_missing_video_file(monkeypatch, dataset, tiny_teacher, tmp_path):
     path = video_file(dataset)
     out, before = damage_after_partial_run(monkeypatch, dataset, tiny_teacher, tmp_path, lambda ds: path.unlink())
-    one_line_error(extract_cli(dataset, out), f"video file missing: {path}", "(episode 2, camera")
+    one_line_error(extract_damaged(dataset, out, path), f"video file missing: {path}", "(episode 0, camera")
     assert_untouched(out, before)
 
 
@@ -119,6 +126,7 @@ def test_corrupt_data_parquet(monkeypatch, dataset, tiny_teacher, tmp_path):
     out, before = damage_after_partial_run(
         monkeypatch, dataset, tiny_teacher, tmp_path, lambda ds: path.write_bytes(b"PAR1 not really parquet")
     )
+    # The shards written before hold only the video camera's frames: nothing of the parquet was recorded yet.
     one_line_error(extract_cli(dataset, out), f"cannot read {path}", f"camera {WRIST}")
     assert_untouched(out, before)
 
@@ -128,7 +136,8 @@ def test_video_with_fewer_frames_than_the_metadata(monkeypatch, dataset, tiny_te
     out, before = damage_after_partial_run(
         monkeypatch, dataset, tiny_teacher, tmp_path, lambda ds: reencode(video_file(ds), keep=17)
     )
-    one_line_error(extract_cli(dataset, out), "episode 3, camera", "the video has only 2 of the 4 frames the metadata promises")
+    one_line_error(extract_damaged(dataset, out, video_file(dataset)), "episode 3, camera",
+                   "the video has only 2 of the 4 frames the metadata promises")  # fmt: skip
     assert_untouched(out, before)
 
 
@@ -136,7 +145,8 @@ def test_frames_of_another_resolution(monkeypatch, dataset, tiny_teacher, tmp_pa
     out, before = damage_after_partial_run(
         monkeypatch, dataset, tiny_teacher, tmp_path, lambda ds: reencode(video_file(ds), size=(80, 96))
     )
-    one_line_error(extract_cli(dataset, out), "episode 2, camera", "frames are 80x96, the dataset declares 64x80")
+    one_line_error(extract_damaged(dataset, out, video_file(dataset)), "episode 0, camera",
+                   "frames are 80x96, the dataset declares 64x80")  # fmt: skip
     assert_untouched(out, before)
 
 

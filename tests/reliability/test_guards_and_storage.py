@@ -13,6 +13,7 @@ import torch
 from featcache.errors import StoreError
 from featcache.runner import ExtractFailed
 from featcache.store import StoreWriter, open_store
+from tests.helpers import lock_held_elsewhere
 from tests.reliability.conftest import assert_records_match_bytes, partial_store, run_extract, written_state
 
 
@@ -114,8 +115,6 @@ def test_injected_read_only(monkeypatch, dataset, tiny_teacher, tmp_path):
 
 
 def test_one_store_one_lock_whatever_path_names_it(dataset, tmp_path):
-    import subprocess
-    import sys
     import threading
 
     from featcache.errors import LockHeldError
@@ -127,18 +126,8 @@ def test_one_store_one_lock_whatever_path_names_it(dataset, tmp_path):
     real, link = tmp_path / "real.zarr", tmp_path / "lnk.zarr"
     run_extract(dataset, teacher, real)
     link.symlink_to(real)
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import time; from featcache.store import StoreLock; "
-         f"lock = StoreLock({str(real)!r}).acquire(); print('held', flush=True); time.sleep(60)"],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        assert holder.stdout.readline().strip() == "held"
-        with pytest.raises(LockHeldError, match=f"pid {holder.pid} "):
-            run_extract(dataset, teacher, link)  # through the link: the real store's lock
-    finally:
-        holder.kill()
-        holder.wait()
+    with lock_held_elsewhere(real) as holder, pytest.raises(LockHeldError, match=f"pid {holder.pid} "):
+        run_extract(dataset, teacher, link)  # through the link: the real store's lock
     other = resolve_teacher("vggt-tiny", random_init=True, seed=1, grid=(4, 4), layer=0)
     summary = run_extract(dataset, other, link, overwrite=True)
     assert summary.published and link.is_symlink() and link.resolve() == real  # the store replaced, not the link

@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from featcache.errors import StoreMismatchError
+from featcache.errors import BadInputError, StoreMismatchError
 from featcache.runner import ExtractOptions, extract
 from featcache.sources import SourceSpec
 from featcache.store import open_store
 from featcache.teachers.registry import build_teacher, resolve_teacher
-from tests.helpers import lerobot_frames, stop_after
+from tests.helpers import lerobot_frames, lock_held_elsewhere, stop_after
 
 CAMERAS = ("observation.images.top", "observation.images.wrist")
 
@@ -178,27 +178,16 @@ def test_a_renamed_dataset_folder_is_the_same_dataset(reference_store, sample_da
 
 def test_a_second_writer_is_refused_and_touches_nothing(reference_store, sample_dataset, tiny_teacher, tmp_path):
     import shutil
-    import subprocess
-    import sys
 
     from featcache.errors import LockHeldError
 
     out = Path(shutil.copytree(reference_store, tmp_path / "s.zarr"))
     busy = out / "observation.images.top" / "features" / "c" / "0" / "0" / "0.4242.partial"
     busy.write_bytes(b"another writer's shard, half written")
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from featcache.store import StoreLock; "
-         f"lock = StoreLock({str(out)!r}).acquire(); print('held', flush=True); time.sleep(60)"],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with lock_held_elsewhere(out) as holder:
         with pytest.raises(LockHeldError, match=f"pid {holder.pid} on ") as refused:
             run(sample_dataset, tiny_teacher, out, overwrite=True)
         assert refused.value.exit_code == 75
-    finally:
-        holder.kill()
-        holder.wait()
     assert busy.exists() and shard_bytes(out) != {}
 
 
@@ -279,3 +268,21 @@ def test_a_task_result_that_is_not_this_runs_shard_is_never_counted(sample_datas
         run(sample_dataset, tiny_teacher, tmp_path / "s.zarr")
     summary = failed.value.summary
     assert summary.shards_failed >= 1 and not summary.published and not open_store(tmp_path / "s.zarr").is_complete
+
+
+def test_a_joined_cluster_keeps_its_own_worker_failures_and_another_value_is_refused(
+    reference_store, sample_dataset, tiny_teacher, tmp_path
+):
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set({"distributed.scheduler.allowed-failures": 5}), LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0"
+    ) as cluster:
+        with pytest.raises(BadInputError, match=f"worker_failures = 1, but the scheduler at {cluster.scheduler_address} "
+                                                "allows 5 .*leave worker_failures unset"):  # fmt: skip
+            run(sample_dataset, tiny_teacher, tmp_path / "refused.zarr", scheduler=cluster.scheduler_address,
+                worker_failures=1)  # fmt: skip
+        joined = tmp_path / "joined.zarr"
+        run(sample_dataset, tiny_teacher, joined, scheduler=cluster.scheduler_address, worker_failures=5)
+    assert shard_bytes(joined) == shard_bytes(reference_store)

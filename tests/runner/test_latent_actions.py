@@ -25,16 +25,6 @@ from featcache.teachers.registry import resolve_teacher
 from tests.helpers import stop_after
 
 TOP, WRIST = "observation.images.top", "observation.images.wrist"
-TINY_LAM = LAMConfig(model_dim=32, latent_dim=8, enc_blocks=1, dec_blocks=1, num_heads=2, dino_depth=1)
-
-
-@pytest.fixture(scope="module")
-def lam_config_file(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("lam") / "lam.json"
-    path.write_text(json.dumps(TINY_LAM.to_dict()))
-    return path
-
-
 def lam(config_file: Path, window: int = 3) -> LAMSpec:
     return resolve_teacher("univla-lam", config=config_file, random_init=True, seed=2, lam_window=window)
 

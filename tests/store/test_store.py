@@ -439,7 +439,7 @@ def test_a_rebuild_that_cannot_be_read_is_never_deleted(writer, monkeypatch):
 
     monkeypatch.setattr(lifecycle, "open_existing_store", unreadable)
     with StoreLock(writer.path), pytest.raises(StoreError, match="Input/output error"):
-        lifecycle._resumable_rebuild(rebuild_path(writer.path), provenance(layer=0), lambda n: "f1")
+        lifecycle._resumable_rebuild(rebuild_path(writer.path), provenance(layer=0), lambda n: "f1", lambda path: None)
     assert (rebuild_path(writer.path) / "zarr.json").is_file()
 
 
