@@ -1,5 +1,6 @@
 """The student VLA (UniVLA) and the GLaD objective."""
 
+from glad_train.model.action_decoder import ActionDecoder, load_action_decoder
 from glad_train.model.losses import AlignmentHead, GladModel, GladOutput, distill_loss
 from glad_train.model.student import (
     LLAMA2_7B_TEXT,
@@ -16,8 +17,10 @@ from glad_train.model.univla import (
     PATCH_GRID,
     UniVLA,
     UniVLAOutput,
+    apply_lora,
     build_univla,
     load_univla,
+    lora_targets,
     pixel_values,
     rebuild_buffers,
     resize_frame,
@@ -33,14 +36,18 @@ __all__ = [
     "PATCH_GRID",
     "TINY_TEXT",
     "TINY_TOWERS",
+    "ActionDecoder",
     "AlignmentHead",
     "GladModel",
     "GladOutput",
     "UniVLA",
     "UniVLAOutput",
+    "apply_lora",
     "build_univla",
     "distill_loss",
+    "load_action_decoder",
     "load_univla",
+    "lora_targets",
     "make_student",
     "pixel_values",
     "rebuild_buffers",

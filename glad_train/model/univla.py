@@ -299,8 +299,48 @@ def _read_tensors(folder: Path, dtype: torch.dtype | None) -> dict[str, torch.Te
     return tensors
 
 
+def lora_targets(model: nn.Module) -> list[str]:
+    """The modules UniVLA's ``LoraConfig(target_modules="all-linear")`` puts LoRA on under its peft (0.11.1): every
+    module whose last name is the last name of some ``nn.Linear``. That includes ``lm_head`` (peft subtracts the
+    output embedding's full name from a set of last names, which removes nothing), both towers' ``patch_embed.proj``
+    convolutions (their last name is a Linear's, ``proj``) and SigLIP's unused ``attn_pool``. Newer peft leaves
+    ``lm_head`` and the convolutions out of ``all-linear``; naming the modules keeps UniVLA's set whatever peft."""
+    linear_names = {name.rpartition(".")[2] for name, module in model.named_modules() if isinstance(module, nn.Linear)}
+    return sorted(name for name, module in model.named_modules()
+                  if name.rpartition(".")[2] in linear_names and isinstance(module, (nn.Linear, nn.Conv2d)))
+
+
+def apply_lora(model: UniVLA, rank: int, alpha: int | None = None, dropout: float = 0.0) -> Any:
+    """``model`` with LoRA on UniVLA's module set (:func:`lora_targets`), through peft, as UniVLA post-trains it:
+    ``LoraConfig(r=rank, lora_alpha=min(rank, 16), lora_dropout=dropout, init_lora_weights="gaussian")`` (``alpha``
+    overrides UniVLA's choice). Base weights frozen; the returned ``PeftModel`` reads as the model (its attributes
+    pass through)."""
+    from peft import LoraConfig, get_peft_model
+
+    if rank < 1:
+        raise ConfigError(f"--lora-rank must be >= 1, got {rank}")
+    config = LoraConfig(r=rank, lora_alpha=min(rank, 16) if alpha is None else alpha, lora_dropout=dropout,
+                        target_modules=lora_targets(model), init_lora_weights="gaussian")  # fmt: skip
+    return get_peft_model(model, config)
+
+
+def _load_adapter(model: UniVLA, adapter: Path) -> Any:
+    from peft import PeftModel
+
+    if not (adapter / "adapter_config.json").is_file():
+        raise CheckpointError(f"{adapter} holds no adapter_config.json: not a peft adapter folder")
+    try:
+        loaded = PeftModel.from_pretrained(model, str(adapter), is_trainable=True)
+    except (OSError, ValueError, RuntimeError, KeyError) as err:
+        raise CheckpointError(f"cannot load the adapter {adapter}: {' '.join(str(err).split())}") from None
+    wrapped = {name.removeprefix("base_model.model.") for name, module in loaded.named_modules() if hasattr(module, "lora_A")}
+    if not wrapped:
+        raise CheckpointError(f"the adapter {adapter} put LoRA on no module of this model")
+    return loaded
+
+
 def load_univla(folder: str | Path, towers: Sequence[Mapping[str, int]] | None = None,
-                dtype: torch.dtype | None = None) -> UniVLA:
+                dtype: torch.dtype | None = None, adapter: str | Path | None = None) -> Any:
     """UniVLA from a Hugging Face folder (``config.json`` + ``model.safetensors`` or shards and their index).
 
     Strict, because a silently random tensor would ruin a run without a trace: every key of the model must be in
@@ -308,7 +348,8 @@ def load_univla(folder: str | Path, towers: Sequence[Mapping[str, int]] | None =
     unused ``attn_pool`` head: loaded when present, zero-filled when absent. The model is built on the meta device
     and takes the checkpoint's tensors as they are (``dtype``: cast them, e.g. bf16 → fp32), so loading 7B
     allocates it once. ``towers`` as for :func:`build_univla` (a checkpoint that :func:`save_univla` wrote records
-    its own).
+    its own). ``adapter``: a peft adapter folder (``adapter_config.json``, ``adapter_model.safetensors``) loaded
+    onto the model, trainable: the ``PeftModel`` is returned.
     """
     folder = Path(folder)
     if not (folder / CONFIG_FILE).is_file():
@@ -333,7 +374,7 @@ def load_univla(folder: str | Path, towers: Sequence[Mapping[str, int]] | None =
         state[key] = torch.zeros(expected[key], dtype=fill_dtype)
     model.load_state_dict(state, strict=True, assign=True)
     rebuild_buffers(model)
-    return model
+    return model if adapter is None else _load_adapter(model, Path(adapter))
 
 
 def rebuild_buffers(model: UniVLA, device: torch.device | str | None = None) -> None:
