@@ -19,13 +19,15 @@ demo: $(STAMP)
 	$(VENV)/bin/featcache sample-dataset $(DEMO)/dataset --episodes 4 --image-camera
 	$(VENV)/bin/featcache extract --root $(DEMO)/dataset --teacher vggt-tiny --random-init \
 	  --out $(DEMO)/store.zarr --summary $(DEMO)/extract-summary.json
-	$(VENV)/bin/featcache extract --root $(DEMO)/dataset --teacher univla-lam-tiny --random-init --lam-window 3 \
+	$(VENV)/bin/featcache extract --root $(DEMO)/dataset --teacher univla-lam-tiny --random-init --lam-window 12 \
 	  --out $(DEMO)/store.zarr
 	$(VENV)/bin/featcache inspect $(DEMO)/store.zarr --png $(DEMO)/preview.png
 	$(VENV)/bin/featcache verify $(DEMO)/store.zarr --recompute 4
 	FEATCACHE_SAMPLE_DIR=$(abspath $(DEMO)) $(VENV)/bin/featcache run pipelines/sample.toml
 	$(VENV)/bin/glad-train pretrain --cache $(DEMO)/store.zarr --out $(DEMO)/train --steps 30 --batch-size 4 \
 	  --val-episodes 1 --no-progress
+	$(VENV)/bin/glad-train posttrain --cache $(DEMO)/store.zarr --init-from $(DEMO)/train/checkpoints/step_00000030 \
+	  --out $(DEMO)/posttrain --steps 6 --batch-size 2 --lora-rank 4 --decoder-width 64 --no-progress
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
@@ -39,6 +41,7 @@ bench: $(STAMP)
 	$(PY) bench/training_reads.py
 	$(PY) bench/storage.py
 	$(PY) bench/cache_saving.py
+	$(PY) bench/posttrain_step.py
 	$(PY) bench/augment_alignment.py
 	$(PY) bench/lam_speed.py
 	$(PY) bench/start_time.py

@@ -188,3 +188,18 @@ def vggt_flops_per_frame(config, tokens: int | None = None) -> float:
     conv = 2 * patches * 3 * config.patch_size**2 * pe.embed_dim
     vit = pe.depth * block(pe.embed_dim, pe.mlp_ratio, patches + 1 + config.num_register_tokens)
     return conv + vit + 2 * config.depth * block(config.embed_dim, config.mlp_ratio, n)
+
+
+def training_step(model, optimizer, keys: Sequence[str]) -> Callable[[dict, object], None]:
+    """One optimiser step of ``model`` (an objective returning ``.loss``) on a batch's ``keys`` and given targets:
+    forward, backward, clip to 1.0, AdamW, as glad_train's loop does."""
+    import torch
+
+    def step(batch: dict, targets) -> None:
+        out = model(**{k: batch[k] for k in keys}, targets=targets)
+        out.loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+
+    return step

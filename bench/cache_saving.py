@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from _common import (BENCH_DIR, CAMERA, bench_teacher_spec, interleaved, machine_header, median,  # noqa: E402
-                     sample_dataset, table, vggt_flops_per_frame)
+                     sample_dataset, table, training_step, vggt_flops_per_frame)
 
 # Paper scale (the figures): the UniVLA-7B student, BridgeData V2, 45 epochs.
 STUDENT_PARAMS = 7_541_237_184
@@ -81,14 +81,7 @@ def main() -> None:
     model = GladModel(student, paired.feature_dim)
     model.train()
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
-    keys = ("pixels", "input_ids", "attention_mask", "labels")
-
-    def step(batch: dict, targets: torch.Tensor) -> None:
-        out = model(**{k: batch[k] for k in keys}, targets=targets)
-        out.loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
+    step = training_step(model, optimizer, ("pixels", "input_ids", "attention_mask", "labels"))
 
     def cached() -> None:
         for batch in batches:

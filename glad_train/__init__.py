@@ -12,6 +12,7 @@ from featcache.lazy import lazy_exports
 _EXPORTS = {
     "OPTIM_PRESETS": "config",
     "OptimPreset": "config",
+    "PosttrainConfig": "config",
     "PretrainConfig": "config",
     "RunConfig": "config",
     "CheckpointError": "errors",
@@ -20,6 +21,7 @@ _EXPORTS = {
     "GladTrainError": "errors",
     "TrainingDivergedError": "errors",
     "PretrainResult": "train",
+    "posttrain": "train",
     "pretrain": "train",
 }
 

@@ -1,4 +1,4 @@
-"""The ``glad-train`` command: a thin layer over ``glad_train.pretrain``."""
+"""The ``glad-train`` command: a thin layer over ``glad_train.pretrain`` and ``glad_train.posttrain``."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import click
 from featcache import __version__
 from featcache.errors import BadInputError, FeatcacheError
 from featcache.logs import configure_logging
-from glad_train.config import PretrainConfig, click_options
+from glad_train.config import PosttrainConfig, PretrainConfig, click_options
 from glad_train.errors import ConfigError
 
 __all__ = ["main"]
@@ -27,6 +27,24 @@ def main(log_format: str) -> None:
     configure_logging(log_format)
 
 
+def _run(config_class: type, recipe: str, options: dict[str, Any]) -> None:
+    """Check the options, run the recipe, print its one JSON result (rank 0); featcache's exit codes."""
+    try:
+        config = config_class(**options)
+        config.check_paths()
+        import glad_train.train as train  # torch: only once the options are known to be good
+
+        result = getattr(train, recipe)(config)
+    except FeatcacheError as err:  # glad_train's own errors are FeatcacheErrors too
+        failure = click.ClickException(str(err))
+        failure.exit_code = 2 if isinstance(err, ConfigError | BadInputError) else 1  # 2: bad input, as featcache
+        raise failure from err
+    if result.rank != 0:  # one result per run, not one per process
+        return
+    # stdout holds the result alone, one JSON object (for jq and schedulers); the progress is on stderr, in logs.
+    click.echo(json.dumps(result.to_dict(), indent=2))
+
+
 @main.command()
 @click_options(PretrainConfig)
 def pretrain(**options: Any) -> None:
@@ -39,20 +57,21 @@ def pretrain(**options: Any) -> None:
         --init-from univla-7b/ --tokenizer llama2-tokenizer/ --action-column latent_action \\
         --optim-preset paper --strategy fsdp --activation-checkpointing --batch-size 32 --out runs/7b
     """
-    try:
-        config = PretrainConfig(**options)
-        config.check_paths()
-        from glad_train.train import pretrain as run_pretrain  # torch: only once the options are known to be good
+    _run(PretrainConfig, "pretrain", options)
 
-        result = run_pretrain(config)
-    except FeatcacheError as err:  # glad_train's own errors are FeatcacheErrors too
-        failure = click.ClickException(str(err))
-        failure.exit_code = 2 if isinstance(err, ConfigError | BadInputError) else 1  # 2: bad input, as featcache
-        raise failure from err
-    if result.rank != 0:  # one result per run, not one per process
-        return
-    # stdout holds the result alone, one JSON object (for jq and schedulers); the progress is on stderr, in logs.
-    click.echo(json.dumps(result.to_dict(), indent=2))
+
+@main.command()
+@click_options(PosttrainConfig)
+def posttrain(**options: Any) -> None:
+    """GLaD post-training (LIBERO): LoRA on the student, UniVLA's action decoder and the alignment head trained in
+    full, on the store's features and latent actions (window 12) beside the dataset's images and actions.
+
+    \b
+    Example:
+      glad-train posttrain --cache libero_spatial.zarr --init-from runs/pretrain/checkpoints/step_00048000 \
+        --steps 30000 --batch-size 8 --grad-accum 2 --save-every 10000 --out runs/libero_spatial
+    """
+    _run(PosttrainConfig, "posttrain", options)
 
 
 if __name__ == "__main__":

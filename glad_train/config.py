@@ -22,12 +22,12 @@ import click
 from glad_train.errors import ConfigError
 
 __all__ = ["IMAGE_AUG_DEFAULT", "OPTIM_PRESETS", "RESUME_CHECKED_FIELDS", "RESUME_SAFE_FIELDS", "OptimPreset",
-           "PretrainConfig", "RunConfig", "click_options", "optim_preset"]
+           "PosttrainConfig", "PretrainConfig", "RunConfig", "click_options", "optim_preset"]
 
 Preset = Literal["tiny", "univla-7b"]
-OptimName = Literal["default", "paper"]
+OptimName = Literal["default", "paper", "univla-libero", "glad-libero"]
 DistillLoss = Literal["mse", "cosine"]
-Schedule = Literal["cosine", "constant"]
+Schedule = Literal["cosine", "constant", "step"]
 ActionMode = Literal["latent", "bins"]
 Precision = Literal["auto", "bf16", "fp32"]
 Strategy = Literal["ddp", "fsdp", "hsdp"]
@@ -59,6 +59,11 @@ OPTIM_PRESETS: dict[tuple[str, str], OptimPreset] = {
     ("paper", "tiny"): OptimPreset(lr=5e-7, warmup_steps=0, schedule="constant"),
     ("paper", "univla-7b"): OptimPreset(lr=5e-7, warmup_steps=0, schedule="constant"),
 }
+# Post-training on LIBERO: UniVLA's finetune_libero.py (AdamW 3.5e-4, weight decay 1e-3, x0.1 at 80 % of the
+# steps), and the paper's learning rate for GLaD's second stage (3.5e-5), otherwise the same.
+for _preset in ("tiny", "univla-7b"):
+    OPTIM_PRESETS[("univla-libero", _preset)] = OptimPreset(lr=3.5e-4, weight_decay=1e-3, schedule="step")
+    OPTIM_PRESETS[("glad-libero", _preset)] = OptimPreset(lr=3.5e-5, weight_decay=1e-3, schedule="step")
 
 
 def optim_preset(name: str, model_preset: str) -> OptimPreset:
@@ -258,6 +263,47 @@ class PretrainConfig(RunConfig):
     dataset."""
 
 
+@dataclass(frozen=True)
+class PosttrainConfig(RunConfig):
+    """GLaD's second stage (``glad-train posttrain``): UniVLA's LIBERO post-training (LoRA on the student, its action
+    decoder and the alignment head trained in full) from a store holding the dataset's features and its latent
+    actions of window ``window``."""
+
+    optim_preset: OptimName = _option("univla-libero", "univla-libero: UniVLA's post-training (AdamW 3.5e-4, weight "
+                                      "decay 1e-3, x0.1 at 80 % of the steps); glad-libero: the paper's 3.5e-5.",
+                                      "--optim-preset")  # fmt: skip
+    lora_rank: int = _option(32, "LoRA rank on the student (alpha: min(rank, 16), as UniVLA).", "--lora-rank")
+    no_align: bool = _option(False, "UniVLA's recipe alone, without GLaD's alignment term (the ablation baseline).",
+                             "--no-align")  # fmt: skip
+    window: int = _option(12, "Actions per chunk; the store's latent actions must be of the same window "
+                          "(featcache extract --teacher univla-lam --lam-window 12).", "--window")  # fmt: skip
+    decoder_width: int = _option(512, "The action decoder's width (UniVLA: 512; a multiple of 64).", "--decoder-width")
+    init_decoder: str | None = _option(None, "Start the action decoder from this action_decoder.pt.",
+                                       "--init-decoder", metavar="FILE")  # fmt: skip
+    save_every: int = _option(0, "Steps between exports (a checkpoint with the adapter, the merged model, the "
+                              "decoder, the alignment head and the statistics; 0: only at the end).", "--save-every")
+    dataset_name: str | None = _option(None, "The key of dataset_statistics.json, which UniVLA's evaluation "
+                                       "un-normalises with (libero_spatial, …). Default: the dataset folder's name.",
+                                       "--dataset-name")  # fmt: skip
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name, value in (("lora-rank", self.lora_rank), ("window", self.window)):
+            if value < 1:
+                raise ConfigError(f"--{name} must be >= 1, got {value}")
+        if self.save_every < 0:
+            raise ConfigError(f"--save-every must be >= 0, got {self.save_every}")
+        if self.decoder_width < 64 or self.decoder_width % 64:
+            raise ConfigError(f"--decoder-width must be a multiple of 64, got {self.decoder_width}")
+        if self.actions == "bins":
+            raise ConfigError("--actions bins: post-training predicts latent actions and decodes them to a chunk")
+
+    def check_paths(self) -> None:
+        super().check_paths()
+        if self.init_decoder is not None and not Path(self.init_decoder).is_file():
+            raise ConfigError(f"--init-decoder {self.init_decoder}: no such file")
+
+
 # Fields a resumed run may change: how long, where and how it reports and checks, how it is spread over processes
 # (strategy, world size and activation checkpointing change the order of floating-point sums, not what is
 # computed), --init-from (a resumed run's weights are its checkpoint's) and --eval-crop (the validation view, not
@@ -265,10 +311,10 @@ class PretrainConfig(RunConfig):
 RESUME_SAFE_FIELDS = frozenset(
     {"steps", "resume", "out", "overwrite", "num_workers", "checkpoint_every", "keep_checkpoints", "eval_every",
      "log_every", "report_to", "progress", "plot", "device", "verify_checksums", "stop_after", "strategy",
-     "shard_size", "activation_checkpointing", "init_from", "eval_crop", "extra"}
+     "shard_size", "activation_checkpointing", "init_from", "eval_crop", "extra", "save_every", "init_decoder"}
 )
 # Fields a resumed run may change as long as what they stand for stays: --root may move (the store checks the
-# dataset's content fingerprint wherever it is, and the split must be the checkpoint's), --tokenizer may move (its
+# dataset's fingerprint and content wherever it is, and the split must be the checkpoint's), --tokenizer may move (its
 # content fingerprint must be the checkpoint's), --batch-size may change with the number of processes (their
 # product, the global micro-batch, must be the checkpoint's).
 RESUME_CHECKED_FIELDS = frozenset({"root", "tokenizer", "batch_size"})

@@ -10,6 +10,14 @@ from glad_train.data.actions import (
     StoreCodes,
 )
 from glad_train.data.augment import Box, Jitter, UniVLAAugment, crop_targets, eval_crop_box, photometric, resized_crop
+from glad_train.data.chunks import (
+    ACTION_DIM,
+    ActionStatistics,
+    PosttrainSamples,
+    chunk_frames,
+    read_actions,
+    univla_gripper,
+)
 from glad_train.data.dataset import GladDataset, PairedSpec, action_bounds
 from glad_train.data.loader import Collate, EpochBatchSampler, make_loader
 from glad_train.data.pairing import (
@@ -34,10 +42,12 @@ from glad_train.data.tokens import (
 from glad_train.data.transforms import Crop, StudentView, teacher_crop
 
 __all__ = [
+    "ACTION_DIM",
     "ACT_TOKENS",
     "CODES_PER_FRAME",
     "PAD_TOKEN",
     "PROMPT",
+    "ActionStatistics",
     "ActionTokens",
     "BinnedActions",
     "Box",
@@ -52,6 +62,7 @@ __all__ = [
     "LatentActions",
     "PairedData",
     "PairedSpec",
+    "PosttrainSamples",
     "StudentView",
     "TargetReader",
     "UniVLAAugment",
@@ -59,6 +70,7 @@ __all__ = [
     "action_bounds",
     "byte_tokenizer",
     "check_rows_written",
+    "chunk_frames",
     "crop_targets",
     "eval_crop_box",
     "frames_of",
@@ -68,8 +80,10 @@ __all__ = [
     "open_paired",
     "photometric",
     "prompt_for",
+    "read_actions",
     "resized_crop",
     "sample_ids",
     "split_episodes",
     "teacher_crop",
+    "univla_gripper",
 ]

@@ -20,6 +20,7 @@ from featcache.sources import SourceSpec, open_source
 from featcache.store import FeatureStore, open_store
 from glad_train.data.actions import ActionTokens
 from glad_train.data.augment import UniVLAAugment, crop_targets
+from glad_train.data.chunks import PosttrainSamples
 from glad_train.data.tokens import UniVLATokenizer, sample_ids
 from glad_train.data.transforms import StudentView
 from glad_train.errors import ConfigError, DataMismatchError
@@ -96,7 +97,7 @@ class GladDataset(Dataset):
 
     def __init__(self, spec: PairedSpec, frames: np.ndarray, tokenizer: UniVLATokenizer, actions: ActionTokens,
                  with_targets: bool = True, augment: UniVLAAugment | None = None, eval_crop: bool = False,
-                 grid: tuple[int, int] | None = None) -> None:
+                 grid: tuple[int, int] | None = None, posttrain: PosttrainSamples | None = None) -> None:
         if augment is not None and eval_crop:
             raise ValueError("an item is either augmented (training) or centre-cropped (validation), not both")
         if with_targets and (augment is not None or eval_crop) and grid is None:
@@ -107,6 +108,7 @@ class GladDataset(Dataset):
         self.frames = np.asarray(frames, dtype=np.int64)
         self.tokenizer = tokenizer
         self.actions = actions
+        self.posttrain = posttrain
         self._lerobot: Any = None
         self._store: FeatureStore | None = None
         self._prompts: dict[str, list[int]] = {}
@@ -130,7 +132,9 @@ class GladDataset(Dataset):
             self._store = open_store(self.spec.cache, verify_checksums=self.spec.verify_checksums)
         return self._store
 
-    def _prompt_ids(self, task: str) -> list[int]:
+    def _prompt_ids(self, task: str, history: tuple[int, ...] = ()) -> list[int]:
+        if history:
+            return self.tokenizer.prompt_ids(task, history)
         if task not in self._prompts:
             self._prompts[task] = self.tokenizer.prompt_ids(task)
         return self._prompts[task]
@@ -141,7 +145,8 @@ class GladDataset(Dataset):
         row = self.lerobot[index]
         if int(row["index"]) != index:
             raise DataMismatchError(f"{self.spec.root}: row {index} of the dataset holds frame {int(row['index'])}")
-        input_ids, labels = sample_ids(self._prompt_ids(str(row["task"])),
+        history = self.posttrain.history(epoch, index) if self.posttrain is not None else ()
+        input_ids, labels = sample_ids(self._prompt_ids(str(row["task"]), history),
                                        self.actions.token_ids(index, row).tolist(), self.tokenizer.eos_id)
         item = {
             "pixels": self.spec.view(_uint8_hwc(row[self.spec.camera])),
@@ -150,6 +155,8 @@ class GladDataset(Dataset):
             "index": index,
             "episode": int(row["episode_index"]),
         }
+        if self.posttrain is not None:
+            item["actions"] = torch.from_numpy(self.posttrain.chunk(index).astype(np.float32))
         box = None
         if self.augment is not None:
             item["pixels"], box = self.augment(item["pixels"], epoch, index)

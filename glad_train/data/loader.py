@@ -91,6 +91,8 @@ class Collate:
             batch["targets"] = torch.stack([it["target"] for it in items])
         if "box" in items[0]:
             batch["boxes"] = torch.stack([it["box"] for it in items])
+        if "actions" in items[0]:
+            batch["actions"] = torch.stack([it["actions"] for it in items])
         return batch
 
 

@@ -171,8 +171,9 @@ def check_rows_written(paired: PairedData, frames: np.ndarray, store: FeatureSto
         )
 
 
-def open_latent_actions(paired: PairedData, verify_checksums: bool = True) -> FeatureStore:
-    """The store's latent-action codes, checked to cover the episodes and camera the features are trained on.
+def open_latent_actions(paired: PairedData, verify_checksums: bool = True, window: int | None = None) -> FeatureStore:
+    """The store's latent-action codes, checked to cover the episodes and camera the features are trained on;
+    ``window``: the pair window the run needs, named in the command a store without codes is told to run.
 
     Raises ``ConfigError`` for a store without them, ``DataMismatchError`` where they were made from another state
     of the dataset or lack the camera, ``MissingRowsError`` where they are not published yet.
@@ -182,7 +183,8 @@ def open_latent_actions(paired: PairedData, verify_checksums: bool = True) -> Fe
     except MissingArrayError:
         raise ConfigError(
             f"store {paired.cache} holds no latent actions: extract them into it with `featcache extract --teacher "
-            f"univla-lam --teacher-weights lam-stage-2.ckpt --out {paired.cache}`, or give --action-column COLUMN"
+            f"univla-lam --teacher-weights lam-stage-2.ckpt{f' --lam-window {window}' if window else ''} --out "
+            f"{paired.cache}`" + ("" if window else ", or give --action-column COLUMN")
         ) from None
     if codes.published is None:
         raise MissingRowsError(

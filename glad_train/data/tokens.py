@@ -30,9 +30,15 @@ ACT_TOKENS = tuple(f"<ACT_{code}>" for code in range(NUM_CODES))
 NUM_BINS = 256  # OpenVLA's action bins: they take over the 256 ids before <PAD>, the least used ones
 
 
-def prompt_for(instruction: str) -> str:
+HISTORY_PROMPT = "In: What action should the robot take to {instruction}? History action {history}\nOut: "
+
+
+def prompt_for(instruction: str, history: tuple[int, ...] = ()) -> str:
     """UniVLA's prompt: the instruction lower-cased and otherwise as it is (a final period stays), as its RLDS
-    transform makes it, so a checkpoint trained by UniVLA sees the text it was trained on."""
+    transform makes it, so a checkpoint trained by UniVLA sees the text it was trained on. ``history``: the previous
+    step's latent-action codes, as UniVLA's post-training prompt gives them (``RLDSBatchTransformLIBERO_withHis``)."""
+    if history:
+        return HISTORY_PROMPT.format(instruction=instruction.lower(), history="".join(ACT_TOKENS[c] for c in history))
     return PROMPT.format(instruction=instruction.lower())
 
 
@@ -83,9 +89,10 @@ class UniVLATokenizer:
         """Id of action bin 0: the bins are the ``NUM_BINS`` ids just before ``<PAD>`` (OpenVLA's last 256)."""
         return self.pad_id - NUM_BINS
 
-    def prompt_ids(self, instruction: str) -> list[int]:
-        """``[BOS]`` and the prompt's ids: what LLaMA-2's tokenizer gives for the prompt with special tokens."""
-        return [self.bos_id, *self._tokenizer.encode(prompt_for(instruction), add_special_tokens=False)]
+    def prompt_ids(self, instruction: str, history: tuple[int, ...] = ()) -> list[int]:
+        """``[BOS]`` and the prompt's ids: what LLaMA-2's tokenizer gives for the prompt with special tokens (the
+        history's ``<ACT_k>`` among them)."""
+        return [self.bos_id, *self._tokenizer.encode(prompt_for(instruction, history), add_special_tokens=False)]
 
 
 def byte_tokenizer() -> Any:

@@ -43,10 +43,13 @@ class ActionLosses:
 
 def action_losses(student: Any, decoder: ActionDecoder, *, input_ids: torch.Tensor, attention_mask: torch.Tensor,
                   pixel_values: torch.Tensor, labels: torch.Tensor, actions: torch.Tensor,
-                  pad_token_id: int) -> ActionLosses:  # fmt: skip
+                  pad_token_id: int | None = None) -> ActionLosses:  # fmt: skip
     """UniVLA's post-training losses for one batch (``Wrapped_Model.forward`` and ``action_decoder_forward``):
     ``student`` is UniVLA (LoRA-wrapped or not), ``pixel_values`` as :func:`glad_train.model.pixel_values` makes
-    them, ``actions`` ``[B, window, action_dim]`` normalised. The decoder runs in float32 on the states."""
+    them, ``actions`` ``[B, window, action_dim]`` normalised. The decoder runs in float32 on the states.
+    ``pad_token_id``: ``<PAD>``, the latent-action tokens' ids are above it (default: the student config's)."""
+    if pad_token_id is None:
+        pad_token_id = int(student.config["pad_token_id"])
     out = student(input_ids=input_ids, attention_mask=attention_mask, pixel_values=pixel_values, labels=labels,
                   output_hidden_states=True)  # fmt: skip
     states = out.hidden_states[-1]

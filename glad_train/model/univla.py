@@ -107,10 +107,15 @@ def _tower(model_id: str, image_size: int, act_layer: str | None, overrides: Map
         if isinstance(module, LayerScale):
             parent, _, child = name.rpartition(".")
             setattr(tower.get_submodule(parent), child, ScaleFactor(module.gamma))
-    unused = [tower.blocks[-1], tower.norm] + ([tower.attn_pool] if tower.attn_pool is not None else [])
-    for module in unused:
-        module.requires_grad_(False)
+    _freeze_unused_tail(tower)
     return tower
+
+
+def _freeze_unused_tail(tower: VisionTransformer) -> None:
+    """UniVLA reads each tower's second-to-last block: its last block, final norm and pooling head never run, so no
+    gradient ever reaches them (or the LoRA put on them)."""
+    for module in [tower.blocks[-1], tower.norm] + ([tower.attn_pool] if tower.attn_pool is not None else []):
+        module.requires_grad_(False)
 
 
 def _patches(tower: VisionTransformer, images: torch.Tensor) -> torch.Tensor:
@@ -313,15 +318,51 @@ def lora_targets(model: nn.Module) -> list[str]:
 def apply_lora(model: UniVLA, rank: int, alpha: int | None = None, dropout: float = 0.0) -> Any:
     """``model`` with LoRA on UniVLA's module set (:func:`lora_targets`), through peft, as UniVLA post-trains it:
     ``LoraConfig(r=rank, lora_alpha=min(rank, 16), lora_dropout=dropout, init_lora_weights="gaussian")`` (``alpha``
-    overrides UniVLA's choice). Base weights frozen; the returned ``PeftModel`` reads as the model (its attributes
-    pass through)."""
+    overrides UniVLA's choice). Base weights frozen, and the LoRA of the towers' tails that never run (UniVLA's
+    gets no gradient either); the returned ``PeftModel`` reads as the model (its attributes pass through)."""
     from peft import LoraConfig, get_peft_model
 
     if rank < 1:
         raise ConfigError(f"--lora-rank must be >= 1, got {rank}")
     config = LoraConfig(r=rank, lora_alpha=min(rank, 16) if alpha is None else alpha, lora_dropout=dropout,
                         target_modules=lora_targets(model), init_lora_weights="gaussian")  # fmt: skip
-    return get_peft_model(model, config)
+    wrapped = get_peft_model(model, config)
+    for tower in (model.vision_backbone.featurizer, model.vision_backbone.fused_featurizer):
+        _freeze_unused_tail(tower)
+    return wrapped
+
+
+PEFT_PREFIX = "base_model.model."
+ADAPTER = "default"  # peft's name of the one adapter
+
+
+def split_lora_state(state: Mapping[str, torch.Tensor], scaling: float) -> tuple[dict[str, torch.Tensor],
+                                                                                    dict[str, torch.Tensor]]:
+    """A LoRA-wrapped student's state dict (``apply_lora``'s keys) as ``(merged, adapter)``: the student's own
+    state dict with each LoRA merged into its weight (``W + scaling · B·A``, what peft's ``merge_and_unload``
+    computes, for Linear and Conv2d), and the adapter's tensors under the names peft saves them with
+    (``base_model.model.<module>.lora_A.weight``). Works on a gathered state dict, however the model was sharded."""
+    merged: dict[str, torch.Tensor] = {}
+    adapter: dict[str, torch.Tensor] = {}
+    for key, value in state.items():
+        name = key.removeprefix(PEFT_PREFIX)
+        for part in ("lora_A", "lora_B"):
+            marker = f".{part}.{ADAPTER}."
+            if marker in name:
+                adapter[PEFT_PREFIX + name.replace(marker, f".{part}.")] = value
+                break
+        else:
+            merged[name.replace(".base_layer.", ".")] = value
+    for key in [k for k in adapter if k.endswith(".lora_A.weight")]:
+        module = key.removeprefix(PEFT_PREFIX).removesuffix(".lora_A.weight")
+        down, up = adapter[key].float(), adapter[f"{PEFT_PREFIX}{module}.lora_B.weight"].float()
+        weight = merged[f"{module}.weight"]
+        if weight.ndim == 4:  # a convolution: A is the kernel to rank channels, B a 1x1 back to the outputs
+            delta = torch.einsum("or,rikl->oikl", up[:, :, 0, 0], down)
+        else:
+            delta = up @ down
+        merged[f"{module}.weight"] = (weight.float() + scaling * delta).to(weight.dtype)
+    return merged, adapter
 
 
 def _load_adapter(model: UniVLA, adapter: Path) -> Any:

@@ -1,4 +1,4 @@
-"""The training skeleton, the pretraining recipe on it, and their parts: state, checkpoints, schedule, metrics,
+"""The training skeleton, the pretraining and post-training recipes on it, and their parts: state, checkpoints, schedule, metrics,
 distributed setup, parallelism."""
 
 from glad_train.train.checkpoint import (
@@ -12,6 +12,7 @@ from glad_train.train.checkpoint import (
 from glad_train.train.distributed import DistEnv, init_distributed
 from glad_train.train.metrics import MetricsLog, plot_loss_curve, read_metrics
 from glad_train.train.parallel import Parallel
+from glad_train.train.posttrain import PosttrainRecipe, posttrain
 from glad_train.train.pretrain import PretrainRecipe, PretrainResult, pretrain
 from glad_train.train.schedule import LRSchedule
 from glad_train.train.state import TrainState
@@ -22,6 +23,7 @@ __all__ = [
     "LRSchedule",
     "MetricsLog",
     "Parallel",
+    "PosttrainRecipe",
     "PretrainRecipe",
     "PretrainResult",
     "RunResult",
@@ -31,6 +33,7 @@ __all__ = [
     "init_distributed",
     "load_checkpoint",
     "plot_loss_curve",
+    "posttrain",
     "pretrain",
     "prune_checkpoints",
     "read_metrics",

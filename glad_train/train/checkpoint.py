@@ -23,7 +23,7 @@ import json
 import os
 import shutil
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -42,11 +42,12 @@ from torch.distributed.checkpoint.state_dict import (
 from featcache.store.records import checksum_file, fsync_path
 from glad_train.config import IMAGE_AUG_DEFAULT, RESUME_CHECKED_FIELDS, RESUME_SAFE_FIELDS, RunConfig
 from glad_train.errors import CheckpointError
-from glad_train.model import GladModel, save_univla_state
+from glad_train.model import save_univla_state
 from glad_train.model.univla import write_univla_config
 from glad_train.train.distributed import DistEnv, barrier, gather_lists
 
-__all__ = ["CHECKPOINT_FORMAT", "MANIFEST_FILE", "STATE_FILE", "TRAIN_DIR", "check_resumable", "checkpoint_dir",
+__all__ = ["CHECKPOINT_FORMAT", "MANIFEST_FILE", "STATE_FILE", "TRAIN_DIR", "Exporter", "check_resumable",
+           "checkpoint_dir", "export_student",
            "load_checkpoint", "load_training_state", "prune_checkpoints", "resolve_resume", "save_checkpoint",
            "verify_checkpoint"]
 
@@ -115,13 +116,23 @@ def _replace(staging: Path, final: Path) -> None:
     shutil.rmtree(replaced, ignore_errors=True)
 
 
-def save_checkpoint(out: str | Path, step: int, model: GladModel, optimizer: torch.optim.Optimizer,
-                    state: dict[str, Any], env: DistEnv, export: bool, keep: int = 0) -> Path:
+Exporter = Callable[[dict[str, torch.Tensor], Path], None]
+
+
+def export_student(whole: dict[str, torch.Tensor], config: dict[str, Any], folder: Path) -> None:
+    """The student of a whole (gathered) model state dict, in UniVLA's Hugging Face layout."""
+    student = {key[len(_STUDENT):]: value for key, value in whole.items() if key.startswith(_STUDENT)}
+    save_univla_state(config, student, folder)
+
+
+def save_checkpoint(out: str | Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer,
+                    state: dict[str, Any], env: DistEnv, exporter: Exporter | None = None, keep: int = 0) -> Path:
     """Write the checkpoint of ``step``; every process calls it. ``state``: everything but the tensors.
 
-    ``model`` is the model itself (FSDP-sharded or not), not a DDP wrapper. ``export``: also write the student in
-    UniVLA's Hugging Face layout, gathered whole on rank 0. ``keep``: then keep only the newest ``keep``
-    checkpoints (0: all).
+    ``model`` is the model itself (FSDP-sharded or not), not a DDP wrapper, with the student as ``.student``.
+    ``exporter``: also export the model, gathered whole on rank 0, into the checkpoint's folder (the recipe's
+    ``export_files``: for pretraining the student in UniVLA's Hugging Face layout); without it, the student's
+    ``config.json`` alone. ``keep``: then keep only the newest ``keep`` checkpoints (0: all).
     """
     final = checkpoint_dir(out, step)
     staging = _staging(final)
@@ -136,16 +147,14 @@ def save_checkpoint(out: str | Path, step: int, model: GladModel, optimizer: tor
     # Each rank checksums the shards it wrote (a 7B's are ~90 GB in all): rank 0 gets the digests, not the work.
     hashed = gather_lists(_hashed(staging, own_shard_files(staging, env.rank)), env)
     whole = None
-    if export:  # collective: every rank sends its shards, rank 0 alone receives (into CPU memory)
+    if exporter is not None:  # collective: every rank sends its shards, rank 0 alone receives (into CPU memory)
         whole = get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
     if env.is_main:
         torch.save(state | {"format": CHECKPOINT_FORMAT}, staging / STATE_FILE)
-        config = model.student.config
         if whole is not None:
-            student = {key[len(_STUDENT):]: value for key, value in whole.items() if key.startswith(_STUDENT)}
-            save_univla_state(config, student, staging)
-        else:
-            write_univla_config(config, staging)
+            exporter(whole, staging)
+        if not (staging / "config.json").is_file():  # what a resumed run builds the model's layout from
+            write_univla_config(model.student.config, staging)
         _write_manifest(staging, step, hashed)
         _replace(staging, final)
         prune_checkpoints(out, keep)

@@ -11,6 +11,7 @@ import logging
 from dataclasses import replace
 from typing import Any
 
+import numpy as np
 import torch
 
 from featcache.arrays import FEATURES, LATENT_ACTIONS
@@ -41,7 +42,7 @@ from glad_train.data import (
     teacher_crop,
 )
 from glad_train.errors import DataMismatchError
-from glad_train.model import PATCH_GRID, GladModel, GladOutput, make_student, rebuild_buffers
+from glad_train.model import PATCH_GRID, GladModel, GladOutput, UniVLA, make_student, rebuild_buffers
 from glad_train.train.checkpoint import check_resumable
 from glad_train.train.parallel import Parallel
 from glad_train.train.trainer import RunResult, Trainer
@@ -50,7 +51,6 @@ __all__ = ["PretrainRecipe", "PretrainResult", "pretrain"]
 
 log = logging.getLogger("glad_train")
 
-_BATCH_KEYS = ("pixels", "input_ids", "attention_mask", "labels", "targets")
 PretrainResult = RunResult
 
 
@@ -81,7 +81,7 @@ class PretrainRecipe(Trainer):
         if paired.quarantined:
             log.warning("leaving out quarantined episodes %s (no targets or latent actions for %s)",
                         sorted(paired.quarantined), paired.camera)
-        train_frames, val_frames = frames_of(paired.info, train_eps), frames_of(paired.info, val_eps)
+        train_frames, val_frames = self.sample_frames(train_eps), self.sample_frames(val_eps)
         for store in [s for s in (paired.store, codes) if s is not None]:
             check_rows_written(paired, train_frames, store)
             check_rows_written(paired, val_frames, store)
@@ -90,8 +90,9 @@ class PretrainRecipe(Trainer):
         augment = UniVLAAugment(cfg.seed) if cfg.image_aug == "univla" else None
         self.sampler = EpochBatchSampler(len(train_frames), cfg.batch_size, cfg.seed, self.env.rank,
                                          self.env.world_size, with_epoch=augment is not None)
+        extras = self.item_extras()
         self.train_data = GladDataset(spec, train_frames, self.tokenizer, self.actions, with_targets=False,
-                                      augment=augment)
+                                      augment=augment, **extras)
         self.read_targets = TargetReader(paired.cache, paired.camera, cfg.verify_checksums, pin)
         self.loader = make_loader(self.train_data, self.sampler, collate, cfg.num_workers, pin)
         self.val_loader = None
@@ -99,13 +100,21 @@ class PretrainRecipe(Trainer):
             val_sampler = EpochBatchSampler(len(val_frames), cfg.batch_size, cfg.seed, self.env.rank,
                                             self.env.world_size, shuffle=False, drop_last=False)
             val_data = GladDataset(spec, val_frames, self.tokenizer, self.actions, with_targets=False,
-                                   eval_crop=cfg.eval_crop)
+                                   eval_crop=cfg.eval_crop, **extras)
             self.val_loader = make_loader(val_data, val_sampler, collate, 0, pin)
         self.split = {"train_episodes": train_eps, "val_episodes": val_eps,
                       "train_frames": len(train_frames), "val_frames": len(val_frames)}
         if checkpoint is not None:
             check_resumable(checkpoint, cfg, self.env.world_size, self.tokenizer.fingerprint, self.split,
                             self.inputs, self.action_mode)
+
+    def sample_frames(self, episodes: list[int]) -> np.ndarray:
+        """The frames of ``episodes`` that are samples: every one."""
+        return frames_of(self.paired.info, episodes)
+
+    def item_extras(self) -> dict[str, Any]:
+        """What else the recipe's items carry (``GladDataset``'s keyword arguments)."""
+        return {}
 
     def _actions(self, checkpoint: dict[str, Any] | None) -> tuple[ActionTokens, FeatureStore | None]:
         """The action tokens, and the store's latent actions where the codes come from there."""
@@ -138,11 +147,8 @@ class PretrainRecipe(Trainer):
         resuming = self.checkpoint_path is not None
         student = make_student(cfg.preset, self.checkpoint_path or cfg.init_from, self.tokenizer.size,
                                self.tokenizer.pad_id, layout_only=resuming)
-        if cfg.freeze_vision:
-            student.vision_backbone.requires_grad_(False)
         with torch.device("meta") if resuming else contextlib.nullcontext():
-            self.model = GladModel(student, self.paired.feature_dim, cfg.align_layer, cfg.distill_weight,
-                                   cfg.distill_loss)
+            self.model = self.objective(student)
         use_bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and self.env.device.type == "cuda")
         self.parallel = Parallel.create(cfg.strategy, self.env, cfg.shard_size)
         self.parallel.prepare(self.model, bf16=use_bf16, activation_checkpointing=cfg.activation_checkpointing)
@@ -156,9 +162,18 @@ class PretrainRecipe(Trainer):
         self.autocast = (lambda: torch.autocast(self.env.device.type, dtype=torch.bfloat16)) if use_bf16 \
             else contextlib.nullcontext
 
+    def objective(self, student: UniVLA) -> torch.nn.Module:
+        """The module trained: the student inside the recipe's objective (built on the meta device when resuming)."""
+        cfg = self.config
+        if cfg.freeze_vision:
+            student.vision_backbone.requires_grad_(False)
+        return GladModel(student, self.paired.feature_dim, cfg.align_layer, cfg.distill_weight, cfg.distill_loss)
+
+    batch_keys = ("pixels", "input_ids", "attention_mask", "labels", "targets")  # the objective's arguments
+
     def on_device(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         batch = self.read_targets(batch)
-        moved = {k: batch[k].to(self.env.device, non_blocking=True) for k in _BATCH_KEYS}
+        moved = {k: batch[k].to(self.env.device, non_blocking=True) for k in self.batch_keys}
         if "boxes" in batch:  # an augmented or centre-cropped image: its target resampled to the region it shows
             moved["targets"] = crop_targets(moved["targets"], self.paired.grid, batch["boxes"])
         return moved

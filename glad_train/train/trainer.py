@@ -24,6 +24,7 @@ from tqdm import tqdm
 from glad_train.config import RunConfig
 from glad_train.errors import ConfigError, TrainingDivergedError
 from glad_train.train.checkpoint import (
+    export_student,
     load_checkpoint,
     load_training_state,
     resolve_resume,
@@ -97,6 +98,13 @@ class Trainer:
     def checkpoint_contents(self) -> dict[str, Any]:
         """What a checkpoint of this recipe carries besides the tensors and the skeleton's own state."""
         return {}
+
+    def export_files(self, whole: dict[str, torch.Tensor], folder: Path) -> None:
+        """Write the run's product into checkpoint ``folder`` from the whole model state dict (rank 0): by default
+        the student in UniVLA's Hugging Face layout, for UniVLA's code and ``--init-from``."""
+        export_student(whole, self.model.student.config, folder)
+
+    export_every = 0  # steps between exports besides the last (0: only at the end)
 
     # ── setup ──────────────────────────────────────────────────────────────────────────────────────────────────
     def setup(self) -> None:
@@ -232,8 +240,10 @@ class Trainer:
                              record["samples_per_s"])
             if cfg.eval_every and self.state.step % cfg.eval_every == 0 and self.state.step < last:
                 self.evaluate()
-            if cfg.checkpoint_every and self.state.step % cfg.checkpoint_every == 0 and self.state.step < last:
-                self.save()
+            export = bool(self.export_every) and self.state.step % self.export_every == 0
+            checkpoint = bool(cfg.checkpoint_every) and self.state.step % cfg.checkpoint_every == 0
+            if (checkpoint or export) and self.state.step < last:
+                self.save(export=export)
         bar.close()
         elapsed = time.perf_counter() - started
         self.result.samples_per_s = (self.state.step - first_step) * samples_per_step / max(elapsed, 1e-9)
@@ -302,7 +312,7 @@ class Trainer:
             "rng": capture_rng(),
         }
         path = save_checkpoint(self.config.out, self.state.step, self.model, self.optimizer, contents, self.env,
-                               export=export, keep=self.config.keep_checkpoints)  # fmt: skip
+                               self.export_files if export else None, keep=self.config.keep_checkpoints)  # fmt: skip
         self.result.checkpoint = str(path)
         return path
 

@@ -60,3 +60,16 @@ def run_rank(rank: int, world_size: int, port: int, store: str, base: str) -> No
                     for name, r in runs.items()} | {"hashed": hashed}, results / f"sharded-rank{rank}.pt")
     finally:
         dist.destroy_process_group()
+
+
+def run_posttrain_rank(rank: int, world_size: int, port: int, store: str, base: str, overrides: dict) -> None:
+    """Post-training under fsdp, 2 processes x 1 sample: the losses of each step, saved by rank 0."""
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world_size),
+                      LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world_size))
+    torch.set_num_threads(1)
+    from glad_train import PosttrainConfig, posttrain
+
+    result = posttrain(PosttrainConfig(cache=store, out=str(Path(base) / "fsdp"), strategy="fsdp", batch_size=1,
+                                       **overrides))  # fmt: skip
+    if rank == 0:
+        torch.save({"history": result.history, "checkpoint": result.checkpoint}, Path(base) / "posttrain-fsdp.pt")

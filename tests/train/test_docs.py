@@ -20,3 +20,16 @@ def test_docs_cover_objective_presets_and_options():
     for param in pretrain.params:
         for flag in param.opts + param.secondary_opts:
             assert flag in text, flag
+
+
+def test_the_posttraining_doc_covers_every_option_and_the_export():
+    from glad_train.cli import posttrain
+
+    text = (DOC.parent / "posttraining.md").read_text()
+    for needle in ("12,640,340", "lm_head", "dataset_statistics.json", "action_decoder.pt", "adapter/",
+                   "run_libero_eval.py", "--lam-window 12", "3.5e-4", "3.5e-5"):
+        assert needle in text, needle
+    pretrain_flags = {flag for param in pretrain.params for flag in param.opts + param.secondary_opts}
+    for param in posttrain.params:
+        for flag in param.opts + param.secondary_opts:
+            assert flag in text or flag in pretrain_flags, flag

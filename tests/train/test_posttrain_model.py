@@ -14,9 +14,6 @@ from glad_train.errors import CheckpointError
 from glad_train.model import ActionDecoder, apply_lora, load_action_decoder, load_univla, lora_targets
 from glad_train.model.posttrain import action_losses
 
-PAD = 32000
-
-
 def relative_error(ours: torch.Tensor, reference: torch.Tensor) -> float:
     return float((ours - reference).norm() / reference.norm().clamp(min=1e-12))
 
@@ -71,9 +68,13 @@ def test_lora_goes_on_exactly_univlas_modules(reference_dir, towers, reference_j
     wrapped = apply_lora(model, rank=4)
     assert sorted(n.removeprefix("base_model.model.") for n, m in wrapped.named_modules() if hasattr(m, "lora_A")
                   and n.removeprefix("base_model.model.") in expected) == sorted(expected)  # fmt: skip
-    trainable = sum(p.numel() for p in wrapped.parameters() if p.requires_grad)
-    assert trainable == reference_json["lora_trainable_parameters"]
-    assert all("lora_" in n for n, p in wrapped.named_parameters() if p.requires_grad)
+    lora = {n: p for n, p in wrapped.named_parameters() if "lora_" in n}
+    assert sum(p.numel() for p in lora.values()) == reference_json["lora_trainable_parameters"]
+    trainable = [n for n, p in wrapped.named_parameters() if p.requires_grad]
+    assert trainable and all("lora_" in n for n in trainable)
+    # The towers' last block, norm and SigLIP's pooling head never run: their LoRA gets no gradient, here frozen.
+    assert sorted({n.split(".lora_")[0] for n in lora} - {n.split(".lora_")[0] for n in trainable}) == sorted(
+        f"base_model.model.{m}" for m in expected if ".blocks.2." in m or "attn_pool" in m)
 
 
 def test_the_losses_and_gradients_equal_univlas(reference_dir, towers, post_dir, post_io):
@@ -81,8 +82,8 @@ def test_the_losses_and_gradients_equal_univlas(reference_dir, towers, post_dir,
     student.train()
     decoder = load_action_decoder(post_dir / "action_decoder.pt")
     losses = action_losses(student, decoder, input_ids=post_io["input_ids"], attention_mask=post_io["attention_mask"],
-                           pixel_values=post_io["pixel_values"], labels=post_io["labels"], actions=post_io["actions"],
-                           pad_token_id=PAD)  # fmt: skip
+                           pixel_values=post_io["pixel_values"], labels=post_io["labels"],
+                           actions=post_io["actions"])  # the student's config names <PAD>: 32000, as UniVLA's
     ours = {"ce_loss": losses.ce, "l1_loss": losses.l1, "l1_loss_first_step": losses.l1_first_step,
             "total_loss": losses.total, "pred_action": losses.pred_action,
             "logits_last8": losses.output.logits[:, -8:]}  # fmt: skip

@@ -162,7 +162,8 @@ def test_help(args):
 def test_config_checks_values():
     with pytest.raises(ConfigError, match="--steps must be >= 1"):
         PretrainConfig(cache="x", steps=0)
-    with pytest.raises(ConfigError, match="--optim-preset must be one of default, paper, got 'fast'"):
+    with pytest.raises(ConfigError, match="--optim-preset must be one of default, paper, univla-libero, glad-libero, "
+                                          "got 'fast'"):
         PretrainConfig(cache="x", optim_preset="fast")
     with pytest.raises(ConfigError, match="--preset univla-7b starts from UniVLA's checkpoint: give --init-from"):
         PretrainConfig(cache="x", preset="univla-7b", tokenizer="llama2")

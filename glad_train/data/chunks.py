@@ -1,0 +1,137 @@
+"""Post-training's samples, as UniVLA's LIBERO post-training makes them (``RLDSBatchTransformLIBERO_withHis``), from
+the dataset's action column and the store's latent actions.
+
+For image frame ``t``: the action chunk ``a[t .. t + window - 1]``, normalised as UniVLA normalises LIBERO's
+actions; the target codes, row ``t`` of the store's latent actions made with ``--lam-window window`` (the pair
+``(t, t + window - 1)``); and, with probability ½, the previous step's codes, row ``t - 1``, as the prompt's history.
+Only frames whose whole chunk lies in their episode are samples: UniVLA also trains on windows padded at the start
+of an episode (its first frame repeated), which are left out here.
+
+Actions: UniVLA's LIBERO transform first makes the gripper (dimension 6) 1 = open (``1 - clip(g, 0, 1)`` of LIBERO's
+-1 open / +1 close), then normalises dimensions 0-5 to [-1, 1] between their 1st and 99th percentiles over the whole
+dataset (``BOUNDS_Q99``: clipped; a dimension without spread is 0) and leaves the gripper as it is. The statistics are
+saved as UniVLA's ``dataset_statistics.json``, which its evaluation un-normalises with.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from featcache.sources import DatasetInfo
+from glad_train.data.actions import CodeSource
+from glad_train.errors import ConfigError, DataMismatchError
+
+__all__ = ["ACTION_DIM", "ActionStatistics", "PosttrainSamples", "chunk_frames", "read_actions", "univla_gripper"]
+
+ACTION_DIM = 7  # LIBERO's end-effector deltas (6) and the gripper
+GRIPPER = 6
+_EPS = 1e-8
+
+
+def read_actions(root: str | Path, column: str, num_frames: int) -> np.ndarray:
+    """The ``column`` of every frame of the LeRobot dataset at ``root``, ``[num_frames, D]`` by global index."""
+    files = sorted((Path(root) / "data").rglob("*.parquet"))
+    parts, indices = [], []
+    for path in files:
+        names = pq.read_schema(path).names
+        if column not in names:
+            raise ConfigError(f"the dataset at {root} has no action column {column!r} (--action-column); "
+                              f"{path.name} has {', '.join(n for n in names if not n.startswith('observation.'))}")
+        table = pq.read_table(path, columns=["index", column])
+        indices.append(table.column("index").to_numpy())
+        parts.append(np.asarray(table.column(column).to_pylist(), dtype=np.float64).reshape(table.num_rows, -1))
+    if not parts:
+        raise ConfigError(f"the dataset at {root} has no data files")
+    index, values = np.concatenate(indices), np.concatenate(parts)
+    if not np.array_equal(np.sort(index), np.arange(num_frames)):
+        raise DataMismatchError(f"the data files of {root} do not hold frames 0..{num_frames - 1} once each")
+    actions = np.empty_like(values)
+    actions[index] = values
+    if actions.shape[1] != ACTION_DIM:
+        raise ConfigError(f"{column!r} of the dataset at {root} has {actions.shape[1]} dimensions; UniVLA's action "
+                          f"decoder predicts LIBERO's {ACTION_DIM} (6 end-effector deltas and the gripper)")
+    return actions
+
+
+def univla_gripper(actions: np.ndarray) -> np.ndarray:
+    """LIBERO's gripper (-1 open, +1 close) as UniVLA trains on it: 1 open, 0 closed."""
+    out = np.array(actions, dtype=np.float64)
+    out[:, GRIPPER] = 1.0 - np.clip(out[:, GRIPPER], 0.0, 1.0)
+    return out
+
+
+@dataclass(frozen=True)
+class ActionStatistics:
+    """UniVLA's action statistics (``rlds/utils/data_utils.py``): per dimension, and which are normalised."""
+
+    mean: tuple[float, ...]
+    std: tuple[float, ...]
+    max: tuple[float, ...]
+    min: tuple[float, ...]
+    q01: tuple[float, ...]
+    q99: tuple[float, ...]
+    mask: tuple[bool, ...]
+    num_transitions: int
+    num_trajectories: int
+
+    @classmethod
+    def of(cls, actions: np.ndarray, num_trajectories: int) -> ActionStatistics:
+        """Of the (gripper-transformed) actions of every frame."""
+        def listed(values: np.ndarray) -> tuple[float, ...]:
+            return tuple(float(v) for v in values)
+
+        return cls(mean=listed(actions.mean(0)), std=listed(actions.std(0)), max=listed(actions.max(0)),
+                   min=listed(actions.min(0)), q01=listed(np.quantile(actions, 0.01, axis=0)),
+                   q99=listed(np.quantile(actions, 0.99, axis=0)),
+                   mask=tuple(d != GRIPPER for d in range(actions.shape[1])), num_transitions=len(actions),
+                   num_trajectories=num_trajectories)  # fmt: skip
+
+    def normalise(self, actions: np.ndarray) -> np.ndarray:
+        low, high, mask = np.asarray(self.q01), np.asarray(self.q99), np.asarray(self.mask)
+        scaled = np.clip(2.0 * (actions - low) / (high - low + _EPS) - 1.0, -1.0, 1.0)
+        scaled = np.where(high == low, 0.0, scaled)
+        return np.where(mask, scaled, actions)
+
+    def to_univla(self, name: str) -> dict[str, Any]:
+        """``dataset_statistics.json`` as UniVLA writes it (``save_dataset_statistics``), keyed by dataset name."""
+        action = {k: list(getattr(self, k)) for k in ("mean", "std", "max", "min", "q01", "q99", "mask")}
+        return {name: {"action": action, "num_transitions": self.num_transitions,
+                       "num_trajectories": self.num_trajectories}}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ActionStatistics:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+def chunk_frames(info: DatasetInfo, episodes: Sequence[int], window: int) -> np.ndarray:
+    """The frames of ``episodes`` whose chunk of ``window`` actions lies within their episode."""
+    frames = [np.arange(info.episodes[e].start, info.episodes[e].stop - window + 1) for e in episodes]
+    return np.concatenate(frames).astype(np.int64) if frames else np.zeros(0, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class PosttrainSamples:
+    """What a post-training item carries besides pretraining's: the chunk, and the history codes (picklable, for
+    DataLoader workers)."""
+
+    actions: np.ndarray  # [num_frames, ACTION_DIM] float32, normalised
+    episode_start: np.ndarray  # [num_frames] int64: the first frame of each frame's episode
+    codes: CodeSource
+    window: int
+    seed: int
+
+    def chunk(self, index: int) -> np.ndarray:
+        return self.actions[index : index + self.window]
+
+    def history(self, epoch: int, index: int) -> tuple[int, ...]:
+        """The previous step's four codes, drawn with probability ½ per (seed, epoch, frame); none for an episode's
+        first frame."""
+        if index == self.episode_start[index] or np.random.default_rng([self.seed, epoch, index]).random() >= 0.5:
+            return ()
+        return tuple(int(c) for c in np.asarray(self.codes.codes(index - 1, {})).reshape(-1))

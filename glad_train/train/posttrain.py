@@ -1,0 +1,157 @@
+"""GLaD's second stage: UniVLA's LIBERO post-training plus the alignment term, from the cache only (no teacher, no
+latent action model at training time), on the shared training skeleton.
+
+The student (from ``--init-from``: a pretrained GLaD or UniVLA checkpoint) gets LoRA on UniVLA's module set; UniVLA's
+action decoder and the alignment head are trained in full. Samples are ``glad_train.data.chunks``'s; the objective
+is ``glad_train.model.posttrain``'s. Each export (the end, and every ``--save-every`` steps) is a checkpoint folder
+holding what UniVLA's evaluation loads: the merged model in the Hugging Face layout, ``action_decoder.pt`` and
+``dataset_statistics.json``; besides them the peft adapter (``adapter/``) and the alignment head
+(``alignment_head.pt``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+
+from featcache.arrays import LATENT_ACTIONS
+from featcache.store import FeatureStore
+from glad_train.config import PosttrainConfig
+from glad_train.data import (
+    ACTION_DIM,
+    ActionStatistics,
+    ActionTokens,
+    LatentActions,
+    PosttrainSamples,
+    StoreCodes,
+    chunk_frames,
+    open_latent_actions,
+    read_actions,
+    univla_gripper,
+)
+from glad_train.errors import ConfigError
+from glad_train.model import ActionDecoder, UniVLA, apply_lora, load_action_decoder
+from glad_train.model.posttrain import PosttrainModel, PosttrainOutput
+from glad_train.model.univla import save_univla_state, split_lora_state
+from glad_train.train.pretrain import PretrainRecipe
+from glad_train.train.trainer import RunResult
+
+__all__ = ["ADAPTER_DIR", "ALIGNMENT_FILE", "DECODER_FILE", "STATISTICS_FILE", "PosttrainRecipe", "posttrain"]
+
+log = logging.getLogger("glad_train")
+
+ADAPTER_DIR = "adapter"
+DECODER_FILE = "action_decoder.pt"
+ALIGNMENT_FILE = "alignment_head.pt"
+STATISTICS_FILE = "dataset_statistics.json"
+
+
+class PosttrainRecipe(PretrainRecipe):
+    title = "posttrain"
+    loss_terms = PosttrainOutput.loss_terms()
+    batch_keys = ("pixels", "input_ids", "attention_mask", "labels", "actions", "targets")
+    config: PosttrainConfig
+
+    @property
+    def export_every(self) -> int:  # type: ignore[override]
+        return self.config.save_every
+
+    def _actions(self, checkpoint: dict[str, Any] | None) -> tuple[ActionTokens, FeatureStore | None]:
+        """The target codes from the store's latent actions of the run's window, and the normalised actions."""
+        cfg, paired = self.config, self.paired
+        if cfg.action_column is not None and LATENT_ACTIONS not in paired.store.arrays:
+            raise ConfigError("post-training reads the target codes and their history from the store's latent "
+                              "actions; --action-column names the continuous actions here")  # fmt: skip
+        self.action_mode = "latent"
+        codes = open_latent_actions(paired, cfg.verify_checksums, window=cfg.window)
+        window = codes.provenance.teacher.params.get("window")
+        if window != cfg.window:
+            raise ConfigError(
+                f"store {cfg.cache} holds latent actions of window {window}; post-training with --window "
+                f"{cfg.window} pairs frame t with frame t + {cfg.window - 1}: extract them with `featcache extract "
+                f"--teacher univla-lam --lam-window {cfg.window} --out {cfg.cache}` into another store"
+            )
+        column = cfg.action_column or "action"
+        actions = univla_gripper(read_actions(paired.root, column, paired.info.num_frames))
+        if checkpoint is not None:  # a resumed run keeps its statistics, whatever the dataset holds now
+            self.statistics = ActionStatistics.from_dict(checkpoint["action_statistics"])
+        else:
+            self.statistics = ActionStatistics.of(actions, len(paired.info.episodes))
+        self.dataset_name = cfg.dataset_name or Path(paired.root).name
+        starts = np.repeat([e.start for e in paired.info.episodes], [e.length for e in paired.info.episodes])
+        source = StoreCodes(paired.cache, paired.camera, cfg.verify_checksums)
+        self.samples = PosttrainSamples(self.statistics.normalise(actions).astype(np.float32),
+                                        starts.astype(np.int64), source, cfg.window, cfg.seed)  # fmt: skip
+        log.info("actions: %r chunks of %d, the codes of store %s (window %d)", column, cfg.window, cfg.cache, window)
+        return LatentActions(source, self.tokenizer.act_ids), codes
+
+    def sample_frames(self, episodes: list[int]) -> np.ndarray:
+        frames = chunk_frames(self.paired.info, episodes, self.config.window)
+        if episodes and not len(frames):
+            raise ConfigError(f"no episode of {self.paired.root} in this split has the {self.config.window} "
+                                    f"frames of one action chunk (--window {self.config.window})")  # fmt: skip
+        return frames
+
+    def item_extras(self) -> dict[str, Any]:
+        return {"posttrain": self.samples}
+
+    def objective(self, student: UniVLA) -> torch.nn.Module:
+        cfg = self.config
+        width = student.language_model.config.hidden_size
+        student = apply_lora(student, cfg.lora_rank)
+        if cfg.init_decoder is not None and self.checkpoint_path is None:
+            decoder = load_action_decoder(cfg.init_decoder, cfg.window)
+            if decoder.visual_pool.projection.in_features != width:
+                raise ConfigError(f"--init-decoder {cfg.init_decoder} reads {decoder.visual_pool.projection.in_features}"
+                                  f"-wide states; the student's are {width}")  # fmt: skip
+        else:
+            decoder = ActionDecoder(width, cfg.decoder_width, cfg.window, ACTION_DIM)
+        weight = 0.0 if cfg.no_align else cfg.distill_weight
+        return PosttrainModel(student, decoder, self.paired.feature_dim, self.tokenizer.pad_id, weight,
+                              cfg.distill_loss)  # fmt: skip
+
+    def checkpoint_contents(self) -> dict[str, Any]:
+        return super().checkpoint_contents() | {"action_statistics": asdict(self.statistics),
+                                                "dataset_name": self.dataset_name}
+
+    def export_files(self, whole: dict[str, torch.Tensor], folder: Path) -> None:
+        """The merged student (UniVLA's Hugging Face layout), the adapter, the decoder, the alignment head and the
+        statistics, into checkpoint ``folder`` (which is renamed into place whole)."""
+        lora = self.model.student.peft_config["default"]
+        part = lambda prefix: {k[len(prefix):]: v for k, v in whole.items() if k.startswith(prefix)}  # noqa: E731
+        merged, adapter = split_lora_state(part("student."), lora.lora_alpha / lora.r)
+        save_univla_state(self.model.student.config, merged, folder)
+        (folder / ADAPTER_DIR).mkdir()
+        lora.save_pretrained(folder / ADAPTER_DIR)
+        save_file({k: v.contiguous() for k, v in adapter.items()}, folder / ADAPTER_DIR / "adapter_model.safetensors")
+        torch.save(part("decoder."), folder / DECODER_FILE)
+        torch.save(part("align."), folder / ALIGNMENT_FILE)
+        statistics = self.statistics.to_univla(self.dataset_name)
+        (folder / STATISTICS_FILE).write_text(json.dumps(statistics, indent=2) + "\n")
+        if self.config.init_from is not None:
+            _copy_processor_files(Path(self.config.init_from), folder)
+
+
+# What a UniVLA folder holds besides its weights and config: the processor, the tokenizer and the modeling code,
+# which UniVLA's evaluation loads from the same folder (AutoProcessor, trust_remote_code).
+_PROCESSOR_SUFFIXES = (".json", ".py", ".model", ".txt")
+_NOT_CARRIED = {"config.json", "model.safetensors.index.json", "manifest.json", STATISTICS_FILE, "adapter_config.json"}
+
+
+def _copy_processor_files(source: Path, folder: Path) -> None:
+    for path in sorted(source.iterdir()):
+        if path.is_file() and path.suffix in _PROCESSOR_SUFFIXES and path.name not in _NOT_CARRIED:
+            shutil.copy2(path, folder / path.name)
+
+
+def posttrain(config: PosttrainConfig) -> RunResult:
+    """Run (or resume) GLaD post-training as ``config`` describes; return the metrics of this invocation."""
+    return PosttrainRecipe(config).run()
