@@ -103,6 +103,8 @@ class PosttrainRecipe(PretrainRecipe):
     def item_extras(self) -> dict[str, Any]:
         return {"posttrain": self.samples}
 
+    drawn_per_epoch = True  # the history prompt, drawn from (seed, epoch, frame)
+
     def objective(self, student: UniVLA) -> torch.nn.Module:
         cfg = self.config
         width = student.language_model.config.hidden_size

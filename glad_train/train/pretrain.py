@@ -89,7 +89,7 @@ class PretrainRecipe(Trainer):
         pin = self.env.device.type == "cuda"
         augment = UniVLAAugment(cfg.seed) if cfg.image_aug == "univla" else None
         self.sampler = EpochBatchSampler(len(train_frames), cfg.batch_size, cfg.seed, self.env.rank,
-                                         self.env.world_size, with_epoch=augment is not None)
+                                         self.env.world_size, with_epoch=augment is not None or self.drawn_per_epoch)
         extras = self.item_extras()
         self.train_data = GladDataset(spec, train_frames, self.tokenizer, self.actions, with_targets=False,
                                       augment=augment, **extras)
@@ -115,6 +115,8 @@ class PretrainRecipe(Trainer):
     def item_extras(self) -> dict[str, Any]:
         """What else the recipe's items carry (``GladDataset``'s keyword arguments)."""
         return {}
+
+    drawn_per_epoch = False  # whether items draw something anew each epoch besides the augmentation
 
     def _actions(self, checkpoint: dict[str, Any] | None) -> tuple[ActionTokens, FeatureStore | None]:
         """The action tokens, and the store's latent actions where the codes come from there."""

@@ -97,6 +97,9 @@ def test_items_are_univlas_samples_never_across_an_episode(libero_like, tmp_path
             assert np.allclose(item["actions"].numpy(), expected, atol=1e-6)
             assert item["actions"].shape == (WINDOW, 7) and float(item["actions"][:, :6].abs().max()) <= 1.0
         assert 0 < with_history < len(frames)  # drawn with probability 1/2
+        assert recipe.sampler.with_epoch  # ... and anew each epoch, as UniVLA draws it per sample
+        drawn = [[len(recipe.train_data[(epoch, i)]["input_ids"]) for i in range(len(frames))] for epoch in (0, 1)]
+        assert drawn[0] != drawn[1]
     finally:
         recipe.cleanup()
 
