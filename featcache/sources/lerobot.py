@@ -1,5 +1,5 @@
-"""LeRobot v3.0 datasets: metadata read with pyarrow (``featcache.sources.metadata``), frames decoded with PyAV;
-hub datasets pinned and downloaded through lerobot's own code. The only module that imports lerobot, and only for the
+"""LeRobot datasets, v3.0 and (local) v2.0/v2.1: metadata read with pyarrow (``featcache.sources.metadata``), frames
+decoded with PyAV; hub datasets (v3.0) pinned and downloaded through lerobot's own code. The only module that imports lerobot, and only for the
 hub."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from featcache.errors import SourceError
 from featcache.sources.base import DatasetInfo, Episode, SourceSpec
 from featcache.sources.content import column_unit
 from featcache.sources.decode import decode_png, decode_video_run
-from featcache.sources.metadata import DatasetMetadata
+from featcache.sources.metadata import read_metadata
 from featcache.spec import fingerprint
 
 __all__ = ["LeRobotSource", "open_source", "episode_fingerprint"]
@@ -27,8 +27,8 @@ SUPPORTED_VERSION = "v3.0"
 _VERSION = re.compile(r"^v?(\d+)\.(\d+)")
 
 
-def _check_layout(root: Path) -> dict[str, Any]:
-    """``info.json`` of a local dataset, refusing what is not a LeRobot v3.0 dataset with the fix to apply."""
+def _check_layout(root: Path) -> tuple[dict[str, Any], int]:
+    """``info.json`` of a local dataset and its codebase major version (2 or 3), refusing anything else."""
     info_path = root / "meta" / "info.json"
     if not root.is_dir():
         raise SourceError(f"dataset folder not found: {root}")
@@ -43,15 +43,15 @@ def _check_layout(root: Path) -> dict[str, Any]:
     if not match:
         raise SourceError(f"{info_path} has no readable codebase_version ({version!r})")
     if int(match[1]) > 3:
-        raise SourceError(f"{root} is a LeRobot {version} dataset; this featcache reads {SUPPORTED_VERSION} (a newer "
-                          "featcache may read it)")  # fmt: skip
-    if (int(match[1]), int(match[2])) < (3, 0):
+        raise SourceError(f"{root} is a LeRobot {version} dataset; this featcache reads v2.0, v2.1 and "
+                          f"{SUPPORTED_VERSION} (a newer featcache may read it)")  # fmt: skip
+    if int(match[1]) < 2:
         raise SourceError(
-            f"{root} is a LeRobot {version} dataset; featcache reads {SUPPORTED_VERSION}. Convert it with "
-            f"`python -m lerobot.scripts.convert_dataset_v21_to_v30 --repo-id=<id> --root={root}` "
-            "(or download the v3.0 release of the dataset)"
+            f"{root} is a LeRobot {version} dataset; featcache reads v2.0, v2.1 and {SUPPORTED_VERSION}. Convert it "
+            "with lerobot 0.3's `python -m lerobot.datasets.v2.convert_dataset_v1_to_v2` (or download a newer release "
+            "of the dataset)"
         )
-    return info
+    return info, int(match[1])
 
 
 def _hub_cache() -> Path:
@@ -132,10 +132,13 @@ def _failure(err: Exception, where: str | Path, revision: str | None) -> SourceE
 
 
 def _height_width(feature: dict[str, Any]) -> tuple[int, int]:
-    names = [str(n).lower() for n in (feature.get("names") or [])]
+    names = feature.get("names")
+    names = [str(n).lower() for n in names] if isinstance(names, list) else []
     shape = list(feature["shape"])
     if "height" in names and "width" in names:
         return int(shape[names.index("height")]), int(shape[names.index("width")])
+    if len(shape) == 3 and shape[0] in (1, 3, 4) and shape[2] not in (1, 3, 4):  # channels first, as some v2.x hold
+        return int(shape[1]), int(shape[2])
     # Without names, lerobot writes [H, W, C] for videos and images alike.
     return int(shape[0]), int(shape[1])
 
@@ -164,7 +167,7 @@ class LeRobotSource:
             if not _has_local_copy(repo_id):
                 spec = replace(spec, revision=_pin_revision(repo_id, spec.revision))
             root = _hub_metadata(repo_id, spec.revision)
-        self.meta = DatasetMetadata.read(root, _check_layout(root))
+        self.meta = read_metadata(root, *_check_layout(root))
         self.root = root
         self.spec = spec
         self.info = self._describe(repo_id, spec)
@@ -256,6 +259,7 @@ class LeRobotSource:
         if not 0 <= first < stop <= episode.length:
             raise SourceError(f"episode {episode.index} has {episode.length} frames; asked for [{first}, {stop})")
         what = f"episode {episode.index}, camera {camera}"
+        self.meta.check_episode(episode.index)
         if self.info.camera_storage[camera] == "video":
             path = self.root / self._file_of(camera, episode.index)
             row = self.meta.episodes[episode.index]

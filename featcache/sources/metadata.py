@@ -1,6 +1,12 @@
-"""A LeRobot v3.0 dataset's metadata, read with pyarrow from the files lerobot writes: ``meta/info.json`` and
-``meta/episodes/chunk-*/file-*.parquet`` (the ``stats/`` columns left out), as lerobot's own
-``LeRobotDatasetMetadata`` reads them.
+"""A LeRobot dataset's metadata, read from the files lerobot writes, as one interface for both layouts:
+
+* v3.0: ``meta/info.json`` and ``meta/episodes/chunk-*/file-*.parquet`` (the ``stats/`` columns left out), read with
+  pyarrow as lerobot's own ``LeRobotDatasetMetadata`` reads them;
+* v2.0 and v2.1 (which lerobot 0.6.1 refuses): ``meta/info.json`` and ``meta/episodes.jsonl``, one parquet per
+  episode and one mp4 per episode and camera (``DatasetMetadataV2``), its episode table synthesised as lerobot's
+  ``convert_dataset_v21_to_v30`` makes it: episodes in index order, ``dataset_from_index`` the running row count,
+  each video starting at 0 in its own file. The converter copies rows and stream-copies videos, so the frames read
+  through either are the same.
 
 Why not lerobot's class: importing lerobot imports torch, datasets and transformers, 3-4 s on this machine, paid by
 every ``featcache run`` with nothing to do and by every worker process. The rows are the same as lerobot's
@@ -10,6 +16,7 @@ datasets are still downloaded by lerobot; their cached copy is then read here.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,7 +26,7 @@ import pyarrow.parquet as pq
 
 from featcache.errors import SourceError
 
-__all__ = ["DatasetMetadata"]
+__all__ = ["DatasetMetadata", "DatasetMetadataV2", "read_metadata"]
 
 EPISODES_DIR = Path("meta") / "episodes"
 REQUIRED_INFO = ("codebase_version", "fps", "features", "data_path", "video_path")
@@ -90,3 +97,106 @@ class DatasetMetadata:
                 file_index=row[f"videos/{camera}/file_index"],
             )
         )
+
+    def check_episode(self, episode: int) -> None:
+        """Refuse an episode whose rows are not what the metadata says (v3.0: the episode table's index ranges were
+        checked against each other when the source was opened)."""
+
+
+REQUIRED_INFO_V2 = ("codebase_version", "fps", "features", "data_path")
+EPISODES_JSONL = Path("meta") / "episodes.jsonl"
+DEFAULT_CHUNKS_SIZE = 1000
+
+
+def _jsonl(path: Path) -> list[dict[str, Any]]:
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise SourceError(f"{path} is missing: not a LeRobot v2.x dataset's metadata") from None
+    rows = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as err:
+            raise SourceError(f"{path}, line {number}: not JSON ({err.msg})") from None
+    return rows
+
+
+@dataclass(frozen=True)
+class DatasetMetadataV2(DatasetMetadata):
+    """A LeRobot v2.0 / v2.1 dataset's metadata, with v3.0's interface (``episodes`` rows under v3.0's names)."""
+
+    checked: dict[int, int] = field(default_factory=dict, repr=False, compare=False)  # episode → its rows, once read
+
+    @classmethod
+    def read(cls, root: Path, info: dict[str, Any]) -> DatasetMetadataV2:
+        missing = [key for key in REQUIRED_INFO_V2 if key not in info]
+        if missing:
+            raise SourceError(f"{root / 'meta' / 'info.json'} lacks {', '.join(missing)}: not a LeRobot v2.x dataset's")
+        chunks = int(info.get("chunks_size") or DEFAULT_CHUNKS_SIZE)
+        fps = float(info["fps"])
+        listed = sorted(_jsonl(root / EPISODES_JSONL), key=lambda row: int(row["episode_index"]))
+        video_keys = [key for key, feature in info["features"].items() if feature.get("dtype") == "video"]
+        if video_keys and not info.get("video_path"):
+            raise SourceError(f"{root / 'meta' / 'info.json'} declares video features but no video_path")
+        rows, start = [], 0
+        for position, entry in enumerate(listed):
+            index, length = int(entry["episode_index"]), int(entry["length"])
+            if index != position:
+                raise SourceError(f"{root / EPISODES_JSONL}: episode indices are not 0..N-1 (found {index} where "
+                                  f"{position} belongs); lerobot's converter refuses such a dataset too")  # fmt: skip
+            row = {"episode_index": index, "length": length, "tasks": list(entry.get("tasks") or []),
+                   "dataset_from_index": start, "dataset_to_index": start + length,
+                   "data/chunk_index": index // chunks, "data/file_index": index}  # fmt: skip
+            for camera in video_keys:  # each episode's video starts at 0 in its own file
+                row |= {f"videos/{camera}/chunk_index": index // chunks, f"videos/{camera}/file_index": index,
+                        f"videos/{camera}/from_timestamp": 0.0, f"videos/{camera}/to_timestamp": length / fps}
+            rows.append(row)
+            start += length
+        meta = cls(root, info, tuple(rows))
+        for row in rows:  # present, before any work: a missing file is named now, not by the shard that needs it
+            index = row["episode_index"]
+            for relative in [meta.data_file(index)] + [meta.video_file(index, camera) for camera in video_keys]:
+                if not (root / relative).is_file():
+                    raise SourceError(f"{root / relative} is missing (episode {index} of {root})")
+        return meta
+
+    def _path(self, template: str, episode: int, camera: str | None = None) -> Path:
+        chunks = int(self.info.get("chunks_size") or DEFAULT_CHUNKS_SIZE)
+        fields = {"episode_chunk": episode // chunks, "episode_index": episode}
+        if camera is not None:
+            fields["video_key"] = camera
+        try:
+            return Path(template.format(**fields))
+        except (KeyError, IndexError, ValueError) as err:
+            raise SourceError(f"{self.root / 'meta' / 'info.json'}: cannot fill the path template {template!r} "
+                              f"({err})") from None  # fmt: skip
+
+    def data_file(self, episode: int) -> Path:
+        self._episode(episode)
+        return self._path(self.info["data_path"], episode)
+
+    def video_file(self, episode: int, camera: str) -> Path:
+        self._episode(episode)
+        return self._path(self.info["video_path"], episode, camera)
+
+    def check_episode(self, episode: int) -> None:
+        """The episode's parquet holds as many rows as ``episodes.jsonl`` says (read once per process)."""
+        if episode in self.checked:
+            return
+        path = self.root / self.data_file(episode)
+        try:
+            rows = pq.read_metadata(path).num_rows
+        except Exception as err:  # pyarrow's errors for corrupt files vary by what is broken
+            raise SourceError(f"cannot read {path} (episode {episode}): {' '.join(str(err).split())}") from None
+        length = self.episodes[episode]["length"]
+        if rows != length:
+            raise SourceError(f"{path}: episode {episode} has {rows} rows, {EPISODES_JSONL} says {length}")
+        self.checked[episode] = rows
+
+
+def read_metadata(root: Path, info: dict[str, Any], major: int) -> DatasetMetadata:
+    """The metadata of the dataset at ``root`` of codebase major version ``major`` (2 or 3)."""
+    return (DatasetMetadataV2 if major == 2 else DatasetMetadata).read(root, info)

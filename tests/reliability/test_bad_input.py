@@ -157,10 +157,10 @@ def test_not_a_dataset_folder(tmp_path):
     assert not (tmp_path / "s.zarr").exists()
 
 
-def test_a_v2_dataset_says_how_to_convert(dataset, tmp_path):
+def test_a_v2_label_without_v2s_metadata_names_the_missing_file(dataset, tmp_path):
     info_path = dataset / "meta" / "info.json"
     info_path.write_text(json.dumps(json.loads(info_path.read_text()) | {"codebase_version": "v2.1"}))
-    one_line_error(extract_cli(dataset, tmp_path / "s.zarr"), "v2.1", "convert_dataset_v21_to_v30", code=2)
+    one_line_error(extract_cli(dataset, tmp_path / "s.zarr"), "meta/episodes.jsonl is missing", code=2)
 
 
 def test_unknown_camera(dataset, tmp_path):

@@ -67,8 +67,8 @@ def test_a_folder_that_is_not_a_dataset_is_named(tmp_path):
 
 
 @pytest.mark.parametrize(("version", "message"), [
-    ("v2.1", r"LeRobot v2\.1 dataset; featcache reads v3\.0.*convert_dataset_v21_to_v30"),
-    ("v4.0", r"LeRobot v4\.0 dataset; this featcache reads v3\.0"),  # newer: refused, not read as v3.0
+    ("v1.6", r"LeRobot v1\.6 dataset; featcache reads v2\.0, v2\.1 and v3\.0.*convert_dataset_v1_to_v2"),
+    ("v4.0", r"LeRobot v4\.0 dataset; this featcache reads v2\.0, v2\.1 and v3\.0"),  # newer: not read as v3.0
 ])  # fmt: skip
 def test_a_dataset_of_another_layout_version_is_refused_saying_what_to_do(sample_dataset, tmp_path, version, message):
     other = tmp_path / "other"

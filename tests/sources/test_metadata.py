@@ -34,7 +34,7 @@ def test_rows_paths_and_fingerprints_equal_lerobots(which, request):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     root = request.getfixturevalue(which)
-    ours = DatasetMetadata.read(root, _check_layout(root))
+    ours = DatasetMetadata.read(root, _check_layout(root)[0])
     theirs = LeRobotDatasetMetadata("local/x", root=root)
     rows = theirs.episodes.select_columns([c for c in theirs.episodes.column_names if not c.startswith("stats/")])
     expected = rows.to_pandas().sort_values("episode_index").to_dict("records")
