@@ -75,7 +75,9 @@ def extract(**params: Any) -> None:
     from featcache.teachers.registry import resolve_teacher
 
     options = ExtractOptions.from_params(params)
-    source, teacher = SourceOptions.from_params(params).resolve(), resolve_teacher(TeacherOptions.from_params(params))
+    source_options = SourceOptions.from_params(params)
+    teacher = resolve_teacher(source_options.teacher_defaults(TeacherOptions.from_params(params)))
+    source = source_options.resolve()
     try:
         summary = run_extract(source, teacher, options)
     except ExtractFailed as err:
@@ -90,9 +92,9 @@ def datasets() -> None:
     from featcache.sources import dataset_presets
 
     for preset in dataset_presets().values():
-        click.echo(f"{preset.name:10s} {preset.repo_id:36s} cameras: {', '.join(preset.cameras)}")
-        if preset.description:
-            click.echo(f"{'':10s} {preset.description}")
+        click.echo(f"{preset.name:15s} {preset.repo_id:54s} {preset.version}  {preset.fps:g} fps  "
+                   f"{preset.episodes:,} episodes  {preset.frames:,} frames  --lam-window {preset.lam_window}")
+        click.echo(f"{'':15s} camera: {', '.join(preset.cameras)}; {preset.description}")
 
 
 def _arrays_of(store: str, array: str | None) -> list[str]:

@@ -8,7 +8,7 @@ place in a job spec, docs/operations.md), ``path`` (a spec value relative to the
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import MISSING, Field, dataclass, field, fields
+from dataclasses import MISSING, Field, dataclass, field, fields, replace
 from typing import Any
 
 import click
@@ -77,9 +77,12 @@ class _Options:
 
 @dataclass(frozen=True)
 class SourceOptions(_Options):
-    dataset: str | None = _option(None, "A preset from `featcache datasets` (bridge, libero).", "--dataset", "source")
-    root: str | None = _option(None, "A local LeRobot v3.0 dataset folder.", "--root", "source", path=True)
-    repo_id: str | None = _option(None, "A LeRobot v3.0 dataset on the Hugging Face hub.", "--repo-id", "source")
+    dataset: str | None = _option(None, "A preset from `featcache datasets` (bridge, bridge-orig, libero, "
+                                  "libero-spatial|object|goal|10).", "--dataset", "source")  # fmt: skip
+    root: str | None = _option(None, "A local LeRobot dataset folder (v2.0, v2.1 or v3.0).", "--root", "source",
+                               path=True)  # fmt: skip
+    repo_id: str | None = _option(None, "A LeRobot dataset on the Hugging Face hub (v2.0, v2.1 or v3.0).",
+                                  "--repo-id", "source")  # fmt: skip
     revision: str | None = _option(None, "Hub revision (branch, tag or commit).", "--revision", "source")
     cameras: tuple[str, ...] = _option((), "Camera feature key; repeat for several.", "--camera", "source", multiple=True)
 
@@ -87,6 +90,16 @@ class SourceOptions(_Options):
         from featcache.sources.registry import resolve_source
 
         return resolve_source(self.dataset, self.root, self.repo_id, tuple(self.cameras), self.revision)
+
+    def teacher_defaults(self, teacher: TeacherOptions) -> TeacherOptions:
+        """``teacher`` with what the dataset preset sets where it is not given: the latent-action window UniVLA
+        uses for that data."""
+        if self.dataset is None or teacher.lam_window is not None or teacher.name not in LAM_PRESETS:
+            return teacher
+        from featcache.sources.registry import dataset_preset
+
+        window = dataset_preset(self.dataset).lam_window
+        return teacher if window is None else replace(teacher, lam_window=window)
 
 
 @dataclass(frozen=True)
@@ -123,8 +136,9 @@ class TeacherOptions(_Options):
                             "--compile", "teacher", is_flag=True)  # fmt: skip
     lam_window: int | None = _option(
         None,
-        "univla-lam: frame t is paired with frame t + window - 1 (the episode's last, near its end). Default 10, "
-        "UniVLA's pretraining window; it uses 3 for low-frequency datasets, 15 for high-frequency ones.",
+        "univla-lam: frame t is paired with frame t + window - 1 (the episode's last, near its end). Default: the "
+        "--dataset preset's window (12 for LIBERO, UniVLA's post-training), else 10, UniVLA's pretraining window; it "
+        "uses 3 for low-frequency datasets, 15 for high-frequency ones.",
         "--lam-window", "teacher",
     )  # fmt: skip
 

@@ -33,6 +33,7 @@ Precision = Literal["auto", "bf16", "fp32"]
 Strategy = Literal["ddp", "fsdp", "hsdp"]
 ReportTo = Literal["jsonl", "tensorboard"]
 ImageAug = Literal["none", "univla"]
+Gripper = Literal["raw", "open-is-one"]
 
 # --image-aug's default by --preset: UniVLA trains the 7B with its augmentation; the toy student trains without.
 IMAGE_AUG_DEFAULT: dict[str, str] = {"tiny": "none", "univla-7b": "univla"}
@@ -282,6 +283,9 @@ class PosttrainConfig(RunConfig):
                                        "--init-decoder", metavar="FILE")  # fmt: skip
     save_every: int = _option(0, "Steps between exports (a checkpoint with the adapter, the merged model, the "
                               "decoder, the alignment head and the statistics; 0: only at the end).", "--save-every")
+    gripper: Gripper = _option("raw", "The action column's gripper (dimension 6): raw, LIBERO's -1 open / +1 close, "
+                               "made 1 = open as UniVLA does; open-is-one, already so (the IPEC LIBERO copies).",
+                               "--gripper")  # fmt: skip
     dataset_name: str | None = _option(None, "The key of dataset_statistics.json, which UniVLA's evaluation "
                                        "un-normalises with (libero_spatial, …). Default: the dataset folder's name.",
                                        "--dataset-name")  # fmt: skip

@@ -25,7 +25,7 @@ def test_every_command_has_help(command):
 def test_datasets_lists_the_presets():
     result = invoke("datasets")
     assert result.exit_code == 0
-    assert "bridge" in result.output and "lerobot/libero" in result.output
+    assert "bridge" in result.output and "HuggingFaceVLA/libero" in result.output
 
 
 @pytest.fixture(scope="module")

@@ -75,7 +75,8 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
     began = time.perf_counter()
     result = JobResult(spec=spec.path, store=spec.store)
     check_device(spec.extract)
-    source, teacher = spec.source.resolve(), resolve_teacher(spec.teacher).for_device(spec.extract.device)
+    teacher = resolve_teacher(spec.source.teacher_defaults(spec.teacher)).for_device(spec.extract.device)
+    source = spec.source.resolve()
     options = replace(spec.extract, overwrite=rebuild, rebuild_identical=rebuild, progress=progress, publish=False)
     with StoreLock(spec.store) as lock:
         result.took_over_lock_of = lock.took_over

@@ -4,9 +4,11 @@ hub."""
 
 from __future__ import annotations
 
+import bisect
 import json
 import re
 from dataclasses import replace
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -91,23 +93,47 @@ def _pin_revision(repo_id: str, revision: str | None) -> str:
 
 
 def _hub_metadata(repo_id: str, revision: str | None) -> Path:
-    """The folder of a hub dataset's metadata at ``revision``, downloaded by lerobot into its cache (once)."""
+    """The folder of a hub dataset's metadata at ``revision``, downloaded into lerobot's cache (once): by lerobot
+    for a v3.0 dataset, by huggingface_hub for a v2.x one (which lerobot refuses once it has read its info.json)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.datasets.utils import BackwardCompatibilityError
 
     try:
         return Path(LeRobotDatasetMetadata(repo_id, revision=revision).root)
+    except (BackwardCompatibilityError, NotImplementedError):  # lerobot's answers to v2.1 and to v2.0
+        return _hub_download(repo_id, revision, ["meta/*"])
     except Exception as err:  # lerobot and the hub raise many kinds; the user needs one line
         raise _failure(err, repo_id, revision) from err
 
 
+def _hub_download(repo_id: str, revision: str | None, patterns: list[str]) -> Path:
+    """The files of a hub dataset matching ``patterns`` at ``revision``, into lerobot's cache: what is there is not
+    fetched again, and a download cut short resumes."""
+    from huggingface_hub import snapshot_download
+
+    try:
+        return Path(snapshot_download(repo_id, repo_type="dataset", revision=revision, cache_dir=_hub_cache(),
+                                      allow_patterns=patterns))  # fmt: skip
+    except Exception as err:  # the hub's errors are many; the user needs one line
+        raise _failure(err, repo_id, revision) from err
+
+
+def _patterns(template: str, **known: str) -> str:
+    """A path template of info.json as a download pattern: the fields given filled in, every other one ``*``."""
+    return re.sub(r"\{[^}]*\}", lambda m: known.get(m[0][1:-1].split(":")[0], "*"), template)
+
+
 def _version_tag(repo_id: str, version: str) -> str:
     """The repo's tag for codebase ``version``, as lerobot picks it (the newest compatible one)."""
-    from lerobot.datasets.utils import get_safe_version
+    from lerobot.datasets.utils import BackwardCompatibilityError, get_safe_version
 
     try:
         return get_safe_version(repo_id, version)
-    except NotImplementedError as err:  # lerobot's answer to a dataset older than v2.1
-        raise _failure(err, repo_id, version) from err
+    except (BackwardCompatibilityError, NotImplementedError) as err:  # only older tags: lerobot's v2.1, v2.0 answers
+        legacy = _newest_v2_tag(repo_id)
+        if legacy is None:
+            raise _failure(err, repo_id, version) from err
+        return legacy
     except RuntimeError:  # lerobot's "no version tag at all"; hub failures are other kinds
         raise SourceError(
             f"dataset {repo_id} has no codebase-version tag (such as {SUPPORTED_VERSION}) on the hub, so lerobot "
@@ -116,6 +142,15 @@ def _version_tag(repo_id: str, version: str) -> str:
         ) from None
     except Exception as err:  # the hub's errors are many; the user needs one line
         raise _failure(err, repo_id, version) from err
+
+
+def _newest_v2_tag(repo_id: str) -> str | None:
+    """The repo's newest ``v2.x`` tag: featcache reads v2.0 and v2.1 itself."""
+    from huggingface_hub import HfApi
+
+    tags = [tag.name for tag in HfApi().list_repo_refs(repo_id, repo_type="dataset").tags]
+    legacy = [(int(m[1]), int(m[2]), name) for name in tags if (m := _VERSION.match(name)) and int(m[1]) == 2]
+    return max(legacy)[2] if legacy else None
 
 
 def _failure(err: Exception, where: str | Path, revision: str | None) -> SourceError:
@@ -167,7 +202,7 @@ class LeRobotSource:
             if not _has_local_copy(repo_id):
                 spec = replace(spec, revision=_pin_revision(repo_id, spec.revision))
             root = _hub_metadata(repo_id, spec.revision)
-        self.meta = read_metadata(root, *_check_layout(root))
+        self.meta = read_metadata(root, *_check_layout(root), files_present=spec.root is not None)
         self.root = root
         self.spec = spec
         self.info = self._describe(repo_id, spec)
@@ -228,9 +263,16 @@ class LeRobotSource:
         }
 
     def fetch(self) -> None:
-        """Download a hub dataset's data and videos into lerobot's cache (``HF_LEROBOT_HOME/hub``) through lerobot's
-        own code, at the pinned commit; what is cached is not fetched again. A ``--root`` copy needs nothing."""
+        """Download a hub dataset's data and videos into lerobot's cache (``HF_LEROBOT_HOME/hub``) at the pinned
+        commit, through lerobot's own code (v3.0) or huggingface_hub (v2.x: only the chosen cameras' videos); what
+        is cached is not fetched again. A ``--root`` copy needs nothing."""
         if self.spec.root is not None:
+            return
+        if not self.meta.lerobot_reads:  # v2.x: its metadata, data files and the chosen cameras' videos only
+            info = self.meta.info
+            patterns = ["meta/*", _patterns(info["data_path"])]
+            patterns += [_patterns(info["video_path"], video_key=c) for c in self.info.cameras if c in self.meta.video_keys]
+            _hub_download(self.info.repo_id, self.spec.revision, patterns)
             return
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -274,6 +316,40 @@ class LeRobotSource:
                 f"{expected[0]}x{expected[1]}"
             )
         return frames
+
+    def row(self, index: int, camera: str) -> dict[str, Any]:
+        """Global frame ``index`` as a training item reads it: every column of its data row, its ``task``, and
+        ``camera``'s frame (``[H, W, 3]`` uint8 RGB)."""
+        if not 0 <= index < self.info.num_frames:
+            raise SourceError(f"{self.root}: no frame {index} (the dataset has {self.info.num_frames})")
+        episode = self.info.episodes[bisect.bisect_right(self._starts, index) - 1]
+        while episode.length == 0:  # an empty episode shares its start with the next
+            episode = self.info.episodes[episode.index + 1]
+        position = index - episode.start
+        table = self._episode_rows(episode.index)
+        values = {name: table.column(name)[position].as_py() for name in table.column_names}
+        values["task"] = self._tasks.get(values.get("task_index"), episode.tasks[0] if episode.tasks else "")
+        values[camera] = self.frames(camera, episode, position, position + 1)[0]
+        return values
+
+    @cached_property
+    def _starts(self) -> list[int]:
+        return [e.start for e in self.info.episodes]
+
+    @cached_property
+    def _tasks(self) -> dict[int, str]:
+        return self.meta.tasks()
+
+    @lru_cache(maxsize=4)  # noqa: B019 - one source per worker process, a few episodes at a time
+    def _episode_rows(self, episode: int) -> Any:
+        """The episode's data rows in frame order, without the image columns (their frames are decoded apart)."""
+        path = self.root / self.meta.data_file(episode)
+        names = [n for n in pq.read_schema(path).names if n not in self.meta.camera_keys]
+        try:
+            table = pq.read_table(path, columns=names, filters=pc.field("episode_index") == episode)
+        except Exception as err:  # pyarrow's errors for corrupt files vary by what is broken
+            raise SourceError(f"cannot read {path} (episode {episode}): {' '.join(str(err).split())}") from None
+        return table.sort_by("frame_index")
 
     def _image_frames(self, camera: str, episode: Episode, first: int, stop: int, what: str) -> np.ndarray:
         path = self.root / self._file_of(camera, episode.index)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -56,6 +57,8 @@ class DatasetMetadata:
         kept = [name for name in table.column_names if not name.startswith("stats/")]
         rows = table.select(kept).to_pandas().sort_values("episode_index").to_dict("records")
         return cls(root, info, tuple(rows))
+
+    lerobot_reads = True  # lerobot 0.6.1 reads this layout itself (training reads rows through it)
 
     @property
     def features(self) -> dict[str, dict[str, Any]]:
@@ -102,6 +105,11 @@ class DatasetMetadata:
         """Refuse an episode whose rows are not what the metadata says (v3.0: the episode table's index ranges were
         checked against each other when the source was opened)."""
 
+    def tasks(self) -> dict[int, str]:
+        """``task_index`` → task (``meta/tasks.parquet``: one row per task, the task its pandas index)."""
+        table = pq.read_table(self.root / "meta" / "tasks.parquet").to_pandas()
+        return {int(row.task_index): str(task) for task, row in table.iterrows()}
+
 
 REQUIRED_INFO_V2 = ("codebase_version", "fps", "features", "data_path")
 EPISODES_JSONL = Path("meta") / "episodes.jsonl"
@@ -129,9 +137,11 @@ class DatasetMetadataV2(DatasetMetadata):
     """A LeRobot v2.0 / v2.1 dataset's metadata, with v3.0's interface (``episodes`` rows under v3.0's names)."""
 
     checked: dict[int, int] = field(default_factory=dict, repr=False, compare=False)  # episode → its rows, once read
+    lerobot_reads = False  # lerobot 0.6.1 refuses v2.x: training reads its rows through the source
 
     @classmethod
-    def read(cls, root: Path, info: dict[str, Any]) -> DatasetMetadataV2:
+    def read(cls, root: Path, info: dict[str, Any], files_present: bool = True) -> DatasetMetadataV2:
+        """``files_present``: check every episode's files are there (a hub dataset's come later, with ``fetch``)."""
         missing = [key for key in REQUIRED_INFO_V2 if key not in info]
         if missing:
             raise SourceError(f"{root / 'meta' / 'info.json'} lacks {', '.join(missing)}: not a LeRobot v2.x dataset's")
@@ -156,7 +166,7 @@ class DatasetMetadataV2(DatasetMetadata):
             rows.append(row)
             start += length
         meta = cls(root, info, tuple(rows))
-        for row in rows:  # present, before any work: a missing file is named now, not by the shard that needs it
+        for row in rows if files_present else ():  # before any work: a missing file is named now, not by a shard
             index = row["episode_index"]
             for relative in [meta.data_file(index)] + [meta.video_file(index, camera) for camera in video_keys]:
                 if not (root / relative).is_file():
@@ -182,6 +192,24 @@ class DatasetMetadataV2(DatasetMetadata):
         self._episode(episode)
         return self._path(self.info["video_path"], episode, camera)
 
+    def tasks(self) -> dict[int, str]:
+        return {int(row["task_index"]): str(row["task"]) for row in _jsonl(self.root / "meta" / "tasks.jsonl")}
+
+    def stats(self) -> dict[str, dict[str, Any]]:
+        """Per feature, ``min`` and ``max`` over the dataset: ``stats.json`` (v2.0), or ``episodes_stats.jsonl`` (v2.1)
+        aggregated as lerobot aggregates them."""
+        path = self.root / "meta" / "stats.json"
+        if path.is_file():
+            return json.loads(path.read_text())
+        merged: dict[str, dict[str, Any]] = {}
+        for entry in _jsonl(self.root / "meta" / "episodes_stats.jsonl"):
+            for feature, values in entry["stats"].items():
+                low, high = np.asarray(values["min"], dtype=np.float64), np.asarray(values["max"], dtype=np.float64)
+                if feature in merged:
+                    low, high = np.minimum(merged[feature]["min"], low), np.maximum(merged[feature]["max"], high)
+                merged[feature] = {"min": low, "max": high}
+        return {k: {"min": v["min"].tolist(), "max": v["max"].tolist()} for k, v in merged.items()}
+
     def check_episode(self, episode: int) -> None:
         """The episode's parquet holds as many rows as ``episodes.jsonl`` says (read once per process)."""
         if episode in self.checked:
@@ -197,6 +225,9 @@ class DatasetMetadataV2(DatasetMetadata):
         self.checked[episode] = rows
 
 
-def read_metadata(root: Path, info: dict[str, Any], major: int) -> DatasetMetadata:
-    """The metadata of the dataset at ``root`` of codebase major version ``major`` (2 or 3)."""
-    return (DatasetMetadataV2 if major == 2 else DatasetMetadata).read(root, info)
+def read_metadata(root: Path, info: dict[str, Any], major: int, files_present: bool = True) -> DatasetMetadata:
+    """The metadata of the dataset at ``root`` of codebase major version ``major`` (2 or 3); ``files_present``: its
+    data and videos are there already (not a hub dataset's metadata alone)."""
+    if major == 2:
+        return DatasetMetadataV2.read(root, info, files_present)
+    return DatasetMetadata.read(root, info)

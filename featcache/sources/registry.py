@@ -9,7 +9,7 @@ from importlib import resources
 from featcache.errors import SourceError
 from featcache.sources.base import SourceSpec
 
-__all__ = ["DatasetPreset", "dataset_presets", "resolve_source"]
+__all__ = ["DatasetPreset", "dataset_preset", "dataset_presets", "resolve_source"]
 
 
 @dataclass(frozen=True)
@@ -18,14 +18,23 @@ class DatasetPreset:
     repo_id: str
     cameras: tuple[str, ...]
     description: str = ""
+    version: str = ""  # the copy's LeRobot codebase version
+    fps: float = 0.0
+    episodes: int = 0
+    frames: int = 0
+    lam_window: int | None = None  # the latent-action window UniVLA uses for this data
 
 
 def dataset_presets() -> dict[str, DatasetPreset]:
     data = tomllib.loads(resources.files("featcache").joinpath("datasets.toml").read_text())
-    return {
-        name: DatasetPreset(name, entry["repo_id"], tuple(entry["cameras"]), entry.get("description", ""))
-        for name, entry in data.items()
-    }
+    return {name: DatasetPreset(name, **(entry | {"cameras": tuple(entry["cameras"])})) for name, entry in data.items()}
+
+
+def dataset_preset(name: str) -> DatasetPreset:
+    presets = dataset_presets()
+    if name not in presets:
+        raise SourceError(f"unknown dataset preset {name!r}; known: {', '.join(sorted(presets))}")
+    return presets[name]
 
 
 def resolve_source(
@@ -37,10 +46,7 @@ def resolve_source(
 ) -> SourceSpec:
     """A preset's location and cameras, overridden by whatever is given explicitly."""
     if dataset is not None:
-        presets = dataset_presets()
-        if dataset not in presets:
-            raise SourceError(f"unknown dataset preset {dataset!r}; known: {', '.join(sorted(presets))}")
-        preset = presets[dataset]
+        preset = dataset_preset(dataset)
         return SourceSpec(
             root=root, repo_id=repo_id or preset.repo_id, revision=revision, cameras=cameras or preset.cameras
         )

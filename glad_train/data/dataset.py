@@ -47,12 +47,32 @@ def _local_repo_id(root: str) -> str:
     return f"local/{Path(root).name}"
 
 
-def _open_lerobot(root: str) -> Any:
-    """lerobot's dataset of the folder at ``root``, for its episodes with frames: lerobot counts an episode without
-    rows as missing from the folder, and would go to the hub for it. Its rows are then the dataset's own, in order."""
+class SourceRows:
+    """A dataset's rows as lerobot's ``LeRobotDataset[i]`` gives them (the camera's frame ``[C, H, W]`` uint8, the
+    data columns, ``task``), read through featcache's source: for the layouts lerobot 0.6.1 refuses (v2.x)."""
+
+    def __init__(self, source: Any, camera: str) -> None:
+        self.source, self.camera = source, camera
+
+    def __len__(self) -> int:
+        return self.source.info.num_frames
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        row = self.source.row(index, self.camera)
+        row[self.camera] = torch.from_numpy(np.ascontiguousarray(row[self.camera])).permute(2, 0, 1)
+        return row
+
+
+def _open_lerobot(root: str, camera: str) -> Any:
+    """The rows of the dataset at ``root``: lerobot's dataset of the folder, for its episodes with frames (lerobot
+    counts an episode without rows as missing from the folder, and would go to the hub for it; its rows are then the
+    dataset's own, in order); for a layout lerobot does not read (v2.x), the same rows through featcache's source."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    episodes = [e.index for e in open_source(SourceSpec(root=root)).info.episodes if e.length > 0]
+    source = open_source(SourceSpec(root=root))
+    if not source.meta.lerobot_reads:
+        return SourceRows(source, camera)
+    episodes = [e.index for e in source.info.episodes if e.length > 0]
     try:
         return LeRobotDataset(_local_repo_id(root), root=root, episodes=episodes, video_backend=VIDEO_BACKEND,
                               return_uint8=True)  # fmt: skip
@@ -64,7 +84,11 @@ def action_bounds(root: str, column: str = "action") -> tuple[tuple[float, ...],
     """OpenVLA's bin bounds: the 1st and 99th percentiles of each action dimension (min and max without them)."""
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
-    stats = (LeRobotDatasetMetadata(_local_repo_id(root), root=root).stats or {}).get(column)
+    meta = open_source(SourceSpec(root=root)).meta
+    if meta.lerobot_reads:
+        stats = (LeRobotDatasetMetadata(_local_repo_id(root), root=root).stats or {}).get(column)
+    else:
+        stats = meta.stats().get(column)
     if not stats:
         raise ConfigError(f"the dataset at {root} has no statistics for {column!r}, needed for the action bins")
     low, high = (stats["q01"], stats["q99"]) if "q01" in stats and "q99" in stats else (stats["min"], stats["max"])
@@ -123,7 +147,7 @@ class GladDataset(Dataset):
     @property
     def lerobot(self) -> Any:
         if self._lerobot is None:
-            self._lerobot = _open_lerobot(self.spec.root)
+            self._lerobot = _open_lerobot(self.spec.root, self.spec.camera)
         return self._lerobot
 
     @property

@@ -80,7 +80,9 @@ class PosttrainRecipe(PretrainRecipe):
                 f"--teacher univla-lam --lam-window {cfg.window} --out {cfg.cache}` into another store"
             )
         column = cfg.action_column or "action"
-        actions = univla_gripper(read_actions(paired.root, column, paired.info.num_frames))
+        actions = read_actions(paired.root, column, paired.info.num_frames)
+        if cfg.gripper == "raw":
+            actions = univla_gripper(actions)
         if checkpoint is not None:  # a resumed run keeps its statistics, whatever the dataset holds now
             self.statistics = ActionStatistics.from_dict(checkpoint["action_statistics"])
         else:

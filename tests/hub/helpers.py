@@ -14,7 +14,7 @@ from click.testing import CliRunner, Result
 
 DATASET = "lab/tabletop"
 WEIGHTS = "lab/vggt-tiny"
-CAMERA = "observation.images.image"  # lerobot/libero's camera: the same release can stand in for the libero preset
+CAMERA = "observation.images.image"  # the libero preset's camera: the same release can stand in for its repo
 README = b"---\nlicense: cc-by-4.0\n---\n# A small tabletop dataset for featcache's tests\n"
 
 

@@ -52,13 +52,13 @@ def test_repo_id_downloads_into_lerobots_cache_once(hub, repos, release, checkpo
 
 def test_dataset_preset_fetches_its_repo(hub, repos, release, tmp_path):
     # The libero preset as shipped (featcache/datasets.toml), served by the test hub under its real repo id.
-    sha = hub.publish("dataset", "lerobot/libero", release.files, tags=("v3.0",))
+    sha = hub.publish("dataset", "HuggingFaceVLA/libero", release.files, tags=("v3.0",))
     result = featcache(*extract_args(tmp_path / "libero.zarr", "--dataset", "libero"))
     assert result.exit_code == 0, result.output
     provenance = open_store(tmp_path / "libero.zarr").provenance
-    assert (provenance.dataset.repo_id, provenance.dataset.revision) == ("lerobot/libero", sha)
+    assert (provenance.dataset.repo_id, provenance.dataset.revision) == ("HuggingFaceVLA/libero", sha)
     assert provenance.layout.cameras == (CAMERA,)
-    assert sorted(hub.downloads("lerobot/libero")) == sorted(release.files)
+    assert sorted(hub.downloads("HuggingFaceVLA/libero")) == sorted(release.files)
 
 
 def test_revision_pins_the_commit_and_the_store_records_it(hub, repos, newer_release, tmp_path):
@@ -131,3 +131,26 @@ def test_offline_with_an_empty_cache_says_what_to_download(hub, repos, offline, 
     _run_hf(_offered_command(dataset_missing))
     offline()
     _extracts_asking_the_hub_nothing(hub, repos, tmp_path / "s.zarr")
+
+
+def test_a_v2_repo_is_pinned_to_its_tag_and_only_the_chosen_cameras_videos_are_fetched(hub, repos, checkpoint,
+                                                                                        tmp_path):  # fmt: skip
+    from tests.helpers import write_v2_dataset
+
+    cameras = {CAMERA: "video", "observation.images.wrist": "video"}
+    root = write_v2_dataset(tmp_path / "legacy", "v2.1", [3, 2], cameras)
+    files = folder_files(root)
+    sha = hub.publish("dataset", "lab/legacy", files, tags=("v2.1",))
+    result = featcache(*extract_args(tmp_path / "s.zarr", "--repo-id", "lab/legacy", "--camera", CAMERA))
+    assert result.exit_code == 0, result.output
+    fetched = set(hub.downloads("lab/legacy"))
+    assert fetched == {name for name in files if "observation.images.wrist" not in name}
+    assert {n for n in files if n.startswith("videos/")} - fetched == {
+        "videos/chunk-000/observation.images.wrist/episode_000000.mp4",
+        "videos/chunk-000/observation.images.wrist/episode_000001.mp4"}
+    dataset = open_store(tmp_path / "s.zarr").provenance.dataset
+    assert (dataset.repo_id, dataset.revision, dataset.codebase_version) == ("lab/legacy", sha, "v2.1")
+    local = featcache(*extract_args(tmp_path / "local.zarr", "--root", str(root), "--camera", CAMERA,
+                                    weights=str(checkpoint)))  # fmt: skip
+    assert local.exit_code == 0, local.output
+    assert np.array_equal(_features(tmp_path / "s.zarr"), _features(tmp_path / "local.zarr"))

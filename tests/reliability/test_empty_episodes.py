@@ -30,7 +30,7 @@ def test_empty_episodes_have_no_rows_and_the_others_the_same_targets(dataset, sa
 def test_training_reads_every_row_past_empty_episodes(dataset):
     insert_empty_episode(dataset, 2)
     insert_empty_episode(dataset, 5)
-    rows = _open_lerobot(str(dataset))
+    rows = _open_lerobot(str(dataset), TOP)
     expected_episodes = [0] * 5 + [1] * 3 + [3] * 7 + [4] * 4
     assert len(rows) == len(expected_episodes)
     for index, episode in enumerate(expected_episodes):

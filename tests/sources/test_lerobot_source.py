@@ -82,7 +82,7 @@ def test_a_dataset_of_another_layout_version_is_refused_saying_what_to_do(sample
 def test_presets_name_bridge_and_libero_and_options_override_them():
     presets = dataset_presets()
     assert {"bridge", "libero"} <= set(presets)
-    assert resolve_source("libero").repo_id == "lerobot/libero"
+    assert resolve_source("libero").repo_id == "HuggingFaceVLA/libero"
     spec = resolve_source("bridge", root="/data/bridge", cameras=("observation.images.image_1",))
     assert spec.root == "/data/bridge" and spec.cameras == ("observation.images.image_1",)
     assert spec.repo_id == presets["bridge"].repo_id

@@ -148,3 +148,46 @@ def test_an_episode_whose_parquet_disagrees_with_episodes_jsonl_is_named(v21, tm
     errors = [line for line in result.output.splitlines() if line.startswith("Error:")]
     assert result.exit_code == 3 and len(errors) == 1, result.output
     assert "episode_000001.parquet: episode 1 has 6 rows, meta/episodes.jsonl says 7" in errors[0]
+
+
+def test_training_reads_the_same_rows_as_lerobot_reads_from_the_conversion(v21, converted):
+    from glad_train.data.dataset import _open_lerobot, _uint8_hwc, action_bounds
+
+    for camera in CAMERAS:
+        native, lerobot = _open_lerobot(str(v21), camera), _open_lerobot(str(converted), camera)
+        assert len(native) == len(lerobot) == sum(LENGTHS)
+        for index in (0, 4, 5, 11, 15):
+            ours, theirs = native[index], lerobot[index]
+            assert np.array_equal(_uint8_hwc(ours[camera]), _uint8_hwc(theirs[camera]))  # as items take them
+            assert ours["task"] == theirs["task"] and int(ours["episode_index"]) == int(theirs["episode_index"])
+            assert int(ours["index"]) == int(theirs["index"]) == index
+            assert np.allclose(np.asarray(ours["action"]), theirs["action"].numpy())
+    assert np.allclose(action_bounds(str(v21)), action_bounds(str(converted)))
+
+
+def test_glad_train_pretrains_on_a_v21_dataset(v21, tmp_path):
+    from featcache.teachers.registry import resolve_teacher
+    from glad_train import PretrainConfig, pretrain
+
+    teacher = resolve_teacher("vggt-tiny", random_init=True, seed=1, grid=(16, 16))
+    store = tmp_path / "store.zarr"
+    extract(SourceSpec(root=str(v21), cameras=("observation.images.wrist",)), teacher,
+            ExtractOptions(out=str(store), frames_per_shard=8, progress=False))  # fmt: skip
+    result = pretrain(PretrainConfig(cache=str(store), out=str(tmp_path / "run"), steps=2, batch_size=2,
+                                     progress=False, plot=False))  # fmt: skip
+    assert result.steps == 2 and result.final["loss"] > 0
+
+
+def test_presets_set_the_window_univla_uses_and_name_the_cameras_a_dataset_has(v21):
+    from featcache.errors import SourceError
+    from featcache.options import SourceOptions, TeacherOptions
+    from featcache.sources import resolve_source
+
+    libero, bridge = SourceOptions(dataset="libero-spatial", root=str(v21)), SourceOptions(dataset="bridge-orig")
+    assert libero.teacher_defaults(TeacherOptions(name="univla-lam")).lam_window == 12
+    assert bridge.teacher_defaults(TeacherOptions(name="univla-lam")).lam_window == 10
+    assert libero.teacher_defaults(TeacherOptions(name="univla-lam", lam_window=3)).lam_window == 3  # given: kept
+    assert libero.teacher_defaults(TeacherOptions(name="vggt-1b")).lam_window is None
+    with pytest.raises(SourceError, match="unknown camera observation.images.image in .*; the dataset has: "
+                                          "observation.images.top, observation.images.wrist"):  # fmt: skip
+        open_source(resolve_source("libero-spatial", root=str(v21)))

@@ -145,6 +145,18 @@ def test_resume_continues_exactly_as_an_uninterrupted_run(libero_like, tmp_path)
     assert [r["lr"] for r in whole.history] == pytest.approx([3.5e-4, 3.5e-4, 3.5e-5, 3.5e-5])
 
 
+def test_a_gripper_already_open_is_one_is_left_as_it_is(libero_like, tmp_path):
+    dataset, store = libero_like
+    recipe = PosttrainRecipe(config(store, tmp_path / "run", gripper="open-is-one"))
+    recipe.setup()
+    try:
+        raw = read_actions(dataset, "action", recipe.paired.info.num_frames)
+        frame = int(recipe.train_data.frames[0])
+        assert np.allclose(recipe.train_data[0]["actions"][:, 6].numpy(), raw[frame : frame + WINDOW, 6])
+    finally:
+        recipe.cleanup()
+
+
 def test_without_alignment_the_distillation_term_trains_nothing(libero_like, tmp_path):
     _, store = libero_like
     result = posttrain(config(store, tmp_path, steps=1, no_align=True))

@@ -14,6 +14,7 @@ from glad_train.errors import CheckpointError
 from glad_train.model import ActionDecoder, apply_lora, load_action_decoder, load_univla, lora_targets
 from glad_train.model.posttrain import action_losses
 
+
 def relative_error(ours: torch.Tensor, reference: torch.Tensor) -> float:
     return float((ours - reference).norm() / reference.norm().clamp(min=1e-12))
 
