@@ -111,7 +111,7 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
             log.info("run: store %s is up to date with its dataset and verified; nothing to do", spec.store)
         else:
             dataset.fetch()
-            _update(spec, source, teacher, options, info, result)
+            _update(spec, source, teacher, options, dataset, result)
     result.seconds = round(time.perf_counter() - began, 3)
     if result.problems:
         result.status = "partial-failure"
@@ -119,11 +119,11 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
     return result
 
 
-def _extract(source, teacher, options, info, result: JobResult) -> tuple[Path, list[str]] | None:
+def _extract(source, teacher, options, dataset, result: JobResult) -> tuple[Path, list[str]] | None:
     """The folder the shards went to, and the arrays written there (the spec's, and any other array of the store
     that a rebuild recomputed)."""
     try:
-        summary = extract(source, teacher, options, dataset_info=info)
+        summary = extract(source, teacher, options, dataset=dataset)
     except ExtractFailed as err:
         result.extract = err.summary.to_dict()
         result.problems = list(err.summary.failures)
@@ -134,8 +134,8 @@ def _extract(source, teacher, options, info, result: JobResult) -> tuple[Path, l
     return Path(summary.written_to), [teacher.array, *summary.rebuilt_arrays]
 
 
-def _update(spec: JobSpec, source, teacher, options, info, result: JobResult) -> None:
-    extracted = _extract(source, teacher, options, info, result)
+def _update(spec: JobSpec, source, teacher, options, dataset, result: JobResult) -> None:
+    extracted = _extract(source, teacher, options, dataset, result)
     if extracted is None:
         return
     target, arrays = extracted
@@ -151,7 +151,7 @@ def _update(spec: JobSpec, source, teacher, options, info, result: JobResult) ->
                     writer.invalidate(camera, shard)
                 result.recomputed_damaged[camera] = sorted({*result.recomputed_damaged.get(camera, []), *shards})
         log.warning("run: recomputing shards whose bytes fail their checksums: %s", damaged)
-        if _extract(source, teacher, replace(options, overwrite=target != Path(spec.store)), info, result) is None:
+        if _extract(source, teacher, replace(options, overwrite=target != Path(spec.store)), dataset, result) is None:
             return
         reports = {array: _verify(spec, target, array) for array in arrays}
     first = reports[arrays[0]]  # the spec's array's; the others' problems are reported with it

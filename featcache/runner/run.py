@@ -18,9 +18,9 @@ from featcache.errors import BadInputError, FeatcacheError, StoreError
 from featcache.options import ExtractOptions
 from featcache.runner.executors import DaskExecutor, Executor, InProcess
 from featcache.runner.plan import ExtractJob, ShardReceipt, plan_units
-from featcache.sources.base import DatasetInfo, SourceSpec
+from featcache.sources.base import DatasetInfo, SourceSpec, segments
 from featcache.sources.content import content_check
-from featcache.sources.lerobot import open_source
+from featcache.sources.lerobot import LeRobotSource, open_source
 from featcache.store import (
     DatasetState,
     FeatureStore,
@@ -146,30 +146,30 @@ def make_executor(options: ExtractOptions) -> Executor:
 
 
 def extract(
-    source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions, dataset_info: DatasetInfo | None = None
+    source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions, dataset: LeRobotSource | None = None
 ) -> ExtractSummary:
     """Compute every shard of ``teacher``'s array (VGGT's ``features``, or the LAM's ``latent_actions``) not yet in
     the store at ``options.out``; a rerun skips finished shards, and the store's other arrays are left as they are.
     A rebuild (``options.overwrite``) of a store whose dataset changed rebuilds its other arrays too, each with the
     teacher its provenance names. Holds the store's lock throughout (``LockHeldError`` where another process writes
-    it). ``dataset_info``: the source's metadata, where the caller has already opened ``source`` (pinned to its
-    commit)."""
+    it). ``dataset``: the source, where the caller has already opened ``source`` (pinned to its commit) and fetched
+    it."""
     began = time.perf_counter()
     # One store whatever path names it: a symlink is followed here, once, so the lock, the rebuild beside the store
     # and the swap are all the real store's (a swap through the link would replace the link, not the store).
     options = replace(options, out=str(Path(options.out).resolve()))
     check_device(options)
     executor = make_executor(options)
-    if dataset_info is None:
+    if dataset is None:
         dataset = open_source(source)
         dataset.fetch()
-        source, dataset_info = dataset.spec, dataset.info  # the spec pinned to the commit it opened
-    info = dataset_info
+        source = dataset.spec  # the spec pinned to the commit it opened
+    info = dataset.info
     if info.num_frames == 0:
         raise BadInputError(f"dataset {info.root} has no frames")
     summary = ExtractSummary(store=str(options.out))
     with StoreLock(options.out):
-        prepared = [_extract_array(executor, source, teacher, options, info, summary, began)]
+        prepared = [_extract_array(executor, source, teacher, options, dataset, summary, began)]
         for name, provenance in prepared[0].stale.items():
             if summary.shards_failed:
                 break
@@ -177,7 +177,7 @@ def extract(
             other = spec_from_provenance(provenance.teacher.to_dict())
             layout = provenance.layout
             other_options = replace(options, frames_per_shard=layout.frames_per_shard, compressor=layout.compressor)
-            prepared.append(_extract_array(executor, source, other, other_options, info, summary, began))
+            prepared.append(_extract_array(executor, source, other, other_options, dataset, summary, began))
             summary.rebuilt_arrays.append(name)
         _finish(prepared, summary, options.publish and not summary.shards_failed)
     summary.seconds = round(time.perf_counter() - began, 3)
@@ -190,8 +190,9 @@ def extract(
 
 
 def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions,
-                   info: DatasetInfo, summary: ExtractSummary, began: float) -> PreparedStore:  # fmt: skip
+                   dataset: LeRobotSource, summary: ExtractSummary, began: float) -> PreparedStore:  # fmt: skip
     """Prepare ``teacher``'s array of the store and compute its shards left, adding to ``summary``."""
+    info = dataset.info
     teacher = teacher.for_device(options.device)
     teacher.check_frames(info.frame_shapes)
     layout = store_layout(info, teacher, options)
@@ -214,6 +215,9 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
         for camera in layout.cameras
     }
     units = plan_units(layout, written)
+    # Each episode the run reads holds the rows its metadata says, before any shard is computed.
+    for episode in sorted({s.episode.index for u in units for s in segments(info.episodes, u.first_new, u.stop)}):
+        dataset.meta.check_episode(episode)
     summary.shards_skipped += layout.num_shards * len(layout.cameras) - len(units)
     job = ExtractJob(
         source=source,

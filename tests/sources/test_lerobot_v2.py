@@ -146,8 +146,9 @@ def test_an_episode_whose_parquet_disagrees_with_episodes_jsonl_is_named(v21, tm
     pq.write_table(pq.read_table(data).slice(0, 6), data)
     result = _extract_cli(root, tmp_path / "s.zarr")
     errors = [line for line in result.output.splitlines() if line.startswith("Error:")]
-    assert result.exit_code == 3 and len(errors) == 1, result.output
+    assert result.exit_code == 2 and len(errors) == 1, result.output
     assert "episode_000001.parquet: episode 1 has 6 rows, meta/episodes.jsonl says 7" in errors[0]
+    assert not list((tmp_path / "s.zarr").glob("*/features/_records/*.json"))  # found before any shard is computed
 
 
 def test_training_reads_the_same_rows_as_lerobot_reads_from_the_conversion(v21, converted):
