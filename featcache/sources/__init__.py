@@ -1,4 +1,5 @@
-"""Datasets the teacher reads: LeRobot v3.0 (local or from the hub), and the presets in ``datasets.toml``."""
+"""Datasets the teacher reads: LeRobot v3.0, v2.1 and v2.0 (local or from the hub), and the presets in
+``datasets.toml``."""
 
 from featcache.sources.base import DatasetInfo, Episode, FrameSource, SourceSpec
 from featcache.sources.lerobot import LeRobotSource, open_source
