@@ -33,7 +33,7 @@ Precision = Literal["auto", "bf16", "fp32"]
 Strategy = Literal["ddp", "fsdp", "hsdp"]
 ReportTo = Literal["jsonl", "tensorboard"]
 ImageAug = Literal["none", "univla"]
-Gripper = Literal["raw", "open-is-one"]
+Gripper = Literal["auto", "raw", "open-is-one"]
 
 # --image-aug's default by --preset: UniVLA trains the 7B with its augmentation; the toy student trains without.
 IMAGE_AUG_DEFAULT: dict[str, str] = {"tiny": "none", "univla-7b": "univla"}
@@ -283,8 +283,9 @@ class PosttrainConfig(RunConfig):
                                        "--init-decoder", metavar="FILE")  # fmt: skip
     save_every: int = _option(0, "Steps between exports (a checkpoint with the adapter, the merged model, the "
                               "decoder, the alignment head and the statistics; 0: only at the end).", "--save-every")
-    gripper: Gripper = _option("raw", "The action column's gripper (dimension 6): raw, LIBERO's -1 open / +1 close, "
-                               "made 1 = open as UniVLA does; open-is-one, already so (the IPEC LIBERO copies).",
+    gripper: Gripper = _option("auto", "The action column's gripper (dimension 6): raw, LIBERO's -1 open / +1 close, "
+                               "made 1 = open as UniVLA does; open-is-one, already so (the IPEC LIBERO copies); "
+                               "auto: raw where the column has negative values, else open-is-one.",
                                "--gripper")  # fmt: skip
     dataset_name: str | None = _option(None, "The key of dataset_statistics.json, which UniVLA's evaluation "
                                        "un-normalises with (libero_spatial, …). Default: the dataset folder's name.",
@@ -301,6 +302,11 @@ class PosttrainConfig(RunConfig):
             raise ConfigError(f"--decoder-width must be a multiple of 64, got {self.decoder_width}")
         if self.actions == "bins":
             raise ConfigError("--actions bins: post-training predicts latent actions and decodes them to a chunk")
+        if self.align_layer is not None:
+            raise ConfigError("--align-layer: post-training aligns the last layer, the states its decoder reads")
+        if self.freeze_vision:
+            raise ConfigError("--freeze-vision: post-training trains LoRA on the towers as UniVLA does; the base "
+                              "weights are frozen already")  # fmt: skip
 
     def check_paths(self) -> None:
         super().check_paths()

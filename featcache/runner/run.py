@@ -18,9 +18,9 @@ from featcache.errors import BadInputError, FeatcacheError, StoreError
 from featcache.options import ExtractOptions
 from featcache.runner.executors import DaskExecutor, Executor, InProcess
 from featcache.runner.plan import ExtractJob, ShardReceipt, plan_units
-from featcache.sources.base import DatasetInfo, SourceSpec, segments
+from featcache.sources.base import DatasetInfo, FrameSource, SourceSpec, segments
 from featcache.sources.content import content_check
-from featcache.sources.lerobot import LeRobotSource, open_source
+from featcache.sources.lerobot import open_source
 from featcache.store import (
     DatasetState,
     FeatureStore,
@@ -146,7 +146,7 @@ def make_executor(options: ExtractOptions) -> Executor:
 
 
 def extract(
-    source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions, dataset: LeRobotSource | None = None
+    source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions, dataset: FrameSource | None = None
 ) -> ExtractSummary:
     """Compute every shard of ``teacher``'s array (VGGT's ``features``, or the LAM's ``latent_actions``) not yet in
     the store at ``options.out``; a rerun skips finished shards, and the store's other arrays are left as they are.
@@ -167,6 +167,7 @@ def extract(
     info = dataset.info
     if info.num_frames == 0:
         raise BadInputError(f"dataset {info.root} has no frames")
+    dataset.check_files()  # before the store is touched
     summary = ExtractSummary(store=str(options.out))
     with StoreLock(options.out):
         prepared = [_extract_array(executor, source, teacher, options, dataset, summary, began)]
@@ -190,7 +191,7 @@ def extract(
 
 
 def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions,
-                   dataset: LeRobotSource, summary: ExtractSummary, began: float) -> PreparedStore:  # fmt: skip
+                   dataset: FrameSource, summary: ExtractSummary, began: float) -> PreparedStore:  # fmt: skip
     """Prepare ``teacher``'s array of the store and compute its shards left, adding to ``summary``."""
     info = dataset.info
     teacher = teacher.for_device(options.device)
@@ -217,7 +218,7 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     units = plan_units(layout, written)
     # Each episode the run reads holds the rows its metadata says, before any shard is computed.
     for episode in sorted({s.episode.index for u in units for s in segments(info.episodes, u.first_new, u.stop)}):
-        dataset.meta.check_episode(episode)
+        dataset.check_episode(episode)
     summary.shards_skipped += layout.num_shards * len(layout.cameras) - len(units)
     job = ExtractJob(
         source=source,

@@ -96,6 +96,14 @@ class FrameSource(Protocol):
         """Frames ``[first, stop)`` of an episode (positions within it) as ``[n, H, W, 3]`` uint8 RGB."""
         ...
 
+    def check_files(self) -> None:
+        """Refuse (``SourceError``, naming it) a missing file of the chosen cameras, before any work."""
+        ...
+
+    def check_episode(self, episode: int) -> None:
+        """Refuse (``SourceError``, naming it) an episode whose rows are not what the metadata says."""
+        ...
+
 
 @dataclass(frozen=True)
 class Segment:

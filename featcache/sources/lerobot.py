@@ -101,6 +101,10 @@ def _hub_metadata(repo_id: str, revision: str | None) -> Path:
     try:
         return Path(LeRobotDatasetMetadata(repo_id, revision=revision).root)
     except (BackwardCompatibilityError, NotImplementedError):  # lerobot's answers to v2.1 and to v2.0
+        if _has_local_copy(repo_id):  # recorded or converted into $HF_LEROBOT_HOME/<repo_id>: read it there
+            from lerobot.utils import constants
+
+            return constants.HF_LEROBOT_HOME / repo_id
         return _hub_download(repo_id, revision, ["meta/*"])
     except Exception as err:  # lerobot and the hub raise many kinds; the user needs one line
         raise _failure(err, repo_id, revision) from err
@@ -202,7 +206,7 @@ class LeRobotSource:
             if not _has_local_copy(repo_id):
                 spec = replace(spec, revision=_pin_revision(repo_id, spec.revision))
             root = _hub_metadata(repo_id, spec.revision)
-        self.meta = read_metadata(root, *_check_layout(root), files_present=spec.root is not None)
+        self.meta = read_metadata(root, *_check_layout(root))
         self.root = root
         self.spec = spec
         self.info = self._describe(repo_id, spec)
@@ -296,12 +300,20 @@ class LeRobotSource:
     def frame_shape(self, camera: str) -> tuple[int, int]:
         return _height_width(self.meta.features[camera])
 
+    def check_files(self) -> None:
+        """Refuse, naming it, a missing file of the chosen cameras (``SourceError``): before any work."""
+        self.meta.check_files(self.info.cameras)
+
+    def check_episode(self, episode: int) -> None:
+        """Refuse an episode whose rows are not what the metadata says (``SourceError`` naming it)."""
+        self.meta.check_episode(episode)
+
     def frames(self, camera: str, episode: Episode, first: int, stop: int) -> np.ndarray:
         """Frames at positions ``[first, stop)`` of ``episode`` for ``camera``: ``[n, H, W, 3]`` uint8 RGB."""
         if not 0 <= first < stop <= episode.length:
             raise SourceError(f"episode {episode.index} has {episode.length} frames; asked for [{first}, {stop})")
         what = f"episode {episode.index}, camera {camera}"
-        self.meta.check_episode(episode.index)
+        self.check_episode(episode.index)
         if self.info.camera_storage[camera] == "video":
             path = self.root / self._file_of(camera, episode.index)
             row = self.meta.episodes[episode.index]

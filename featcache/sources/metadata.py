@@ -101,6 +101,9 @@ class DatasetMetadata:
             )
         )
 
+    def check_files(self, cameras: tuple[str, ...]) -> None:
+        """Refuse, naming it, a missing file of ``cameras`` (v3.0: a few large files, named when decoded)."""
+
     def check_episode(self, episode: int) -> None:
         """Refuse an episode whose rows are not what the metadata says (v3.0: the episode table's index ranges were
         checked against each other when the source was opened)."""
@@ -140,8 +143,7 @@ class DatasetMetadataV2(DatasetMetadata):
     lerobot_reads = False  # lerobot 0.6.1 refuses v2.x: training reads its rows through the source
 
     @classmethod
-    def read(cls, root: Path, info: dict[str, Any], files_present: bool = True) -> DatasetMetadataV2:
-        """``files_present``: check every episode's files are there (a hub dataset's come later, with ``fetch``)."""
+    def read(cls, root: Path, info: dict[str, Any]) -> DatasetMetadataV2:
         missing = [key for key in REQUIRED_INFO_V2 if key not in info]
         if missing:
             raise SourceError(f"{root / 'meta' / 'info.json'} lacks {', '.join(missing)}: not a LeRobot v2.x dataset's")
@@ -165,13 +167,7 @@ class DatasetMetadataV2(DatasetMetadata):
                         f"videos/{camera}/from_timestamp": 0.0, f"videos/{camera}/to_timestamp": length / fps}
             rows.append(row)
             start += length
-        meta = cls(root, info, tuple(rows))
-        for row in rows if files_present else ():  # before any work: a missing file is named now, not by a shard
-            index = row["episode_index"]
-            for relative in [meta.data_file(index)] + [meta.video_file(index, camera) for camera in video_keys]:
-                if not (root / relative).is_file():
-                    raise SourceError(f"{root / relative} is missing (episode {index} of {root})")
-        return meta
+        return cls(root, info, tuple(rows))
 
     def _path(self, template: str, episode: int, camera: str | None = None) -> Path:
         chunks = int(self.info.get("chunks_size") or DEFAULT_CHUNKS_SIZE)
@@ -210,24 +206,36 @@ class DatasetMetadataV2(DatasetMetadata):
                 merged[feature] = {"min": low, "max": high}
         return {k: {"min": v["min"].tolist(), "max": v["max"].tolist()} for k, v in merged.items()}
 
+    def check_files(self, cameras: tuple[str, ...]) -> None:
+        """Every episode's data file, and its video of each of ``cameras``, is there: a missing one is named before
+        any work (the other cameras' videos need not be: a hub download fetches the chosen ones only)."""
+        videos = [camera for camera in cameras if camera in self.video_keys]
+        for row in self.episodes:
+            index = row["episode_index"]
+            for relative in [self.data_file(index)] + [self.video_file(index, camera) for camera in videos]:
+                if not (self.root / relative).is_file():
+                    raise SourceError(f"{self.root / relative} is missing (episode {index} of {self.root})")
+
     def check_episode(self, episode: int) -> None:
-        """The episode's parquet holds as many rows as ``episodes.jsonl`` says (read once per process)."""
+        """The episode's parquet holds the rows ``episodes.jsonl`` says, numbered from its first global index (read
+        once per process)."""
         if episode in self.checked:
             return
-        path = self.root / self.data_file(episode)
+        path, row = self.root / self.data_file(episode), self.episodes[episode]
         try:
-            rows = pq.read_metadata(path).num_rows
+            index = pq.read_table(path, columns=["index"]).column("index")
+        except FileNotFoundError:
+            raise SourceError(f"{path} is missing (episode {episode} of {self.root})") from None
         except Exception as err:  # pyarrow's errors for corrupt files vary by what is broken
             raise SourceError(f"cannot read {path} (episode {episode}): {' '.join(str(err).split())}") from None
-        length = self.episodes[episode]["length"]
-        if rows != length:
-            raise SourceError(f"{path}: episode {episode} has {rows} rows, {EPISODES_JSONL} says {length}")
-        self.checked[episode] = rows
+        if len(index) != row["length"]:
+            raise SourceError(f"{path}: episode {episode} has {len(index)} rows, {EPISODES_JSONL} says {row['length']}")
+        if len(index) and index[0].as_py() != row["dataset_from_index"]:
+            raise SourceError(f"{path}: episode {episode}'s rows start at index {index[0].as_py()}, its place in the "
+                              f"dataset is {row['dataset_from_index']} (the episodes before it hold that many rows)")
+        self.checked[episode] = len(index)
 
 
-def read_metadata(root: Path, info: dict[str, Any], major: int, files_present: bool = True) -> DatasetMetadata:
-    """The metadata of the dataset at ``root`` of codebase major version ``major`` (2 or 3); ``files_present``: its
-    data and videos are there already (not a hub dataset's metadata alone)."""
-    if major == 2:
-        return DatasetMetadataV2.read(root, info, files_present)
-    return DatasetMetadata.read(root, info)
+def read_metadata(root: Path, info: dict[str, Any], major: int) -> DatasetMetadata:
+    """The metadata of the dataset at ``root`` of codebase major version ``major`` (2 or 3)."""
+    return (DatasetMetadataV2 if major == 2 else DatasetMetadata).read(root, info)

@@ -12,6 +12,7 @@ from glad_train.data.actions import (
 from glad_train.data.augment import Box, Jitter, UniVLAAugment, crop_targets, eval_crop_box, photometric, resized_crop
 from glad_train.data.chunks import (
     ACTION_DIM,
+    GRIPPER,
     ActionStatistics,
     PosttrainSamples,
     chunk_frames,
@@ -45,6 +46,7 @@ __all__ = [
     "ACTION_DIM",
     "ACT_TOKENS",
     "CODES_PER_FRAME",
+    "GRIPPER",
     "PAD_TOKEN",
     "PROMPT",
     "ActionStatistics",

@@ -24,10 +24,11 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from featcache.sources import DatasetInfo
-from glad_train.data.actions import CodeSource
+from glad_train.data.actions import CODES_PER_FRAME, CodeSource
+from glad_train.data.tokens import NUM_CODES
 from glad_train.errors import ConfigError, DataMismatchError
 
-__all__ = ["ACTION_DIM", "ActionStatistics", "PosttrainSamples", "chunk_frames", "read_actions", "univla_gripper"]
+__all__ = ["ACTION_DIM", "GRIPPER", "ActionStatistics", "PosttrainSamples", "chunk_frames", "read_actions", "univla_gripper"]
 
 ACTION_DIM = 7  # LIBERO's end-effector deltas (6) and the gripper
 GRIPPER = 6
@@ -93,10 +94,12 @@ class ActionStatistics:
                    num_trajectories=num_trajectories)  # fmt: skip
 
     def normalise(self, actions: np.ndarray) -> np.ndarray:
+        """UniVLA's ``normalize_action_and_proprio``: the masked dimensions between q01 and q99, clipped; then
+        every dimension without spread (min == max) 0."""
         low, high, mask = np.asarray(self.q01), np.asarray(self.q99), np.asarray(self.mask)
         scaled = np.clip(2.0 * (actions - low) / (high - low + _EPS) - 1.0, -1.0, 1.0)
-        scaled = np.where(high == low, 0.0, scaled)
-        return np.where(mask, scaled, actions)
+        out = np.where(mask, scaled, actions)
+        return np.where(np.asarray(self.min) == np.asarray(self.max), 0.0, out)
 
     def to_univla(self, name: str) -> dict[str, Any]:
         """``dataset_statistics.json`` as UniVLA writes it (``save_dataset_statistics``), keyed by dataset name."""
@@ -134,4 +137,8 @@ class PosttrainSamples:
         first frame."""
         if index == self.episode_start[index] or np.random.default_rng([self.seed, epoch, index]).random() >= 0.5:
             return ()
-        return tuple(int(c) for c in np.asarray(self.codes.codes(index - 1, {})).reshape(-1))
+        codes = np.asarray(self.codes.codes(index - 1, {})).reshape(-1)
+        if codes.size != CODES_PER_FRAME or codes.min() < 0 or codes.max() >= NUM_CODES:
+            raise ConfigError(f"frame {index - 1}: latent actions are {CODES_PER_FRAME} codes in 0..{NUM_CODES - 1}, "
+                              f"got {codes.tolist()}")  # fmt: skip
+        return tuple(int(c) for c in codes)

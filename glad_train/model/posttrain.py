@@ -60,8 +60,9 @@ def action_losses(student: Any, decoder: ActionDecoder, *, input_ids: torch.Tens
         raise DataMismatchError(f"every sample needs {LATENT_TOKENS} labelled latent-action tokens, got "
                                 f"{counts.tolist()}")  # fmt: skip
     latent = states[:, patches:][chosen].reshape(len(states), LATENT_TOKENS, states.shape[-1])
-    pred = decoder(latent.float(), states[:, :patches].float())
-    l1 = F.l1_loss(pred, actions.float(), reduction="none")
+    with torch.autocast(states.device.type, enabled=False):  # UniVLA runs its decoder outside autocast, in fp32
+        pred = decoder(latent.float(), states[:, :patches].float())
+        l1 = F.l1_loss(pred, actions.float(), reduction="none")
     return ActionLosses(ce=out.loss, l1=l1.mean(), l1_first_step=l1[:, 0].mean(), pred_action=pred, output=out)
 
 

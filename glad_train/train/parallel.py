@@ -35,7 +35,7 @@ from transformers.models.llama.modeling_llama import LlamaDecoderLayer
 
 from glad_train.config import Strategy
 from glad_train.errors import ConfigError
-from glad_train.model import GladModel
+from glad_train.model import ActionDecoder, GladModel
 from glad_train.train.distributed import DistEnv
 
 __all__ = ["CHECKPOINTED_TYPES", "UNIT_TYPES", "Parallel", "sharded_units"]
@@ -44,6 +44,8 @@ __all__ = ["CHECKPOINTED_TYPES", "UNIT_TYPES", "Parallel", "sharded_units"]
 # The modules that are FSDP units of their own, found by type wherever they sit: a wrapper (peft's LoRA, a
 # checkpoint wrapper) moves them to other paths, never changes what they are.
 UNIT_TYPES: tuple[type[nn.Module], ...] = (VisionBlock, LlamaDecoderLayer)
+# Units whose parameters stay float32 under a bf16 policy: UniVLA's action decoder runs in fp32, outside autocast.
+FP32_UNIT_TYPES: tuple[type[nn.Module], ...] = (ActionDecoder,)
 CHECKPOINTED_TYPES: tuple[type[nn.Module], ...] = (LlamaDecoderLayer,)
 
 
@@ -106,6 +108,8 @@ class Parallel:
             else MixedPrecisionPolicy()
         for unit in sharded_units(model):
             fully_shard(unit, mesh=self.mesh, mp_policy=policy)
+        for unit in [m for m in model.modules() if isinstance(m, FP32_UNIT_TYPES)]:
+            fully_shard(unit, mesh=self.mesh, mp_policy=MixedPrecisionPolicy(reduce_dtype=torch.float32))
         fully_shard(model, mesh=self.mesh, mp_policy=policy)
 
     def wrap(self, model: nn.Module) -> nn.Module:

@@ -27,6 +27,7 @@ from featcache.store import FeatureStore
 from glad_train.config import PosttrainConfig
 from glad_train.data import (
     ACTION_DIM,
+    GRIPPER,
     ActionStatistics,
     ActionTokens,
     LatentActions,
@@ -81,13 +82,21 @@ class PosttrainRecipe(PretrainRecipe):
             )
         column = cfg.action_column or "action"
         actions = read_actions(paired.root, column, paired.info.num_frames)
-        if cfg.gripper == "raw":
+        gripper = cfg.gripper
+        if gripper == "auto":  # LIBERO's raw -1 open / +1 close has negative values; a column already 1 = open not
+            gripper = "raw" if actions[:, GRIPPER].min() < 0 else "open-is-one"
+            log.info("actions: the gripper column is %s", "LIBERO's raw -1/+1 (made 1 = open)" if gripper == "raw"
+                     else "already 1 = open (left as it is)")  # fmt: skip
+        if gripper == "raw":
             actions = univla_gripper(actions)
         if checkpoint is not None:  # a resumed run keeps its statistics, whatever the dataset holds now
             self.statistics = ActionStatistics.from_dict(checkpoint["action_statistics"])
         else:
             self.statistics = ActionStatistics.of(actions, len(paired.info.episodes))
-        self.dataset_name = cfg.dataset_name or Path(paired.root).name
+        if checkpoint is not None:  # a resumed run keeps the key its exports were written under
+            self.dataset_name = checkpoint["dataset_name"]
+        else:
+            self.dataset_name = cfg.dataset_name or _dataset_name(paired.store.provenance.dataset)
         starts = np.repeat([e.start for e in paired.info.episodes], [e.length for e in paired.info.episodes])
         source = StoreCodes(paired.cache, paired.camera, cfg.verify_checksums)
         self.samples = PosttrainSamples(self.statistics.normalise(actions).astype(np.float32),
@@ -154,6 +163,14 @@ def _copy_processor_files(source: Path, folder: Path) -> None:
     for path in sorted(source.iterdir()):
         if path.is_file() and path.suffix in _PROCESSOR_SUFFIXES and path.name not in _NOT_CARRIED:
             shutil.copy2(path, folder / path.name)
+
+
+def _dataset_name(dataset: Any) -> str:
+    """The default key of ``dataset_statistics.json``: a hub dataset's repo name, a local one's folder name (not a
+    hub cache's commit folder)."""
+    if dataset.repo_id and not dataset.repo_id.startswith("local/"):
+        return dataset.repo_id.rpartition("/")[2]
+    return Path(dataset.root).name
 
 
 def posttrain(config: PosttrainConfig) -> RunResult:

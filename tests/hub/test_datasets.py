@@ -150,6 +150,8 @@ def test_a_v2_repo_is_pinned_to_its_tag_and_only_the_chosen_cameras_videos_are_f
         "videos/chunk-000/observation.images.wrist/episode_000001.mp4"}
     dataset = open_store(tmp_path / "s.zarr").provenance.dataset
     assert (dataset.repo_id, dataset.revision, dataset.codebase_version) == ("lab/legacy", sha, "v2.1")
+    # glad-train opens the snapshot as a folder, without the other camera's videos.
+    assert open_source(SourceSpec(root=dataset.root, cameras=(CAMERA,))).info.num_frames == 5
     local = featcache(*extract_args(tmp_path / "local.zarr", "--root", str(root), "--camera", CAMERA,
                                     weights=str(checkpoint)))  # fmt: skip
     assert local.exit_code == 0, local.output

@@ -157,6 +157,13 @@ def test_a_gripper_already_open_is_one_is_left_as_it_is(libero_like, tmp_path):
         recipe.cleanup()
 
 
+@pytest.mark.parametrize("option, message", [({"align_layer": 3}, "--align-layer"),
+                                             ({"freeze_vision": True}, "--freeze-vision")])  # fmt: skip
+def test_pretraining_options_post_training_cannot_honour_are_refused(option, message):
+    with pytest.raises(ConfigError, match=message):
+        PosttrainConfig(cache="store.zarr", **option)
+
+
 def test_without_alignment_the_distillation_term_trains_nothing(libero_like, tmp_path):
     _, store = libero_like
     result = posttrain(config(store, tmp_path, steps=1, no_align=True))

@@ -112,3 +112,13 @@ def test_the_merged_model_is_what_univla_saves(reference_dir, towers, post_dir, 
 def test_a_folder_that_is_no_adapter_is_one_line(reference_dir, towers, tmp_path):
     with pytest.raises(CheckpointError, match="holds no adapter_config.json: not a peft adapter folder"):
         load_univla(reference_dir / "univla_tiny_ref_a", towers=towers, adapter=tmp_path)
+
+
+def test_the_decoder_runs_in_float32_under_bf16_autocast(reference_dir, towers, post_dir, post_io):
+    student = load_univla(reference_dir / "univla_tiny_ref_a", towers=towers, adapter=post_dir / "adapter")
+    decoder = load_action_decoder(post_dir / "action_decoder.pt")
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # as the trainer runs the student in bf16
+        losses = action_losses(student, decoder, input_ids=post_io["input_ids"],
+                               attention_mask=post_io["attention_mask"], pixel_values=post_io["pixel_values"],
+                               labels=post_io["labels"], actions=post_io["actions"])  # fmt: skip
+    assert losses.pred_action.dtype == losses.l1.dtype == torch.float32
