@@ -117,10 +117,12 @@ def v2_frame(episode: int, frame: int, size: tuple[int, int], camera: int = 0) -
 
 
 def write_v2_dataset(root: Path, version: str, lengths: list[int], cameras: dict[str, str],
-                     size: tuple[int, int] = (48, 64), fps: int = 10, chunks_size: int = 1000) -> Path:
+                     size: tuple[int, int] = (48, 64), fps: int = 10, chunks_size: int = 1000,
+                     frame=None) -> Path:  # fmt: skip
     """A LeRobot v2.0 or v2.1 dataset as lerobot 0.3 writes it (no lerobot 0.6 can): ``meta/info.json``,
     ``episodes.jsonl``, ``tasks.jsonl`` and ``episodes_stats.jsonl`` (v2.1) or ``stats.json`` (v2.0), one parquet per
-    episode and one AV1 mp4 per episode and video camera, image cameras as PNG bytes in the parquet."""
+    episode and one AV1 mp4 per episode and video camera, image cameras as PNG bytes in the parquet. ``frame``:
+    ``(episode, frame, camera number) → [H, W, 3]`` uint8, default ``v2_frame``'s."""
     import json
 
     import av
@@ -153,7 +155,7 @@ def write_v2_dataset(root: Path, version: str, lengths: list[int], cameras: dict
                    "index": pa.array(np.arange(start, start + length)),
                    "task_index": pa.array(np.full(length, episode % len(tasks)))}
         for number, (camera, storage) in enumerate(cameras.items()):
-            frames = [v2_frame(episode, f, size, number) for f in range(length)]
+            frames = [frame(episode, f, number) if frame else v2_frame(episode, f, size, number) for f in range(length)]
             if storage == "image":
                 png = [cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes() for f in frames]
                 columns[camera] = pa.array([{"bytes": b, "path": f"frame_{i:06d}.png"} for i, b in enumerate(png)],
@@ -193,4 +195,97 @@ def write_v2_dataset(root: Path, version: str, lengths: list[int], cameras: dict
         (meta / "episodes_stats.jsonl").write_text("".join(json.dumps(s) + "\n" for s in stats))
     else:
         (meta / "stats.json").write_text(json.dumps({k: v for k, v in stats[0]["stats"].items()}))
+    return root
+
+
+def example_classes():
+    """tf.train.Example's messages, declared here from example.proto and feature.proto (no TensorFlow): protobuf's
+    own encoder, independent of featcache's parser."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    F = descriptor_pb2.FieldDescriptorProto
+    proto = descriptor_pb2.FileDescriptorProto(name="example_test.proto", package="tensorflow", syntax="proto3")
+
+    def message(name: str, *fields: tuple[str, int, int, int, str]) -> descriptor_pb2.DescriptorProto:
+        msg = proto.message_type.add(name=name)
+        for field_name, number, kind, label, type_name in fields:
+            msg.field.add(name=field_name, number=number, type=kind, label=label, type_name=type_name or None)
+        return msg
+
+    repeated, optional = F.LABEL_REPEATED, F.LABEL_OPTIONAL
+    message("BytesList", ("value", 1, F.TYPE_BYTES, repeated, ""))
+    message("FloatList", ("value", 1, F.TYPE_FLOAT, repeated, ""))
+    message("Int64List", ("value", 1, F.TYPE_INT64, repeated, ""))
+    feature = message("Feature", ("bytes_list", 1, F.TYPE_MESSAGE, optional, ".tensorflow.BytesList"),
+                      ("float_list", 2, F.TYPE_MESSAGE, optional, ".tensorflow.FloatList"),
+                      ("int64_list", 3, F.TYPE_MESSAGE, optional, ".tensorflow.Int64List"))
+    feature.oneof_decl.add(name="kind")
+    for field in feature.field:
+        field.oneof_index = 0
+    features = message("Features", ("feature", 1, F.TYPE_MESSAGE, repeated, ".tensorflow.Features.FeatureEntry"))
+    entry = features.nested_type.add(name="FeatureEntry")
+    entry.field.add(name="key", number=1, type=F.TYPE_STRING, label=optional)
+    entry.field.add(name="value", number=2, type=F.TYPE_MESSAGE, label=optional, type_name=".tensorflow.Feature")
+    entry.options.map_entry = True
+    message("Example", ("features", 1, F.TYPE_MESSAGE, optional, ".tensorflow.Features"))
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(proto)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName("tensorflow.Example"))
+
+
+def an_example(values: dict) -> bytes:
+    example = example_classes()()
+    for key, value in values.items():
+        feature = example.features.feature[key]
+        if isinstance(value, list):
+            feature.bytes_list.value.extend(value)
+        elif value.dtype.kind == "f":
+            feature.float_list.value.extend(value.tolist())
+        else:
+            feature.int64_list.value.extend(value.tolist())
+    return example.SerializeToString()
+
+
+def write_tfrecord(path: Path, records: list[bytes]) -> None:
+    """A TFRecord file of ``records``, framed as TensorFlow frames them."""
+    import struct
+
+    from featcache.sources.tfrecord import masked_crc
+
+    with open(path, "wb") as f:
+        for data in records:
+            length = struct.pack("<Q", len(data))
+            f.write(length + struct.pack("<I", masked_crc(length)) + data + struct.pack("<I", masked_crc(data)))
+
+
+def write_rlds_dataset(root: Path, shards: list[list[int]], cameras: tuple[str, ...] = ("image", "wrist_image"),
+                       size: tuple[int, int] = (48, 64), name: str = "sample_rlds") -> Path:
+    """An RLDS folder as TFDS writes it: ``dataset_info.json``, ``features.json`` and one shard per list of
+    ``shards`` (each an episode length), one Example per episode; frames ``v2_frame``'s, as JPEG."""
+    import json
+
+    import cv2
+
+    root.mkdir(parents=True, exist_ok=True)
+    episode = 0
+    for number, lengths in enumerate(shards):
+        records = []
+        for length in lengths:
+            values: dict = {}
+            for camera_number, camera in enumerate(cameras):
+                frames = [v2_frame(episode, f, size, camera_number) for f in range(length)]
+                values[f"steps/observation/{camera}"] = [
+                    cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes() for f in frames]
+            values["steps/action"] = np.arange(length * 7, dtype=np.float32) / 100
+            values["steps/language_instruction"] = [f"task {episode % 2}".encode()] * length
+            values["steps/is_first"] = np.array([1] + [0] * (length - 1))
+            values["steps/is_last"] = np.array([0] * (length - 1) + [1])
+            values["episode_metadata/file_path"] = [f"episode_{episode}.npy".encode()]
+            records.append(an_example(values))
+            episode += 1
+        write_tfrecord(root / f"{name}-train.tfrecord-{number:05d}-of-{len(shards):05d}", records)
+    info = {"name": name, "version": "1.0.0",
+            "splits": [{"name": "train", "shardLengths": [str(len(lengths)) for lengths in shards]}]}
+    (root / "dataset_info.json").write_text(json.dumps(info))
+    (root / "features.json").write_text(json.dumps({"featuresDict": {"features": {}}}))
     return root

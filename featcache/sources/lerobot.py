@@ -17,7 +17,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from featcache.errors import SourceError
-from featcache.sources.base import DatasetInfo, Episode, SourceSpec
+from featcache.sources.base import DatasetInfo, Episode, FrameSource, SourceSpec
 from featcache.sources.content import column_unit
 from featcache.sources.decode import decode_png, decode_video_run
 from featcache.sources.metadata import read_metadata
@@ -384,5 +384,13 @@ class LeRobotSource:
         return np.stack([decode_png(image["bytes"], f"{path}: {what}") for image in images])
 
 
-def open_source(spec: SourceSpec) -> LeRobotSource:
+def open_source(spec: SourceSpec) -> FrameSource:
+    """The source of ``spec``: an RLDS folder (TFDS's ``dataset_info.json`` beside TFRecord shards), or a LeRobot
+    dataset (local or from the hub, any version it reads)."""
+    if spec.root is not None:
+        from featcache.sources.rlds import RLDSSource, is_rlds
+
+        root = Path(spec.root).expanduser()
+        if root.is_dir() and is_rlds(root):
+            return RLDSSource(spec)
     return LeRobotSource(spec)

@@ -12,6 +12,7 @@ import re
 import threading
 from pathlib import Path
 
+from featcache.cache import cache_dir
 from featcache.errors import TeacherError
 
 __all__ = ["HUB_CHECKPOINT_FILE", "checkpoint_path", "file_sha256", "hub_checkpoint", "pinned_sha256"]
@@ -29,11 +30,8 @@ def file_sha256(path: str | Path) -> str:
 
 
 def _memo_file() -> Path:
-    """Where checkpoint digests are remembered: ``$FEATCACHE_CACHE_DIR``, else ``$XDG_CACHE_HOME/featcache``."""
-    base = os.environ.get("FEATCACHE_CACHE_DIR")
-    if base is None:
-        base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "featcache"
-    return Path(base) / "checkpoint-sha256.json"
+    """Where checkpoint digests are remembered: in featcache's cache folder."""
+    return cache_dir() / "checkpoint-sha256.json"
 
 
 def pinned_sha256(path: str | Path) -> str:

@@ -70,7 +70,8 @@ def _open_lerobot(root: str, camera: str) -> Any:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     source = open_source(SourceSpec(root=root))
-    if not source.meta.lerobot_reads:
+    meta = getattr(source, "meta", None)
+    if meta is None or not meta.lerobot_reads:  # an RLDS folder, a v2.x dataset
         return SourceRows(source, camera)
     episodes = [e.index for e in source.info.episodes if e.length > 0]
     try:

@@ -3,68 +3,13 @@ checked, a damaged record refused by name; cross-checked against protobuf's own 
 
 from __future__ import annotations
 
-import struct
-from pathlib import Path
-
 import google_crc32c
 import numpy as np
 import pytest
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from featcache.errors import SourceError
 from featcache.sources.tfrecord import iter_records, masked_crc, parse_example, read_record
-
-
-def example_classes():
-    """tf.train.Example's messages, declared here from example.proto and feature.proto (no TensorFlow)."""
-    F = descriptor_pb2.FieldDescriptorProto
-    proto = descriptor_pb2.FileDescriptorProto(name="example_test.proto", package="tensorflow", syntax="proto3")
-
-    def message(name: str, *fields: tuple[str, int, int, int, str]) -> descriptor_pb2.DescriptorProto:
-        msg = proto.message_type.add(name=name)
-        for field_name, number, kind, label, type_name in fields:
-            msg.field.add(name=field_name, number=number, type=kind, label=label, type_name=type_name or None)
-        return msg
-
-    repeated, optional = F.LABEL_REPEATED, F.LABEL_OPTIONAL
-    message("BytesList", ("value", 1, F.TYPE_BYTES, repeated, ""))
-    message("FloatList", ("value", 1, F.TYPE_FLOAT, repeated, ""))
-    message("Int64List", ("value", 1, F.TYPE_INT64, repeated, ""))
-    feature = message("Feature", ("bytes_list", 1, F.TYPE_MESSAGE, optional, ".tensorflow.BytesList"),
-                      ("float_list", 2, F.TYPE_MESSAGE, optional, ".tensorflow.FloatList"),
-                      ("int64_list", 3, F.TYPE_MESSAGE, optional, ".tensorflow.Int64List"))
-    feature.oneof_decl.add(name="kind")
-    for field in feature.field:
-        field.oneof_index = 0
-    features = message("Features", ("feature", 1, F.TYPE_MESSAGE, repeated, ".tensorflow.Features.FeatureEntry"))
-    entry = features.nested_type.add(name="FeatureEntry")
-    entry.field.add(name="key", number=1, type=F.TYPE_STRING, label=optional)
-    entry.field.add(name="value", number=2, type=F.TYPE_MESSAGE, label=optional, type_name=".tensorflow.Feature")
-    entry.options.map_entry = True
-    message("Example", ("features", 1, F.TYPE_MESSAGE, optional, ".tensorflow.Features"))
-    pool = descriptor_pool.DescriptorPool()
-    pool.Add(proto)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName("tensorflow.Example"))
-
-
-def an_example(values: dict) -> bytes:
-    example = example_classes()()
-    for key, value in values.items():
-        feature = example.features.feature[key]
-        if isinstance(value, list):
-            feature.bytes_list.value.extend(value)
-        elif value.dtype.kind == "f":
-            feature.float_list.value.extend(value.tolist())
-        else:
-            feature.int64_list.value.extend(value.tolist())
-    return example.SerializeToString()
-
-
-def write_tfrecord(path: Path, records: list[bytes]) -> None:
-    with open(path, "wb") as f:
-        for data in records:
-            length = struct.pack("<Q", len(data))
-            f.write(length + struct.pack("<I", masked_crc(length)) + data + struct.pack("<I", masked_crc(data)))
+from tests.helpers import an_example, write_tfrecord
 
 
 def test_the_checksum_is_crc32c_masked_as_tensorflow_masks_it():

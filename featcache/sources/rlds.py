@@ -1,0 +1,204 @@
+"""RLDS datasets as TFDS writes them (OXE ``bridge``, ``modified_libero_rlds``), read without TensorFlow.
+
+A folder holds ``dataset_info.json``, ``features.json`` and the split's TFRecord shards
+(``NAME-train.tfrecord-00000-of-00016`` …), one ``tf.train.Example`` per episode (``featcache.sources.tfrecord``),
+nested keys flattened with ``/``: ``steps/observation/<camera>`` a bytes list of the episode's JPEG (or PNG)
+frames, ``steps/action``, ``steps/language_instruction``, ``steps/is_first``/``is_last``. Episodes are in TFDS order
+(shards in order, records in order), frames in step order, and the global frame index is the running step count.
+
+Opening reads every record once to index the episodes (where each record is, its step count, its instruction); the
+index is kept in featcache's cache folder under the shards' names, sizes and mtimes, so later opens read no shard.
+"""
+
+from __future__ import annotations
+
+import bisect
+import hashlib
+import io
+import json
+import os
+import re
+from dataclasses import dataclass
+from functools import cached_property, lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from featcache.cache import cache_dir
+from featcache.errors import SourceError
+from featcache.sources.base import DatasetInfo, Episode, SourceSpec
+from featcache.sources.tfrecord import Record, iter_records, parse_example, read_record
+from featcache.spec import fingerprint
+
+__all__ = ["RLDSSource", "is_rlds"]
+
+CODEBASE = "rlds"
+STEPS = "steps/"
+CAMERA_PREFIX = "steps/observation/"
+_SHARD = re.compile(r"^(?P<name>.+)-(?P<split>[a-z]+)\.tfrecord-(?P<index>\d+)-of-(?P<count>\d+)$")
+_IMAGE_MAGIC = (b"\xff\xd8\xff", b"\x89PNG")
+
+
+def is_rlds(root: Path) -> bool:
+    """Whether ``root`` is a TFDS dataset folder (its ``dataset_info.json`` beside TFRecord shards)."""
+    return (root / "dataset_info.json").is_file() and any(_SHARD.match(p.name) for p in root.iterdir())
+
+
+def _shards(root: Path, split: str) -> list[Path]:
+    found = sorted(((int(m["index"]), int(m["count"]), p) for p in root.iterdir()
+                    if (m := _SHARD.match(p.name)) and m["split"] == split), key=lambda entry: entry[0])  # fmt: skip
+    if not found:
+        raise SourceError(f"{root} holds no TFRecord shards of split {split!r}")
+    counts = {count for _, count, _ in found}
+    if len(counts) != 1 or [index for index, _, _ in found] != list(range(counts.pop())):
+        raise SourceError(f"{root}: the {split} shards are not 00000..N-1 of N, once each (a shard is missing)")
+    return [path for _, _, path in found]
+
+
+@dataclass(frozen=True)
+class _Indexed:
+    """Where one episode is: its shard, its record, its steps and instruction."""
+
+    shard: str
+    record: Record
+    steps: int
+    task: str
+
+
+def _index_shard(path: Path) -> list[_Indexed]:
+    episodes = []
+    for number, (record, data) in enumerate(iter_records(path)):
+        example = parse_example(data, f"{path}: record {number}")
+        steps = _steps(example, f"{path}: record {number}")
+        instruction = example.get("steps/language_instruction") or [b""]
+        episodes.append(_Indexed(path.name, record, steps, bytes(instruction[0]).decode(errors="replace")))
+    return episodes
+
+
+def _steps(example: dict[str, Any], where: str) -> int:
+    for key in ("steps/is_first", "steps/is_last"):
+        if key in example:
+            return len(example[key])
+    raise SourceError(f"{where}: an RLDS episode has steps/is_first; this record has none")
+
+
+def _cached_index(root: Path, shards: list[Path]) -> list[list[_Indexed]]:
+    """Each shard's episodes, from the cache where the shard is as it was when indexed."""
+    cache = cache_dir() / "rlds" / f"{hashlib.sha256(str(root.resolve()).encode()).hexdigest()[:16]}.json"
+    try:
+        known = json.loads(cache.read_text())
+    except (OSError, ValueError):
+        known = {}
+    index, changed = [], False
+    for path in shards:
+        found = os.stat(path)
+        key = f"{path.name}:{found.st_size}:{found.st_mtime_ns}"
+        if key not in known:
+            known[key] = [[e.record.offset, e.record.length, e.steps, e.task] for e in _index_shard(path)]
+            changed = True
+        index.append([_Indexed(path.name, Record(o, n), s, t) for o, n, s, t in known[key]])
+    if changed:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        temp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
+        temp.write_text(json.dumps(known))
+        os.replace(temp, cache)
+    return index
+
+
+def _decode_image(data: bytes, what: str) -> np.ndarray:
+    try:
+        with Image.open(io.BytesIO(data)) as image:
+            return np.asarray(image.convert("RGB"))
+    except Exception as err:  # Pillow's errors for broken bytes vary
+        raise SourceError(f"{what}: the image bytes cannot be decoded ({err})") from None
+
+
+class RLDSSource:
+    """Frames of an RLDS folder (``SourceSpec.root``), decoded with Pillow, one episode record at a time."""
+
+    def __init__(self, spec: SourceSpec, split: str = "train") -> None:
+        root = Path(spec.root).expanduser().resolve()
+        self.root, self.spec = root, spec
+        self.shards = _shards(root, split)
+        flat = [episode for shard in _cached_index(root, self.shards) for episode in shard]
+        if not flat:
+            raise SourceError(f"{root} holds no episodes")
+        self._where = flat
+        first = self._example(0)
+        available = [key[len(CAMERA_PREFIX):] for key, values in first.items() if key.startswith(CAMERA_PREFIX)
+                     and isinstance(values, list) and values and bytes(values[0][:4]).startswith(_IMAGE_MAGIC)]
+        cameras = tuple(spec.cameras) or tuple(available)
+        unknown = [c for c in cameras if c not in available]
+        if unknown or not cameras:
+            raise SourceError(f"unknown camera {', '.join(unknown) or '(none)'} in {root}; the dataset has: "
+                              f"{', '.join(available) or 'none'}")  # fmt: skip
+        episodes, start = [], 0
+        for index, where in enumerate(flat):
+            episodes.append(Episode(index, start, where.steps, (where.task,) if where.task else ()))
+            start += where.steps
+        shapes = {c: _decode_image(bytes(first[CAMERA_PREFIX + c][0]), f"{root}: camera {c}").shape[:2]
+                  for c in cameras}  # fmt: skip
+        sizes = {p.name: p.stat().st_size for p in self.shards}
+        self.info = DatasetInfo(
+            repo_id=f"rlds/{root.name}", root=str(root), revision=None, codebase_version=CODEBASE, fps=0.0,
+            cameras=cameras, camera_storage=dict.fromkeys(cameras, "image"), episodes=tuple(episodes),
+            header_fingerprint=fingerprint({"format": CODEBASE, "cameras": list(available), "shards": sizes}),
+            episode_fingerprints=tuple(fingerprint({"shard": w.shard, "offset": w.record.offset,
+                                                    "length": w.record.length, "steps": w.steps, "task": w.task})
+                                       for w in flat),
+            frame_shapes={c: (int(h), int(w)) for c, (h, w) in shapes.items()},
+            episode_files=tuple({c: w.shard for c in available} for w in flat),
+        )  # fmt: skip
+
+    @lru_cache(maxsize=2)  # noqa: B019 - one source per worker: a shard task's runs of one episode read it once
+    def _example(self, episode: int) -> dict[str, Any]:
+        where = self._where[episode]
+        data = read_record(self.root / where.shard, where.record)
+        return parse_example(data, f"{self.root / where.shard}: episode {episode}")
+
+    def fetch(self) -> None:
+        """A local folder: nothing to download."""
+
+    def check_files(self) -> None:
+        for path in self.shards:
+            if not path.is_file():
+                raise SourceError(f"{path} is missing")
+
+    def check_episode(self, episode: int) -> None:
+        """The record's checksums are checked whenever it is read."""
+
+    def frame_shape(self, camera: str) -> tuple[int, int]:
+        return self.info.frame_shapes[camera]
+
+    def row(self, index: int, camera: str) -> dict[str, Any]:
+        """Global frame ``index`` as a training item reads it (as ``LeRobotSource.row``): ``index``,
+        ``episode_index``, ``frame_index``, ``task``, ``action`` (the step's), and ``camera``'s frame."""
+        if not 0 <= index < self.info.num_frames:
+            raise SourceError(f"{self.root}: no frame {index} (the dataset has {self.info.num_frames})")
+        episode = self.info.episodes[bisect.bisect_right(self._starts, index) - 1]
+        position = index - episode.start
+        actions = np.asarray(self._example(episode.index).get("steps/action", np.zeros(0)), dtype=np.float32)
+        return {"index": index, "episode_index": episode.index, "frame_index": position,
+                "task": episode.tasks[0] if episode.tasks else "",
+                "action": actions.reshape(episode.length, -1)[position] if actions.size else actions,
+                camera: self.frames(camera, episode, position, position + 1)[0]}  # fmt: skip
+
+    @cached_property
+    def _starts(self) -> list[int]:
+        return [e.start for e in self.info.episodes]
+
+    def frames(self, camera: str, episode: Episode, first: int, stop: int) -> np.ndarray:
+        if not 0 <= first < stop <= episode.length:
+            raise SourceError(f"episode {episode.index} has {episode.length} frames; asked for [{first}, {stop})")
+        what = f"episode {episode.index}, camera {camera}"
+        images = self._example(episode.index).get(CAMERA_PREFIX + camera)
+        if not isinstance(images, list) or len(images) != episode.length:
+            count = len(images) if isinstance(images, list) else 0
+            raise SourceError(f"{self.root}: {what}: {count} images for {episode.length} steps")
+        frames = np.stack([_decode_image(bytes(images[i]), f"{self.root}: {what}, step {i}") for i in range(first, stop)])
+        if frames.shape[1:3] != self.info.frame_shapes[camera]:
+            raise SourceError(f"{what}: frames are {frames.shape[1]}x{frames.shape[2]}, the dataset's first are "
+                              f"{self.info.frame_shapes[camera][0]}x{self.info.frame_shapes[camera][1]}")
+        return frames

@@ -1,0 +1,108 @@
+"""RLDS folders read without TensorFlow: episodes in TFDS order, frames in step order, the global index the running
+step count; the episode index cached; a store from an RLDS folder equal, row for row, to one from a LeRobot dataset
+holding the same decoded frames; a damaged record refused by name."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+
+from featcache.cli import main
+from featcache.errors import SourceError
+from featcache.runner import ExtractOptions, extract
+from featcache.sources import SourceSpec, open_source
+from featcache.sources.rlds import RLDSSource
+from featcache.sources.tfrecord import iter_records, parse_example
+from featcache.store import open_store
+from tests.helpers import write_rlds_dataset, write_v2_dataset
+
+SHARDS = [[5, 3], [7]]  # two shards, episodes of different lengths
+
+
+@pytest.fixture(scope="module")
+def rlds(tmp_path_factory) -> Path:
+    return write_rlds_dataset(tmp_path_factory.mktemp("rlds") / "sample_rlds" / "1.0.0", SHARDS)
+
+
+def _pillow(data: bytes) -> np.ndarray:
+    with Image.open(io.BytesIO(data)) as image:
+        return np.asarray(image.convert("RGB"))
+
+
+def test_episodes_in_tfds_order_frames_in_step_order(rlds):
+    source = open_source(SourceSpec(root=str(rlds)))
+    assert isinstance(source, RLDSSource) and source.info.codebase_version == "rlds"
+    assert [(e.index, e.start, e.length, e.tasks) for e in source.info.episodes] == [
+        (0, 0, 5, ("task 0",)), (1, 5, 3, ("task 1",)), (2, 8, 7, ("task 0",))]
+    assert source.info.cameras == ("image", "wrist_image") and source.info.frame_shapes["image"] == (48, 64)
+    # Independently: the second shard's only record, its camera's JPEGs decoded one by one.
+    shard = sorted(rlds.glob("*.tfrecord-*"))[1]
+    (_, data), = list(iter_records(shard))
+    expected = np.stack([_pillow(b) for b in parse_example(data)["steps/observation/wrist_image"]])
+    assert np.array_equal(source.frames("wrist_image", source.info.episodes[2], 0, 7), expected)
+    assert np.array_equal(source.frames("wrist_image", source.info.episodes[2], 2, 5), expected[2:5])
+
+
+def test_the_index_is_read_once_and_kept_while_the_shards_stay(rlds, monkeypatch):
+    open_source(SourceSpec(root=str(rlds)))
+    import featcache.sources.rlds as module
+
+    def refuse(path):
+        raise AssertionError(f"{path} was indexed again")
+
+    monkeypatch.setattr(module, "_index_shard", refuse)
+    assert open_source(SourceSpec(root=str(rlds))).info.num_frames == 15
+
+
+def test_a_store_from_rlds_equals_one_from_lerobot_with_the_same_frames(rlds, tiny_teacher, tmp_path):
+    source = open_source(SourceSpec(root=str(rlds), cameras=("image",)))
+    decoded = {e.index: source.frames("image", e, 0, e.length) for e in source.info.episodes}
+    lerobot = write_v2_dataset(tmp_path / "lerobot", "v2.1", [5, 3, 7], {"observation.images.image": "image"},
+                               frame=lambda episode, frame, camera: decoded[episode][frame])  # fmt: skip
+    stores = {}
+    for name, spec in (("rlds", SourceSpec(root=str(rlds), cameras=("image",))),
+                       ("lerobot", SourceSpec(root=str(lerobot)))):  # fmt: skip
+        summary = extract(spec, tiny_teacher, ExtractOptions(out=str(tmp_path / f"{name}.zarr"), frames_per_shard=4,
+                                                              progress=False))  # fmt: skip
+        stores[name] = open_store(summary.store)
+    rows = range(15)
+    assert np.array_equal(stores["rlds"].targets("image", rows),
+                          stores["lerobot"].targets("observation.images.image", rows))
+    dataset = stores["rlds"].provenance.dataset
+    assert (dataset.codebase_version, dataset.num_episodes, dataset.num_frames) == ("rlds", 3, 15)
+
+
+def test_a_damaged_record_or_a_missing_shard_is_one_line_exit_2(rlds, tmp_path):
+    import shutil
+
+    broken = Path(shutil.copytree(rlds, tmp_path / "broken"))
+    shard = sorted(broken.glob("*.tfrecord-*"))[0]
+    data = bytearray(shard.read_bytes())
+    data[40] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    args = ["extract", "--root", str(broken), "--teacher", "vggt-tiny", "--random-init", "--grid", "4x4"]
+    result = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "s.zarr")], catch_exceptions=False)
+    assert result.exit_code == 2 and "record 0 (byte 0): the data's checksum does not match" in result.output
+    sorted(broken.glob("*.tfrecord-*"))[1].unlink()
+    with pytest.raises(SourceError, match="the train shards are not 00000..N-1 of N"):
+        RLDSSource(SourceSpec(root=str(broken)))
+    info = json.loads((rlds / "dataset_info.json").read_text())
+    assert info["splits"][0]["shardLengths"] == ["2", "1"]
+
+
+def test_training_reads_rows_of_an_rlds_folder_through_the_source(rlds):
+    from glad_train.data.dataset import _open_lerobot, _uint8_hwc
+
+    rows = _open_lerobot(str(rlds), "image")
+    assert len(rows) == 15
+    row = rows[9]  # episode 2, its second step
+    source = open_source(SourceSpec(root=str(rlds)))
+    assert (row["index"], row["episode_index"], row["frame_index"], row["task"]) == (9, 2, 1, "task 0")
+    assert np.array_equal(_uint8_hwc(row["image"]), source.frames("image", source.info.episodes[2], 1, 2)[0])
+    assert np.allclose(row["action"], (np.arange(7 * 7, dtype=np.float32) / 100).reshape(7, 7)[1])
