@@ -118,10 +118,10 @@ def v2_frame(episode: int, frame: int, size: tuple[int, int], camera: int = 0) -
 
 def write_v2_dataset(root: Path, version: str, lengths: list[int], cameras: dict[str, str],
                      size: tuple[int, int] = (48, 64), fps: int = 10, chunks_size: int = 1000,
-                     frame=None) -> Path:  # fmt: skip
+                     frame_of=None) -> Path:  # fmt: skip
     """A LeRobot v2.0 or v2.1 dataset as lerobot 0.3 writes it (no lerobot 0.6 can): ``meta/info.json``,
     ``episodes.jsonl``, ``tasks.jsonl`` and ``episodes_stats.jsonl`` (v2.1) or ``stats.json`` (v2.0), one parquet per
-    episode and one AV1 mp4 per episode and video camera, image cameras as PNG bytes in the parquet. ``frame``:
+    episode and one AV1 mp4 per episode and video camera, image cameras as PNG bytes in the parquet. ``frame_of``:
     ``(episode, frame, camera number) → [H, W, 3]`` uint8, default ``v2_frame``'s."""
     import json
 
@@ -155,7 +155,8 @@ def write_v2_dataset(root: Path, version: str, lengths: list[int], cameras: dict
                    "index": pa.array(np.arange(start, start + length)),
                    "task_index": pa.array(np.full(length, episode % len(tasks)))}
         for number, (camera, storage) in enumerate(cameras.items()):
-            frames = [frame(episode, f, number) if frame else v2_frame(episode, f, size, number) for f in range(length)]
+            make = frame_of or (lambda e, f, n: v2_frame(e, f, size, n))
+            frames = [make(episode, f, number) for f in range(length)]
             if storage == "image":
                 png = [cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes() for f in frames]
                 columns[camera] = pa.array([{"bytes": b, "path": f"frame_{i:06d}.png"} for i, b in enumerate(png)],

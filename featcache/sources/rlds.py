@@ -127,8 +127,9 @@ class RLDSSource:
             raise SourceError(f"{root} holds no episodes")
         self._where = flat
         first = self._example(0)
-        available = [key[len(CAMERA_PREFIX):] for key, values in first.items() if key.startswith(CAMERA_PREFIX)
-                     and isinstance(values, list) and values and bytes(values[0][:4]).startswith(_IMAGE_MAGIC)]
+        # Sorted: a protobuf map's order on the wire is the writer's, and the cameras are part of the identity.
+        available = sorted(key[len(CAMERA_PREFIX):] for key, values in first.items() if key.startswith(CAMERA_PREFIX)
+                           and isinstance(values, list) and values and bytes(values[0][:4]).startswith(_IMAGE_MAGIC))
         cameras = tuple(spec.cameras) or tuple(available)
         unknown = [c for c in cameras if c not in available]
         if unknown or not cameras:

@@ -64,7 +64,7 @@ def test_a_store_from_rlds_equals_one_from_lerobot_with_the_same_frames(rlds, ti
     source = open_source(SourceSpec(root=str(rlds), cameras=("image",)))
     decoded = {e.index: source.frames("image", e, 0, e.length) for e in source.info.episodes}
     lerobot = write_v2_dataset(tmp_path / "lerobot", "v2.1", [5, 3, 7], {"observation.images.image": "image"},
-                               frame=lambda episode, frame, camera: decoded[episode][frame])  # fmt: skip
+                               frame_of=lambda episode, frame, camera: decoded[episode][frame])  # fmt: skip
     stores = {}
     for name, spec in (("rlds", SourceSpec(root=str(rlds), cameras=("image",))),
                        ("lerobot", SourceSpec(root=str(lerobot)))):  # fmt: skip
