@@ -58,6 +58,7 @@ def pretrained(tmp_path_factory) -> Path:
     torch.manual_seed(3)
     folder = tmp_path_factory.mktemp("pretrained") / "student"
     save_univla(build_univla(tiny_config(tokenizer.size, tokenizer.pad_id)), folder)
+    (folder / "preprocessor_config.json").write_text("{}")  # as UniVLA's release holds its processor
     return folder
 
 
@@ -110,7 +111,7 @@ def test_the_export_is_what_univla_and_load_univla_load(libero_like, pretrained,
     recipe.run()
     exported = tmp_path / "run" / "checkpoints" / "step_00000003"
     assert {"config.json", "model.safetensors", "action_decoder.pt", "alignment_head.pt", "dataset_statistics.json",
-            "adapter"} <= {p.name for p in exported.iterdir()}  # fmt: skip
+            "adapter", "preprocessor_config.json"} <= {p.name for p in exported.iterdir()}  # fmt: skip
     assert (tmp_path / "run" / "checkpoints" / "step_00000002" / "adapter" / "adapter_config.json").is_file()
     statistics = json.loads((exported / "dataset_statistics.json").read_text())
     assert list(statistics) == ["dataset"] and statistics["dataset"]["action"]["mask"] == [True] * 6 + [False]
