@@ -92,9 +92,12 @@ def datasets() -> None:
     from featcache.sources import dataset_presets
 
     for preset in dataset_presets().values():
-        click.echo(f"{preset.name:15s} {preset.repo_id:54s} {preset.version}  {preset.fps:g} fps  "
-                   f"{preset.episodes:,} episodes  {preset.frames:,} frames  --lam-window {preset.lam_window}")
-        click.echo(f"{'':15s} camera: {', '.join(preset.cameras)}; {preset.description}")
+        where = preset.repo_id or f"(a local {preset.format.upper()} folder: --root)"
+        version = preset.version or preset.format
+        frames = f"{preset.frames:,} frames" if preset.frames else "frames: ?"
+        click.echo(f"{preset.name:20s} {where:54s} {version}  {preset.fps:g} fps  {preset.episodes:,} episodes  "
+                   f"{frames}  --lam-window {preset.lam_window}")
+        click.echo(f"{'':20s} camera: {', '.join(preset.cameras)}; {preset.description}")
 
 
 def _arrays_of(store: str, array: str | None) -> list[str]:

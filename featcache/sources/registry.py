@@ -15,9 +15,10 @@ __all__ = ["DatasetPreset", "dataset_preset", "dataset_presets", "resolve_source
 @dataclass(frozen=True)
 class DatasetPreset:
     name: str
-    repo_id: str
     cameras: tuple[str, ...]
+    repo_id: str = ""  # a hub repo; none for an RLDS folder, which is on disk only
     description: str = ""
+    format: str = "lerobot"  # lerobot (v2.0, v2.1, v3.0: local or from the hub) or rlds (a local folder)
     version: str = ""  # the copy's LeRobot codebase version
     fps: float = 0.0
     episodes: int = 0
@@ -47,6 +48,9 @@ def resolve_source(
     """A preset's location and cameras, overridden by whatever is given explicitly."""
     if dataset is not None:
         preset = dataset_preset(dataset)
+        if preset.format == "rlds" and root is None:
+            raise SourceError(f"dataset preset {dataset!r} is an RLDS folder on disk (there is no hub copy to fetch): "
+                              "give --root DIR, the folder holding its dataset_info.json and TFRecord shards")
         return SourceSpec(
             root=root, repo_id=repo_id or preset.repo_id, revision=revision, cameras=cameras or preset.cameras
         )

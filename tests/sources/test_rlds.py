@@ -106,3 +106,17 @@ def test_training_reads_rows_of_an_rlds_folder_through_the_source(rlds):
     assert (row["index"], row["episode_index"], row["frame_index"], row["task"]) == (9, 2, 1, "task 0")
     assert np.array_equal(_uint8_hwc(row["image"]), source.frames("image", source.info.episodes[2], 1, 2)[0])
     assert np.allclose(row["action"], (np.arange(7 * 7, dtype=np.float32) / 100).reshape(7, 7)[1])
+
+
+def test_rlds_presets_need_a_folder_and_set_univlas_camera_and_window(rlds):
+    from featcache.options import SourceOptions, TeacherOptions
+    from featcache.sources import resolve_source
+
+    with pytest.raises(SourceError, match="'libero-spatial-rlds' is an RLDS folder on disk .*give --root DIR"):
+        resolve_source("libero-spatial-rlds")
+    source = open_source(resolve_source("libero-spatial-rlds", root=str(rlds)))
+    assert isinstance(source, RLDSSource) and source.info.cameras == ("image",)
+    options = SourceOptions(dataset="libero-10-rlds", root=str(rlds))
+    assert options.teacher_defaults(TeacherOptions(name="univla-lam")).lam_window == 12
+    result = CliRunner().invoke(main, ["datasets"])
+    assert result.exit_code == 0 and "bridge-oxe" in result.output and "(a local RLDS folder: --root)" in result.output
