@@ -120,3 +120,26 @@ def test_rlds_presets_need_a_folder_and_set_univlas_camera_and_window(rlds):
     assert options.teacher_defaults(TeacherOptions(name="univla-lam")).lam_window == 12
     result = CliRunner().invoke(main, ["datasets"])
     assert result.exit_code == 0 and "bridge-oxe" in result.output and "(a local RLDS folder: --root)" in result.output
+
+
+def test_a_record_damaged_after_indexing_is_a_bad_episode_quarantined_or_failed(rlds, tiny_teacher, tmp_path):
+    import os
+    import shutil
+
+    from featcache.runner import ExtractFailed
+
+    folder = Path(shutil.copytree(rlds, tmp_path / "decayed"))
+    open_source(SourceSpec(root=str(folder)))  # indexed while whole
+    shard = sorted(folder.glob("*.tfrecord-*"))[0]
+    stat = shard.stat()
+    data = bytearray(shard.read_bytes())
+    (first, _), (second, _) = list(iter_records(shard))
+    data[second.offset + 10] ^= 0xFF  # inside episode 1's record
+    shard.write_bytes(bytes(data))
+    os.utime(shard, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # as a disk that decays under its files' metadata
+    options = dict(frames_per_shard=4, progress=False)
+    with pytest.raises(ExtractFailed, match="episode 1: the data's checksum does not match|the data's checksum"):
+        extract(SourceSpec(root=str(folder)), tiny_teacher, ExtractOptions(out=str(tmp_path / "a.zarr"), **options))
+    summary = extract(SourceSpec(root=str(folder)), tiny_teacher,
+                      ExtractOptions(out=str(tmp_path / "b.zarr"), on_error="skip-episode", **options))  # fmt: skip
+    assert summary.published and {q["episode"] for q in summary.quarantined} == {1}
