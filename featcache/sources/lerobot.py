@@ -300,6 +300,26 @@ class LeRobotSource:
     def frame_shape(self, camera: str) -> tuple[int, int]:
         return _height_width(self.meta.features[camera])
 
+    def column(self, name: str) -> np.ndarray:
+        """Data column ``name`` of every frame, ``[num_frames, D]`` float64 by global index."""
+        parts, indices = [], []
+        for path in sorted((self.root / "data").rglob("*.parquet")):
+            names = pq.read_schema(path).names
+            if name not in names:
+                raise SourceError(f"the dataset at {self.root} has no column {name!r}; {path.name} has "
+                                  f"{', '.join(n for n in names if not n.startswith('observation.'))}")  # fmt: skip
+            table = pq.read_table(path, columns=["index", name])
+            indices.append(table.column("index").to_numpy())
+            parts.append(np.asarray(table.column(name).to_pylist(), dtype=np.float64).reshape(table.num_rows, -1))
+        if not parts:
+            raise SourceError(f"the dataset at {self.root} has no data files")
+        index, values = np.concatenate(indices), np.concatenate(parts)
+        if not np.array_equal(np.sort(index), np.arange(len(index))):
+            raise SourceError(f"the data files of {self.root} do not hold frames 0..{len(index) - 1} once each")
+        ordered = np.empty_like(values)
+        ordered[index] = values
+        return ordered
+
     def check_files(self) -> None:
         """Refuse, naming it, a missing file of the chosen cameras (``SourceError``): before any work."""
         self.meta.check_files(self.info.cameras)

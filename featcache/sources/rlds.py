@@ -142,8 +142,12 @@ class RLDSSource:
         shapes = {c: _decode_image(bytes(first[CAMERA_PREFIX + c][0]), f"{root}: camera {c}").shape[:2]
                   for c in cameras}  # fmt: skip
         sizes = {p.name: p.stat().st_size for p in self.shards}
+        try:  # TFDS's own name of the dataset (libero_spatial_no_noops): what UniVLA keys its statistics by
+            name = str(json.loads((root / "dataset_info.json").read_text()).get("name") or root.name)
+        except (OSError, ValueError, AttributeError):
+            name = root.name
         self.info = DatasetInfo(
-            repo_id=f"rlds/{root.name}", root=str(root), revision=None, codebase_version=CODEBASE, fps=0.0,
+            repo_id=f"rlds/{name}", root=str(root), revision=None, codebase_version=CODEBASE, fps=0.0,
             cameras=cameras, camera_storage=dict.fromkeys(cameras, "image"), episodes=tuple(episodes),
             header_fingerprint=fingerprint({"format": CODEBASE, "cameras": list(available), "shards": sizes}),
             episode_fingerprints=tuple(fingerprint({"shard": w.shard, "offset": w.record.offset,
@@ -172,6 +176,18 @@ class RLDSSource:
 
     def frame_shape(self, camera: str) -> tuple[int, int]:
         return self.info.frame_shapes[camera]
+
+    def column(self, name: str) -> np.ndarray:
+        """``steps/<name>`` of every frame (``action``: the step's action), ``[num_frames, D]`` float64, read
+        episode by episode."""
+        parts = []
+        for episode in self.info.episodes:
+            values = self._example(episode.index).get(STEPS + name)
+            if not isinstance(values, np.ndarray) or values.size % max(episode.length, 1):
+                raise SourceError(f"{self.root}: episode {episode.index} has no numeric steps/{name} of one value "
+                                  "per step")  # fmt: skip
+            parts.append(values.astype(np.float64).reshape(episode.length, -1))
+        return np.concatenate(parts)
 
     def row(self, index: int, camera: str) -> dict[str, Any]:
         """Global frame ``index`` as a training item reads it (as ``LeRobotSource.row``): ``index``,

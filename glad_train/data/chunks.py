@@ -21,9 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
-from featcache.sources import DatasetInfo
+from featcache.sources import DatasetInfo, SourceSpec, open_source
 from glad_train.data.actions import CODES_PER_FRAME, CodeSource
 from glad_train.data.tokens import NUM_CODES
 from glad_train.errors import ConfigError, DataMismatchError
@@ -36,24 +35,11 @@ _EPS = 1e-8
 
 
 def read_actions(root: str | Path, column: str, num_frames: int) -> np.ndarray:
-    """The ``column`` of every frame of the LeRobot dataset at ``root``, ``[num_frames, D]`` by global index."""
-    files = sorted((Path(root) / "data").rglob("*.parquet"))
-    parts, indices = [], []
-    for path in files:
-        names = pq.read_schema(path).names
-        if column not in names:
-            raise ConfigError(f"the dataset at {root} has no action column {column!r} (--action-column); "
-                              f"{path.name} has {', '.join(n for n in names if not n.startswith('observation.'))}")
-        table = pq.read_table(path, columns=["index", column])
-        indices.append(table.column("index").to_numpy())
-        parts.append(np.asarray(table.column(column).to_pylist(), dtype=np.float64).reshape(table.num_rows, -1))
-    if not parts:
-        raise ConfigError(f"the dataset at {root} has no data files")
-    index, values = np.concatenate(indices), np.concatenate(parts)
-    if not np.array_equal(np.sort(index), np.arange(num_frames)):
-        raise DataMismatchError(f"the data files of {root} do not hold frames 0..{num_frames - 1} once each")
-    actions = np.empty_like(values)
-    actions[index] = values
+    """The ``column`` of every frame of the dataset at ``root`` (any layout its source reads), ``[num_frames, D]``
+    by global index."""
+    actions = open_source(SourceSpec(root=str(root))).column(column)
+    if len(actions) != num_frames:
+        raise DataMismatchError(f"the dataset at {root} holds {len(actions)} frames of {column!r}, not {num_frames}")
     if actions.shape[1] != ACTION_DIM:
         raise ConfigError(f"{column!r} of the dataset at {root} has {actions.shape[1]} dimensions; UniVLA's action "
                           f"decoder predicts LIBERO's {ACTION_DIM} (6 end-effector deltas and the gripper)")

@@ -191,7 +191,7 @@ def test_stores_that_cannot_post_train_are_refused(libero_like, lam_config_file,
         posttrain(config(other, tmp_path / "run", window=20 if case == "too few frames" else WINDOW))
 
 
-@pytest.mark.parametrize("column, message", [("nothing_here", "has no action column 'nothing_here'"),
+@pytest.mark.parametrize("column, message", [("nothing_here", "has no column 'nothing_here'"),
                                              ("observation.state", "dimensions; UniVLA's action decoder predicts")])
 def test_action_columns_that_cannot_be_decoded_to_are_one_line_exit_2(libero_like, tmp_path, column, message):
     _, store = libero_like
@@ -216,3 +216,17 @@ def test_fsdp_on_two_processes_trains_as_one_process(libero_like, tmp_path):
         [r[k] for r in single.history for k in terms], abs=1e-4)
     merged = [load_file(f"{folder}/model.safetensors") for folder in (sharded["checkpoint"], single.checkpoint)]
     assert all(torch.allclose(merged[0][k], merged[1][k], atol=1e-4) for k in merged[1])
+
+
+def test_post_training_reads_an_rlds_folder(lam_config_file, tmp_path):
+    from tests.helpers import write_rlds_dataset
+
+    rlds = write_rlds_dataset(tmp_path / "rlds" / "1.0.0", [[16, 14], [18]], cameras=("image",))
+    store = tmp_path / "store.zarr"
+    for teacher in (resolve_teacher("vggt-tiny", random_init=True, seed=1, grid=(16, 16)), lam(lam_config_file, WINDOW)):
+        extract(SourceSpec(root=str(rlds)), teacher, ExtractOptions(out=str(store), frames_per_shard=8, progress=False))
+    result = posttrain(config(store, tmp_path / "run", steps=1))
+    assert result.steps == 1 and result.final["action_l1"] > 0
+    statistics = json.loads((Path(result.checkpoint) / "dataset_statistics.json").read_text())
+    # Keyed by TFDS's name of the dataset, as UniVLA keys libero_spatial_no_noops.
+    assert list(statistics) == ["sample_rlds"] and statistics["sample_rlds"]["num_transitions"] == 48
