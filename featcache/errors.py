@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 __all__ = [
+    "listed",
     "FeatcacheError",
     "BadInputError",
     "LockHeldError",
@@ -81,3 +82,13 @@ class MissingRowsError(StoreError, KeyError):
 
 class MissingArrayError(StoreError):
     """A store holds no array of the kind asked for (say, latent actions never extracted into it)."""
+
+
+MAX_LISTED = 8
+
+
+def listed(values) -> str:
+    """Values for a one-line message: the first ``MAX_LISTED``, and how many there are in all."""
+    values = list(values)
+    more = f", … ({len(values)} in all)" if len(values) > MAX_LISTED else ""
+    return ", ".join(str(v) for v in values[:MAX_LISTED]) + more

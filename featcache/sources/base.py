@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import bisect
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, Protocol
 
 import numpy as np
@@ -52,6 +53,17 @@ class DatasetInfo:
     @property
     def num_frames(self) -> int:
         return self.episodes[-1].stop if self.episodes else 0
+
+    @cached_property
+    def _starts(self) -> list[int]:
+        return [e.start for e in self.episodes]
+
+    def episode_of(self, index: int) -> Episode:
+        """The episode holding global frame ``index`` (not an empty one, which shares its start with the next)."""
+        episode = self.episodes[bisect.bisect_right(self._starts, index) - 1]
+        while episode.length == 0:
+            episode = self.episodes[episode.index + 1]
+        return episode
 
     def frame_indices(self) -> tuple[np.ndarray, np.ndarray]:
         """(episode_index, frame_index) of every global frame index."""

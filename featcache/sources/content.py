@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from featcache.errors import SourceError
+from featcache.errors import SourceError, listed
 from featcache.sources.base import DatasetInfo
 from featcache.store.records import checksum_file, write_json_atomic
 
@@ -141,7 +141,7 @@ def changed_episodes(info: DatasetInfo, changed: Mapping[str, str], num_episodes
             if unit in changed:
                 hit.setdefault(unit, []).append(episode)
     named = [
-        f"episode{'s' if len(episodes) > 1 else ''} {_listed(episodes)} ({unit}: {changed[unit]})"
+        f"episode{'s' if len(episodes) > 1 else ''} {listed(episodes)} ({unit}: {changed[unit]})"
         for unit, episodes in hit.items()
     ] or [f"{unit} ({why})" for unit, why in changed.items()]
     more = f" and {len(named) - 3} more" if len(named) > 3 else ""
@@ -160,7 +160,3 @@ def content_check(info: DatasetInfo, update_cache: bool) -> Callable[[Path], str
 
     return changed
 
-
-def _listed(values: list[int]) -> str:
-    shown = ", ".join(str(v) for v in values[:8])
-    return shown + (f" … ({len(values)} in all)" if len(values) > 8 else "")

@@ -4,7 +4,6 @@ hub."""
 
 from __future__ import annotations
 
-import bisect
 import json
 import re
 from dataclasses import replace
@@ -354,19 +353,13 @@ class LeRobotSource:
         ``camera``'s frame (``[H, W, 3]`` uint8 RGB)."""
         if not 0 <= index < self.info.num_frames:
             raise SourceError(f"{self.root}: no frame {index} (the dataset has {self.info.num_frames})")
-        episode = self.info.episodes[bisect.bisect_right(self._starts, index) - 1]
-        while episode.length == 0:  # an empty episode shares its start with the next
-            episode = self.info.episodes[episode.index + 1]
+        episode = self.info.episode_of(index)
         position = index - episode.start
         table = self._episode_rows(episode.index)
         values = {name: table.column(name)[position].as_py() for name in table.column_names}
         values["task"] = self._tasks.get(values.get("task_index"), episode.tasks[0] if episode.tasks else "")
         values[camera] = self.frames(camera, episode, position, position + 1)[0]
         return values
-
-    @cached_property
-    def _starts(self) -> list[int]:
-        return [e.start for e in self.info.episodes]
 
     @cached_property
     def _tasks(self) -> dict[int, str]:

@@ -12,14 +12,13 @@ index is kept in featcache's cache folder under the shards' names, sizes and mti
 
 from __future__ import annotations
 
-import bisect
 import hashlib
 import io
 import json
 import os
 import re
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -194,17 +193,13 @@ class RLDSSource:
         ``episode_index``, ``frame_index``, ``task``, ``action`` (the step's), and ``camera``'s frame."""
         if not 0 <= index < self.info.num_frames:
             raise SourceError(f"{self.root}: no frame {index} (the dataset has {self.info.num_frames})")
-        episode = self.info.episodes[bisect.bisect_right(self._starts, index) - 1]
+        episode = self.info.episode_of(index)
         position = index - episode.start
         actions = np.asarray(self._example(episode.index).get("steps/action", np.zeros(0)), dtype=np.float32)
         return {"index": index, "episode_index": episode.index, "frame_index": position,
                 "task": episode.tasks[0] if episode.tasks else "",
                 "action": actions.reshape(episode.length, -1)[position] if actions.size else actions,
                 camera: self.frames(camera, episode, position, position + 1)[0]}  # fmt: skip
-
-    @cached_property
-    def _starts(self) -> list[int]:
-        return [e.start for e in self.info.episodes]
 
     def frames(self, camera: str, episode: Episode, first: int, stop: int) -> np.ndarray:
         if not 0 <= first < stop <= episode.length:

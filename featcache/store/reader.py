@@ -15,7 +15,7 @@ import numpy as np
 import zarr
 
 from featcache.arrays import ARRAY_KINDS, FEATURES
-from featcache.errors import MissingArrayError, MissingRowsError, StoreError
+from featcache.errors import MissingArrayError, MissingRowsError, StoreError, listed
 from featcache.spec import fingerprint
 from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, PROVENANCE_ATTR, StoreLayout
 from featcache.store.provenance import (
@@ -31,7 +31,6 @@ from featcache.store.shards import ShardCodec, ShardFile, ShardFiles, direct_lay
 
 __all__ = ["Completeness", "FeatureStore", "open_store"]
 
-_MAX_LISTED = 8
 _OPEN_SHARDS = 256
 _DECODED_SHARDS = 2
 
@@ -46,11 +45,6 @@ class Completeness:
     @property
     def complete(self) -> bool:
         return self.shards_done == self.shards_total
-
-
-def _listed(values: Sequence[int]) -> str:
-    more = f", … ({len(values)} in all)" if len(values) > _MAX_LISTED else ""
-    return ", ".join(str(v) for v in values[:_MAX_LISTED]) + more
 
 
 def read_provenance(path: Path) -> tuple[zarr.Group, dict[str, Provenance | OpaqueArray]]:
@@ -385,7 +379,7 @@ class FeatureStore:
             bad = rows[(rows < 0) | (rows >= self.num_frames)]
             state = "published" if self.published else "published yet (the store has never been completed)"
             raise MissingRowsError(
-                f"store {self.path}: frame indices beyond the {self.num_frames} {state}: {_listed(bad.tolist())}"
+                f"store {self.path}: frame indices beyond the {self.num_frames} {state}: {listed(bad.tolist())}"
             )
         per_shard = self.layout.frames_per_shard
         shards = np.unique(rows // per_shard)
@@ -396,8 +390,8 @@ class FeatureStore:
         if missing:
             missing_rows = rows[np.isin(rows // per_shard, missing)]
             raise MissingRowsError(
-                f"store {self.path}: camera {camera}: rows not written: {_listed(missing_rows.tolist())} "
-                f"(shards {_listed(missing)})"
+                f"store {self.path}: camera {camera}: rows not written: {listed(missing_rows.tolist())} "
+                f"(shards {listed(missing)})"
             )
         for shard in shards.tolist():
             self._shard(camera, shard)  # opened (and verified) first: its record may name quarantined episodes
@@ -425,7 +419,7 @@ class FeatureStore:
         if hit:
             raise MissingRowsError(
                 f"store {self.path}: camera {camera}: episode {hit[0]} is quarantined ({left_out[hit[0]]})"
-                + (f"; also episodes {_listed(hit[1:])}" if len(hit) > 1 else "")
+                + (f"; also episodes {listed(hit[1:])}" if len(hit) > 1 else "")
             )
 
     def summary(self) -> dict[str, Any]:

@@ -20,7 +20,7 @@ from torch import nn
 from glad_train.errors import ConfigError
 from glad_train.model.univla import IGNORE_INDEX, UniVLA, pixel_values
 
-__all__ = ["AlignmentHead", "GladModel", "GladOutput", "distill_loss"]
+__all__ = ["AlignmentHead", "GladModel", "GladOutput", "ObjectiveTerms", "distill_loss", "term"]
 
 
 class AlignmentHead(nn.Module):
@@ -44,18 +44,13 @@ def distill_loss(aligned: torch.Tensor, target: torch.Tensor, kind: str = "mse")
     raise ValueError(f"unknown distill loss {kind!r}")
 
 
-def _term(loss: bool) -> Any:
+def term(loss: bool) -> Any:
+    """A field of an objective's output: a term reported by its name, ``loss`` if it is one to plot."""
     return field(metadata={"loss": loss})
 
 
-@dataclass
-class GladOutput:
-    """The objective's terms, named here once: the trainer reports, logs and plots each of them by these names."""
-
-    loss: torch.Tensor = _term(loss=True)  # what is minimised: action_ce + λ·distill
-    action_ce: torch.Tensor = _term(loss=True)
-    distill: torch.Tensor = _term(loss=True)
-    action_accuracy: torch.Tensor = _term(loss=False)  # of the labelled tokens (the action tokens and </s>), greedy
+class ObjectiveTerms:
+    """What an objective's output dataclass (its fields ``term``\ s) gives the trainer."""
 
     def terms(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -63,6 +58,16 @@ class GladOutput:
     @classmethod
     def loss_terms(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls) if f.metadata["loss"])
+
+
+@dataclass
+class GladOutput(ObjectiveTerms):
+    """The objective's terms, named here once: the trainer reports, logs and plots each of them by these names."""
+
+    loss: torch.Tensor = term(loss=True)  # what is minimised: action_ce + λ·distill
+    action_ce: torch.Tensor = term(loss=True)
+    distill: torch.Tensor = term(loss=True)
+    action_accuracy: torch.Tensor = term(loss=False)  # of the labelled tokens (the action tokens and </s>), greedy
 
 
 class GladModel(nn.Module):

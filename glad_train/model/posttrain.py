@@ -11,7 +11,7 @@ latent-action tokens (``labels > <PAD>``: history tokens in the prompt are label
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -20,7 +20,7 @@ from torch import nn
 
 from glad_train.errors import DataMismatchError
 from glad_train.model.action_decoder import ActionDecoder
-from glad_train.model.losses import AlignmentHead, distill_loss
+from glad_train.model.losses import AlignmentHead, ObjectiveTerms, distill_loss, term
 from glad_train.model.univla import pixel_values
 
 __all__ = ["ActionLosses", "PosttrainModel", "PosttrainOutput", "action_losses"]
@@ -66,27 +66,16 @@ def action_losses(student: Any, decoder: ActionDecoder, *, input_ids: torch.Tens
     return ActionLosses(ce=out.loss, l1=l1.mean(), l1_first_step=l1[:, 0].mean(), pred_action=pred, output=out)
 
 
-def _term(loss: bool) -> Any:
-    return field(metadata={"loss": loss})
-
-
 @dataclass
-class PosttrainOutput:
+class PosttrainOutput(ObjectiveTerms):
     """The post-training objective's terms, named once (as ``GladOutput`` for pretraining)."""
 
-    loss: torch.Tensor = _term(loss=True)  # action_ce + action_l1 + λ·distill
-    action_ce: torch.Tensor = _term(loss=True)
-    action_l1: torch.Tensor = _term(loss=True)
-    distill: torch.Tensor = _term(loss=True)
-    action_l1_first_step: torch.Tensor = _term(loss=False)
-    action_accuracy: torch.Tensor = _term(loss=False)  # of the four target latent-action tokens, greedy
-
-    def terms(self) -> dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
-
-    @classmethod
-    def loss_terms(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls) if f.metadata["loss"])
+    loss: torch.Tensor = term(loss=True)  # action_ce + action_l1 + λ·distill
+    action_ce: torch.Tensor = term(loss=True)
+    action_l1: torch.Tensor = term(loss=True)
+    distill: torch.Tensor = term(loss=True)
+    action_l1_first_step: torch.Tensor = term(loss=False)
+    action_accuracy: torch.Tensor = term(loss=False)  # of the four target latent-action tokens, greedy
 
 
 class PosttrainModel(nn.Module):
