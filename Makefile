@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(PY) bench/pipeline_overhead.py
 	$(PY) bench/simulated_gpu.py
 	$(PY) bench/decode.py
+	$(PY) bench/rlds_read.py
 	$(PY) bench/training_reads.py
 	$(PY) bench/storage.py
 	$(PY) bench/cache_saving.py

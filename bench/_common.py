@@ -66,12 +66,14 @@ def quiet_fd2() -> Iterator[None]:
 
 
 def sample_dataset(name: str, lengths: Sequence[int], image_size: tuple[int, int] = (256, 256),
-                   vcodec: str | None = None) -> Path:
-    """A procedural LeRobot v3.0 dataset with one video camera, made once under ``BENCH_DIR/data``."""
+                   vcodec: str | None = None, storage: str = "video") -> Path:
+    """A procedural LeRobot v3.0 dataset with one camera (``storage``: video or image), made once under
+    ``BENCH_DIR/data``."""
     from featcache.sample import write_sample_dataset
 
     root = BENCH_DIR / "data" / name
-    wanted = {"lengths": list(lengths), "image_size": list(image_size), "vcodec": vcodec, "camera": CAMERA}
+    wanted = {"lengths": list(lengths), "image_size": list(image_size), "vcodec": vcodec, "camera": CAMERA,
+              "storage": storage}
     marker = root.parent / f"{name}.json"
     if root.is_dir() and marker.is_file() and json.loads(marker.read_text()) == wanted:
         return root
@@ -79,7 +81,7 @@ def sample_dataset(name: str, lengths: Sequence[int], image_size: tuple[int, int
     marker.unlink(missing_ok=True)
     root.parent.mkdir(parents=True, exist_ok=True)
     with quiet_fd2():
-        write_sample_dataset(root, lengths=list(lengths), cameras={CAMERA: "video"}, image_size=image_size,
+        write_sample_dataset(root, lengths=list(lengths), cameras={CAMERA: storage}, image_size=image_size,
                              seed=0, vcodec=vcodec)
     marker.write_text(json.dumps(wanted))
     return root

@@ -92,7 +92,7 @@ def datasets() -> None:
     from featcache.sources import dataset_presets
 
     for preset in dataset_presets().values():
-        where = preset.repo_id or f"(a local {preset.format.upper()} folder: --root)"
+        where = preset.repo_id or f"(a local {preset.format.upper()} folder: --rlds)"
         version = preset.version or preset.format
         frames = f"{preset.frames:,} frames" if preset.frames else "frames: ?"
         click.echo(f"{preset.name:20s} {where:54s} {version}  {preset.fps:g} fps  {preset.episodes:,} episodes  "

@@ -79,7 +79,10 @@ class _Options:
 class SourceOptions(_Options):
     dataset: str | None = _option(None, "A preset from `featcache datasets` (bridge, bridge-orig, libero, "
                                   "libero-spatial|object|goal|10).", "--dataset", "source")  # fmt: skip
-    root: str | None = _option(None, "A local LeRobot dataset folder (v2.0, v2.1 or v3.0).", "--root", "source",
+    root: str | None = _option(None, "A local dataset folder: LeRobot (v2.0, v2.1 or v3.0), or RLDS as --rlds.",
+                               "--root", "source", path=True)  # fmt: skip
+    rlds: str | None = _option(None, "A local RLDS folder as TFDS writes it (dataset_info.json beside "
+                               "NAME-train.tfrecord-* shards), read without TensorFlow.", "--rlds", "source",
                                path=True)  # fmt: skip
     repo_id: str | None = _option(None, "A LeRobot dataset on the Hugging Face hub (v2.0, v2.1 or v3.0).",
                                   "--repo-id", "source")  # fmt: skip
@@ -89,7 +92,7 @@ class SourceOptions(_Options):
     def resolve(self):
         from featcache.sources.registry import resolve_source
 
-        return resolve_source(self.dataset, self.root, self.repo_id, tuple(self.cameras), self.revision)
+        return resolve_source(self.dataset, self.root, self.repo_id, tuple(self.cameras), self.revision, self.rlds)
 
     def teacher_defaults(self, teacher: TeacherOptions) -> TeacherOptions:
         """``teacher`` with what the dataset preset sets where it is not given: the latent-action window UniVLA

@@ -87,7 +87,7 @@ class RunConfig:
     take their value from the store, the model or the optimiser preset."""
 
     cache: str = _option(MISSING, "The feature store (featcache extract --out).", "--cache", metavar="STORE")
-    root: str | None = _option(None, "The LeRobot dataset. Default: the root in the store's provenance.", "--root",
+    root: str | None = _option(None, "The dataset (LeRobot or RLDS). Default: the root in the store's provenance.", "--root",
                                metavar="DIR")
     camera: str | None = _option(None, "Camera to train on. Default: the store's first camera.", "--camera")
     # the student

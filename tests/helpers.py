@@ -260,9 +260,10 @@ def write_tfrecord(path: Path, records: list[bytes]) -> None:
 
 
 def write_rlds_dataset(root: Path, shards: list[list[int]], cameras: tuple[str, ...] = ("image", "wrist_image"),
-                       size: tuple[int, int] = (48, 64), name: str = "sample_rlds") -> Path:
+                       size: tuple[int, int] = (48, 64), name: str = "sample_rlds", frame_of=None) -> Path:
     """An RLDS folder as TFDS writes it: ``dataset_info.json``, ``features.json`` and one shard per list of
-    ``shards`` (each an episode length), one Example per episode; frames ``v2_frame``'s, as JPEG."""
+    ``shards`` (each an episode length), one Example per episode; frames ``frame_of(episode, frame, camera)``
+    (default ``v2_frame``'s), as JPEG."""
     import json
 
     import cv2
@@ -274,7 +275,8 @@ def write_rlds_dataset(root: Path, shards: list[list[int]], cameras: tuple[str, 
         for length in lengths:
             values: dict = {}
             for camera_number, camera in enumerate(cameras):
-                frames = [v2_frame(episode, f, size, camera_number) for f in range(length)]
+                frames = [v2_frame(episode, f, size, camera_number) if frame_of is None else frame_of(episode, f, camera)
+                          for f in range(length)]
                 values[f"steps/observation/{camera}"] = [
                     cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes() for f in frames]
             values["steps/action"] = np.arange(length * 7, dtype=np.float32) / 100

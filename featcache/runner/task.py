@@ -79,7 +79,7 @@ def _decode_segments(
         content = source.info.episode_files[segment.episode.index][unit.camera]
         try:
             try:
-                sources[content] = unit_entry(source.root, content)
+                sources[content] = unit_entry(source.root, content, source.info.unit_files)
                 unhashable = None
             except (OSError, SourceError) as err:
                 unhashable = err  # decoding says what is wrong with the file, where it can

@@ -41,6 +41,9 @@ class DatasetInfo:
     frame_shapes: dict[str, tuple[int, int]] = field(default_factory=dict, compare=False)  # camera → (height, width)
     # Per episode, camera → what its frames are decoded from (``featcache.sources.content``): what content checks name.
     episode_files: tuple[dict[str, str], ...] = field(repr=False, compare=False, default=())
+    # A unit's file where its name is not its path (an RLDS shard: named without the ``-of-N`` that adding a shard
+    # changes).
+    unit_files: dict[str, str] = field(repr=False, compare=False, default_factory=dict)
 
     @property
     def fingerprint(self) -> str:
@@ -94,6 +97,7 @@ class SourceSpec:
     repo_id: str | None = None
     revision: str | None = None
     cameras: tuple[str, ...] = ()
+    format: str | None = None  # "rlds": ``root`` must be an RLDS folder; else what ``root`` holds decides
 
     @classmethod
     def from_provenance(cls, dataset: Any, root: str | None = None) -> SourceSpec:

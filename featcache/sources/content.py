@@ -31,7 +31,7 @@ CHECK_CACHE = "dataset-files.json"  # in the store's folder: {unit: [size, mtime
 _COLUMN = "#"
 
 # Per process, by what the file is now: a worker hashes each unit once however many of its shards read it.
-_HASHED: dict[tuple[str, int, int, int], str] = {}
+_HASHED: dict[tuple[str, str, int, int, int], str] = {}
 _HASHING = threading.Lock()
 
 
@@ -40,44 +40,49 @@ def column_unit(relative: str | Path, column: str) -> str:
     return f"{relative}{_COLUMN}{column}"
 
 
-def _file_of(unit: str) -> str:
-    return unit.partition(_COLUMN)[0]
+def _file_of(root: Path, unit: str, files: Mapping[str, str]) -> Path:
+    """The file holding ``unit`` now: ``files`` maps a unit's name to its file where the two differ (an RLDS
+    shard, named without its ``-of-N``, which grows when a shard is added)."""
+    name = unit.partition(_COLUMN)[0]
+    return root / files.get(name, name)
 
 
-def _digest(root: Path, unit: str) -> str:
-    relative, _, column = unit.partition(_COLUMN)
+def _digest(path: Path, unit: str) -> str:
+    column = unit.partition(_COLUMN)[2]
     if not column:
-        return checksum_file(root / relative)[0]
+        return checksum_file(path)[0]
     digest = hashlib.sha256()
     try:
-        for batch in pq.ParquetFile(root / relative).iter_batches(columns=[column], batch_size=256):
+        for batch in pq.ParquetFile(path).iter_batches(columns=[column], batch_size=256):
             for value in batch.column(0).to_pylist():  # each image's bytes, length first
                 data = value["bytes"] if isinstance(value, dict) else value
                 data = data if isinstance(data, bytes) else json.dumps(data, sort_keys=True).encode()
                 digest.update(len(data).to_bytes(8, "little") + data)
     except Exception as err:  # pyarrow's errors for corrupt files vary by what is broken
-        raise SourceError(f"cannot read {root / relative}: {' '.join(str(err).split())}") from None
+        raise SourceError(f"cannot read {path}: {' '.join(str(err).split())}") from None
     return f"sha256:{digest.hexdigest()}"
 
 
-def _unit_sha256(root: Path, unit: str) -> str:
-    """The digest of a unit, computed once per process while its file's inode, size and mtime stay the same."""
-    found = os.stat(root / _file_of(unit))
-    key = (str(root / unit), found.st_ino, found.st_size, found.st_mtime_ns)
+def _unit_sha256(path: Path, unit: str) -> str:
+    """The digest of a unit (in the file at ``path``), computed once per process while the file's inode, size and
+    mtime stay the same."""
+    found = os.stat(path)
+    key = (str(path), unit.partition(_COLUMN)[2], found.st_ino, found.st_size, found.st_mtime_ns)
     with _HASHING:
         known = _HASHED.get(key)
     if known is None:
-        known = _digest(root, unit)
+        known = _digest(path, unit)
         with _HASHING:
             _HASHED[key] = known
     return known
 
 
-def unit_entry(root: str | Path, unit: str) -> list:
-    """What a record keeps of a unit it decoded: ``[size, mtime_ns, sha256]``, taken before the unit is decoded."""
-    root = Path(root)
-    found = os.stat(root / _file_of(unit))
-    return [found.st_size, found.st_mtime_ns, _unit_sha256(root, unit)]
+def unit_entry(root: str | Path, unit: str, files: Mapping[str, str]) -> list:
+    """What a record keeps of a unit it decoded: ``[size, mtime_ns, sha256]``, taken before the unit is decoded
+    (``files``: ``DatasetInfo.unit_files``)."""
+    path = _file_of(Path(root), unit, files)
+    found = os.stat(path)
+    return [found.st_size, found.st_mtime_ns, _unit_sha256(path, unit)]
 
 
 def _read_cache(path: Path | None) -> dict[str, list]:
@@ -90,10 +95,11 @@ def _read_cache(path: Path | None) -> dict[str, list]:
     return cache if isinstance(cache, dict) else {}
 
 
-def changed_units(root: str | Path, recorded: Mapping[str, set[tuple]], cache: Path | None = None,
-                  update_cache: bool = False) -> dict[str, str]:  # fmt: skip
+def changed_units(root: str | Path, recorded: Mapping[str, set[tuple]], files: Mapping[str, str],
+                  cache: Path | None = None, update_cache: bool = False) -> dict[str, str]:  # fmt: skip
     """Units of the dataset at ``root`` whose bytes are not the ones recorded (``recorded``: unit → the
-    ``(size, mtime_ns, sha256)`` entries the store's records give it), each with what is wrong. A unit is re-hashed
+    ``(size, mtime_ns, sha256)`` entries the store's records give it; ``files``: ``DatasetInfo.unit_files``), each
+    with what is wrong. A unit is re-hashed
     only where its file's size and mtime are neither a record's nor what ``cache`` remembers of an earlier check;
     ``update_cache`` (under the store's lock) remembers what this check hashed."""
     root = Path(root)
@@ -105,8 +111,9 @@ def changed_units(root: str | Path, recorded: Mapping[str, set[tuple]], cache: P
             changed[unit] = "the store's shards were decoded from different versions of it"
             continue
         (digest,) = digests
+        path = _file_of(root, unit, files)
         try:
-            found = os.stat(root / _file_of(unit))
+            found = os.stat(path)
         except FileNotFoundError:
             changed[unit] = "it is gone"
             continue
@@ -114,7 +121,7 @@ def changed_units(root: str | Path, recorded: Mapping[str, set[tuple]], cache: P
         if tuple(now) in {tuple(entry) for entry in entries} or remembered.get(unit) == now:
             continue
         try:
-            sha = _unit_sha256(root, unit)
+            sha = _unit_sha256(path, unit)
         except (OSError, SourceError) as err:
             changed[unit] = f"it cannot be read: {err}"
             continue
@@ -155,7 +162,8 @@ def content_check(info: DatasetInfo, update_cache: bool) -> Callable[[Path], str
     from featcache.store import recorded_sources
 
     def changed(path: Path) -> str | None:
-        units = changed_units(info.root, recorded_sources(path), Path(path) / CHECK_CACHE, update_cache)
+        units = changed_units(info.root, recorded_sources(path), info.unit_files, Path(path) / CHECK_CACHE,
+                              update_cache)
         return changed_episodes(info, units, len(info.episodes))
 
     return changed

@@ -403,7 +403,6 @@ def open_source(spec: SourceSpec) -> FrameSource:
     if spec.root is not None:
         from featcache.sources.rlds import RLDSSource, is_rlds
 
-        root = Path(spec.root).expanduser()
-        if root.is_dir() and is_rlds(root):
+        if spec.format == "rlds" or is_rlds(Path(spec.root).expanduser()):
             return RLDSSource(spec)
     return LeRobotSource(spec)

@@ -44,16 +44,21 @@ def resolve_source(
     repo_id: str | None = None,
     cameras: tuple[str, ...] = (),
     revision: str | None = None,
+    rlds: str | None = None,
 ) -> SourceSpec:
-    """A preset's location and cameras, overridden by whatever is given explicitly."""
+    """A preset's location and cameras, overridden by whatever is given explicitly; ``rlds``: a folder that must
+    be an RLDS dataset."""
+    if rlds is not None and (root is not None or repo_id is not None):
+        raise SourceError("give one of --rlds DIR, --root DIR and --repo-id ID")
+    fmt = "rlds" if rlds is not None else None
+    root = rlds if rlds is not None else root
     if dataset is not None:
         preset = dataset_preset(dataset)
         if preset.format == "rlds" and root is None:
             raise SourceError(f"dataset preset {dataset!r} is an RLDS folder on disk (there is no hub copy to fetch): "
-                              "give --root DIR, the folder holding its dataset_info.json and TFRecord shards")
-        return SourceSpec(
-            root=root, repo_id=repo_id or preset.repo_id, revision=revision, cameras=cameras or preset.cameras
-        )
+                              "give --rlds DIR, the folder holding its dataset_info.json and TFRecord shards")
+        return SourceSpec(root=root, repo_id=repo_id or preset.repo_id, revision=revision,
+                          cameras=cameras or preset.cameras, format=fmt or ("rlds" if preset.format == "rlds" else None))
     if root is None and repo_id is None:
-        raise SourceError("give a dataset: --dataset NAME, --root DIR or --repo-id ID")
-    return SourceSpec(root=root, repo_id=repo_id, revision=revision, cameras=cameras)
+        raise SourceError("give a dataset: --dataset NAME, --rlds DIR, --root DIR or --repo-id ID")
+    return SourceSpec(root=root, repo_id=repo_id, revision=revision, cameras=cameras, format=fmt)

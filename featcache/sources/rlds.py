@@ -42,7 +42,13 @@ _IMAGE_MAGIC = (b"\xff\xd8\xff", b"\x89PNG")
 
 def is_rlds(root: Path) -> bool:
     """Whether ``root`` is a TFDS dataset folder (its ``dataset_info.json`` beside TFRecord shards)."""
-    return (root / "dataset_info.json").is_file() and any(_SHARD.match(p.name) for p in root.iterdir())
+    return root.is_dir() and (root / "dataset_info.json").is_file() and any(_SHARD.match(p.name) for p in root.iterdir())
+
+
+def shard_name(path: Path) -> str:
+    """A shard's name without its ``-of-N``: what the store's identity and content checks call it, the same when
+    a shard is added (``…-00000-of-00002`` and ``…-00000-of-00003`` are one shard, where their bytes are)."""
+    return path.name.rpartition("-of-")[0]
 
 
 def _shards(root: Path, split: str) -> list[Path]:
@@ -93,11 +99,11 @@ def _cached_index(root: Path, shards: list[Path]) -> list[list[_Indexed]]:
     index, changed = [], False
     for path in shards:
         found = os.stat(path)
-        key = f"{path.name}:{found.st_size}:{found.st_mtime_ns}"
+        key = f"{shard_name(path)}:{found.st_size}:{found.st_mtime_ns}"
         if key not in known:
             known[key] = [[e.record.offset, e.record.length, e.steps, e.task] for e in _index_shard(path)]
             changed = True
-        index.append([_Indexed(path.name, Record(o, n), s, t) for o, n, s, t in known[key]])
+        index.append([_Indexed(shard_name(path), Record(o, n), s, t) for o, n, s, t in known[key]])
     if changed:
         cache.parent.mkdir(parents=True, exist_ok=True)
         temp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
@@ -119,8 +125,12 @@ class RLDSSource:
 
     def __init__(self, spec: SourceSpec, split: str = "train") -> None:
         root = Path(spec.root).expanduser().resolve()
+        if not is_rlds(root):
+            raise SourceError(f"{root} is not an RLDS folder (TFDS's dataset_info.json beside "
+                              "NAME-train.tfrecord-00000-of-N shards)")
         self.root, self.spec = root, spec
         self.shards = _shards(root, split)
+        self._files = {shard_name(path): path.name for path in self.shards}
         flat = [episode for shard in _cached_index(root, self.shards) for episode in shard]
         if not flat:
             raise SourceError(f"{root} holds no episodes")
@@ -140,7 +150,6 @@ class RLDSSource:
             start += where.steps
         shapes = {c: _decode_image(bytes(first[CAMERA_PREFIX + c][0]), f"{root}: camera {c}").shape[:2]
                   for c in cameras}  # fmt: skip
-        sizes = {p.name: p.stat().st_size for p in self.shards}
         try:  # TFDS's own name of the dataset (libero_spatial_no_noops): what UniVLA keys its statistics by
             name = str(json.loads((root / "dataset_info.json").read_text()).get("name") or root.name)
         except (OSError, ValueError, AttributeError):
@@ -148,19 +157,21 @@ class RLDSSource:
         self.info = DatasetInfo(
             repo_id=f"rlds/{name}", root=str(root), revision=None, codebase_version=CODEBASE, fps=0.0,
             cameras=cameras, camera_storage=dict.fromkeys(cameras, "image"), episodes=tuple(episodes),
-            header_fingerprint=fingerprint({"format": CODEBASE, "cameras": list(available), "shards": sizes}),
+            # The shards' bytes are the content check's; their names, each episode's place, length and task are the
+            # episodes' own fingerprints, so a shard added at the end is growth.
+            header_fingerprint=fingerprint({"format": CODEBASE, "cameras": list(available)}),
             episode_fingerprints=tuple(fingerprint({"shard": w.shard, "offset": w.record.offset,
                                                     "length": w.record.length, "steps": w.steps, "task": w.task})
                                        for w in flat),
             frame_shapes={c: (int(h), int(w)) for c, (h, w) in shapes.items()},
-            episode_files=tuple({c: w.shard for c in available} for w in flat),
+            episode_files=tuple({c: w.shard for c in available} for w in flat), unit_files=self._files,
         )  # fmt: skip
 
     @lru_cache(maxsize=2)  # noqa: B019 - one source per worker: a shard task's runs of one episode read it once
     def _example(self, episode: int) -> dict[str, Any]:
         where = self._where[episode]
-        data = read_record(self.root / where.shard, where.record)
-        return parse_example(data, f"{self.root / where.shard}: episode {episode}")
+        path = self.root / self._files[where.shard]
+        return parse_example(read_record(path, where.record), f"{path}: episode {episode}")
 
     def fetch(self) -> None:
         """A local folder: nothing to download."""

@@ -50,7 +50,7 @@ def term(loss: bool) -> Any:
 
 
 class ObjectiveTerms:
-    """What an objective's output dataclass (its fields ``term``\ s) gives the trainer."""
+    """What an objective's output dataclass (its ``term`` fields) gives the trainer."""
 
     def terms(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self)}

@@ -14,13 +14,14 @@ from click.testing import CliRunner
 from PIL import Image
 
 from featcache.cli import main
-from featcache.errors import SourceError
+from featcache.errors import FeatcacheError, SourceError
+from featcache.options import SourceOptions
 from featcache.runner import ExtractOptions, extract
 from featcache.sources import SourceSpec, open_source
 from featcache.sources.rlds import RLDSSource
 from featcache.sources.tfrecord import iter_records, parse_example
 from featcache.store import open_store
-from tests.helpers import write_rlds_dataset, write_v2_dataset
+from tests.helpers import v2_frame, write_rlds_dataset, write_v2_dataset
 
 SHARDS = [[5, 3], [7]]  # two shards, episodes of different lengths
 
@@ -112,14 +113,14 @@ def test_rlds_presets_need_a_folder_and_set_univlas_camera_and_window(rlds):
     from featcache.options import SourceOptions, TeacherOptions
     from featcache.sources import resolve_source
 
-    with pytest.raises(SourceError, match="'libero-spatial-rlds' is an RLDS folder on disk .*give --root DIR"):
+    with pytest.raises(SourceError, match="'libero-spatial-rlds' is an RLDS folder on disk .*give --rlds DIR"):
         resolve_source("libero-spatial-rlds")
     source = open_source(resolve_source("libero-spatial-rlds", root=str(rlds)))
     assert isinstance(source, RLDSSource) and source.info.cameras == ("image",)
     options = SourceOptions(dataset="libero-10-rlds", root=str(rlds))
     assert options.teacher_defaults(TeacherOptions(name="univla-lam")).lam_window == 12
     result = CliRunner().invoke(main, ["datasets"])
-    assert result.exit_code == 0 and "bridge-oxe" in result.output and "(a local RLDS folder: --root)" in result.output
+    assert result.exit_code == 0 and "bridge-oxe" in result.output and "(a local RLDS folder: --rlds)" in result.output
 
 
 def test_a_record_damaged_after_indexing_is_a_bad_episode_quarantined_or_failed(rlds, tiny_teacher, tmp_path):
@@ -143,3 +144,59 @@ def test_a_record_damaged_after_indexing_is_a_bad_episode_quarantined_or_failed(
     summary = extract(SourceSpec(root=str(folder)), tiny_teacher,
                       ExtractOptions(out=str(tmp_path / "b.zarr"), on_error="skip-episode", **options))  # fmt: skip
     assert summary.published and {q["episode"] for q in summary.quarantined} == {1}
+
+
+def test_rlds_names_a_folder_that_must_be_rlds(rlds, sample_dataset, tmp_path):
+    spec = SourceOptions(rlds=str(rlds), cameras=("image",)).resolve()
+    assert (spec.root, spec.format) == (str(rlds), "rlds") and isinstance(open_source(spec), RLDSSource)
+    for args, message in (
+        (["--rlds", str(sample_dataset)], f"{sample_dataset.resolve()} is not an RLDS folder"),
+        (["--rlds", str(rlds), "--root", str(rlds)], "give one of --rlds DIR, --root DIR and --repo-id ID"),
+    ):
+        result = CliRunner().invoke(main, ["extract", *args, "--teacher", "vggt-tiny", "--random-init",
+                                           "--out", str(tmp_path / "s.zarr")])  # fmt: skip
+        assert result.exit_code == 2 and message in result.output, result.output
+        assert not (tmp_path / "s.zarr").exists()
+
+
+def test_a_shard_added_grows_the_store_as_lerobot_growth_does(tiny_teacher, tmp_path):
+    folder = tmp_path / "grows" / "1.0.0"
+    options = dict(frames_per_shard=4, progress=False)
+    write_rlds_dataset(folder, [[5, 3]])
+    store = tmp_path / "s.zarr"
+    extract(SourceSpec(root=str(folder)), tiny_teacher, ExtractOptions(out=str(store), **options))
+    # TFDS names shards "-of-N": the new shard renames the old one, whose bytes stay what the store read.
+    old = folder / "sample_rlds-train.tfrecord-00000-of-00001"
+    write_rlds_dataset(folder, [[5, 3], [7]])
+    assert (folder / "sample_rlds-train.tfrecord-00000-of-00002").read_bytes() == old.read_bytes()
+    old.unlink()
+    summary = extract(SourceSpec(root=str(folder)), tiny_teacher, ExtractOptions(out=str(store), **options))
+    assert summary.grew_from_frames == 8
+    fresh = extract(SourceSpec(root=str(folder)), tiny_teacher,
+                    ExtractOptions(out=str(tmp_path / "fresh.zarr"), **options))  # fmt: skip
+    grown, whole = open_store(store), open_store(fresh.store)
+    assert grown.provenance.dataset.num_episodes == 3
+    assert grown.provenance.dataset.fingerprint == whole.provenance.dataset.fingerprint
+    for camera in ("image", "wrist_image"):
+        assert np.array_equal(grown.targets(camera, range(15)), whole.targets(camera, range(15)))
+    # An old shard rewritten with other frames is a change, not growth: refused, naming its episodes.
+    write_rlds_dataset(folder, [[5, 3], [7]], frame_of=lambda episode, frame, camera: 255 - v2_frame(episode, frame, (48, 64)))  # fmt: skip
+    with pytest.raises(FeatcacheError, match=r"its first 3 episodes are no longer those"):
+        extract(SourceSpec(root=str(folder)), tiny_teacher, ExtractOptions(out=str(store), **options))
+
+
+def test_pretraining_on_an_rlds_folder_end_to_end(rlds, tmp_path):
+    from glad_train.cli import main as train
+
+    store = tmp_path / "s.zarr"
+    common = ["--rlds", str(rlds), "--camera", "image", "--random-init", "--out", str(store)]
+    for args in (["--teacher", "vggt-tiny", "--grid", "16x16"], ["--teacher", "univla-lam-tiny", "--lam-window", "3"]):
+        result = CliRunner().invoke(main, ["extract", *common, *args], catch_exceptions=False)
+        assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(train, ["pretrain", "--cache", str(store), "--out", str(tmp_path / "run"),
+                                        "--steps", "2", "--batch-size", "2", "--actions", "latent", "--no-progress"],
+                                catch_exceptions=False)  # fmt: skip
+    assert result.exit_code == 0, result.output
+    metrics = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in metrics if "loss" in m] == [1, 2]
+    assert all(np.isfinite(m["loss"]) for m in metrics if "loss" in m)
