@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(PY) bench/rlds_read.py
 	$(PY) bench/training_reads.py
 	$(PY) bench/storage.py
+	$(PY) bench/int8_targets.py
 	$(PY) bench/cache_saving.py
 	$(PY) bench/posttrain_step.py
 	$(PY) bench/augment_alignment.py

@@ -11,7 +11,7 @@ store package.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -21,11 +21,16 @@ from featcache.errors import StoreError
 __all__ = [
     "ARRAY_KINDS",
     "COMPRESSORS",
+    "ENCODINGS",
     "FEATURES",
+    "INT8",
     "LATENT_ACTIONS",
+    "PI3_FEATURES",
     "ArrayKind",
+    "RowEncoding",
     "array_kind",
     "register_array_kind",
+    "register_encoding",
 ]
 
 COMPRESSORS = ("none", "zstd", "blosc")
@@ -46,6 +51,33 @@ def _fraction_differing(fresh: np.ndarray, stored: np.ndarray) -> float:
 
 
 @dataclass(frozen=True)
+class RowEncoding:
+    """How an array's rows are stored, where that is not as the kind's own dtype (``int8``: codes and a scale per
+    token, featcache.quantise). The layout's ``dtype`` names it; ``quantised`` rows are encoded and decoded by the
+    store's per-camera quantiser."""
+
+    name: str
+    dtype: str  # the Zarr array's
+    fill_value: float | int
+    invalid: str
+    invalid_rows: Callable[[np.ndarray], np.ndarray]  # of stored rows
+    difference: Callable[[np.ndarray, np.ndarray], float]  # stored rows: a recomputation's against the store's
+    recompute_tolerance: float
+    stored_row_shape: Callable[[tuple[int, ...]], tuple[int, ...]]
+    quantised: bool = False
+
+
+ENCODINGS: dict[str, RowEncoding] = {}
+
+
+def register_encoding(encoding: RowEncoding) -> RowEncoding:
+    if encoding.name in ENCODINGS:
+        raise ValueError(f"row encoding {encoding.name!r} is already registered")
+    ENCODINGS[encoding.name] = encoding
+    return encoding
+
+
+@dataclass(frozen=True)
 class ArrayKind:
     """One kind of store array, laid out per camera as ``[frames, *row_shape]``."""
 
@@ -60,26 +92,38 @@ class ArrayKind:
     difference: Callable[[np.ndarray, np.ndarray], float]
     recompute_tolerance: float
     extract_hint: str = ""  # how a store without this array gets one (for the reader's error)
-    # What a reader's stored rows become for their user (e.g. dequantised); None: served as stored. ``invalid_rows``
+    # What a reader's stored rows become for their user (e.g. a unit changed); None: served as stored. ``invalid_rows``
     # and ``difference`` see the stored rows, as the writer and verify do.
     decode: Callable[[np.ndarray], np.ndarray] | None = None
+    # Other ways its rows may be stored (``--target-dtype``): names of ``ENCODINGS``.
+    encodings: tuple[str, ...] = ()
 
     @property
     def row_rank(self) -> int:
         return len(self.dimension_names) - 1
+
+    def encoding(self, dtype: str) -> RowEncoding:
+        """How rows of a layout of this kind with ``dtype`` are stored: the kind's own dtype, or one of
+        ``encodings``."""
+        if dtype == self.dtype:
+            return RowEncoding(dtype, dtype, self.fill_value, self.invalid, self.invalid_rows, self.difference,
+                               self.recompute_tolerance, lambda row_shape: row_shape)  # fmt: skip
+        if dtype in self.encodings:
+            return ENCODINGS[dtype]
+        raise StoreError(f"the {self.name} array holds {' or '.join((self.dtype, *self.encodings))}, not {dtype}")
 
     def check_row_shape(self, row_shape: tuple[int, ...]) -> None:
         if len(row_shape) != self.row_rank or min(row_shape, default=0) < 1:
             axes = ", ".join(self.dimension_names[1:])
             raise StoreError(f"row shape {list(row_shape)} of {self.name}: expected {self.row_rank} positive sizes ({axes})")
 
-    def compressors(self, compressor: str) -> Any:
-        """Zarr codecs for ``compressor`` (``COMPRESSORS``), tuned to this kind's dtype."""
+    def compressors(self, compressor: str, dtype: str | None = None) -> Any:
+        """Zarr codecs for ``compressor`` (``COMPRESSORS``), tuned to the stored dtype (default the kind's)."""
         import zarr.codecs
 
         if compressor not in COMPRESSORS:
             raise StoreError(f"unknown compressor {compressor!r}; choose from {', '.join(COMPRESSORS)}")
-        itemsize = np.dtype(self.dtype).itemsize
+        itemsize = np.dtype(self.encoding(dtype or self.dtype).dtype).itemsize
         return {
             "none": None,
             "zstd": zarr.codecs.ZstdCodec(level=3),
@@ -108,6 +152,31 @@ def array_kind(name: str) -> ArrayKind:
         raise StoreError(f"unknown store array {name!r}; this featcache knows {', '.join(ARRAY_KINDS)}") from None
 
 
+def _int8_invalid(rows: np.ndarray) -> np.ndarray:
+    from featcache.quantise import SCALE_BYTES, UNWRITTEN_CODE
+
+    codes = rows[..., :-SCALE_BYTES]
+    scales = np.ascontiguousarray(rows[..., -SCALE_BYTES:]).view("<f2")
+    return ((codes == UNWRITTEN_CODE).reshape(len(rows), -1).any(axis=1)
+            | ~np.isfinite(scales).reshape(len(rows), -1).all(axis=1))  # fmt: skip
+
+
+INT8 = register_encoding(
+    RowEncoding(
+        name="int8",
+        dtype="int8",
+        fill_value=-128,  # featcache.quantise.UNWRITTEN_CODE: codes are clipped to ±127
+        invalid="unwritten codes or a non-finite scale",
+        invalid_rows=_int8_invalid,
+        # The recomputed row quantised by the store's quantiser against the stored bytes, bit for bit: the fraction
+        # of bytes that differ. A recomputation on another device may round a few codes the other way.
+        difference=_fraction_differing,
+        recompute_tolerance=1e-3,
+        stored_row_shape=lambda row_shape: (*row_shape[:-1], row_shape[-1] + 2),
+        quantised=True,
+    )
+).name
+
 FEATURES = register_array_kind(
     ArrayKind(
         name="features",
@@ -119,7 +188,13 @@ FEATURES = register_array_kind(
         difference=_relative_max_error,
         recompute_tolerance=1e-2,  # stored float16 against a float32 recomputation: about 1e-3 relative
         extract_hint="extract them with a VGGT teacher (--teacher vggt-1b)",
+        encodings=(INT8,),
     )
+).name
+
+# Pi3's features (the paper's encoder ablation): VGGT's layout, its own array beside VGGT's in the same store.
+PI3_FEATURES = register_array_kind(
+    replace(ARRAY_KINDS[FEATURES], name="pi3_features", extract_hint="extract them with --teacher pi3")
 ).name
 
 LATENT_ACTIONS = register_array_kind(

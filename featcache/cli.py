@@ -15,6 +15,7 @@ from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.errors import BadInputError, FeatcacheError
 from featcache.logs import configure_logging
 from featcache.options import (
+    TARGET_DTYPES,
     VERIFY_LEVELS,
     ExtractOptions,
     SourceOptions,
@@ -157,8 +158,10 @@ def _summary_text(name: str, store: Any) -> str:
                                      else f"random weights (seed {teacher.random_init_seed}): not a real teacher")
     params = ", ".join(f"{k} {v}" for k, v in teacher.params.items() if k != "preprocessing")
     published = provenance.published
+    stored = (f" (stored as {layout.dtype} codes and a float16 scale per token, served as {layout.kind.dtype})"
+              if layout.encoding.quantised else "")  # fmt: skip
     lines = [
-        f"{name}: [{layout.num_frames}, {', '.join(map(str, layout.row_shape))}] {layout.dtype} per camera, "
+        f"{name}: [{layout.num_frames}, {', '.join(map(str, layout.row_shape))}] {layout.dtype}{stored} per camera, "
         f"{layout.frames_per_shard} frames per shard, compressor {layout.compressor}",
         f"  teacher: {made_by}; {params}",
         f"  dataset: {provenance.dataset.repo_id or provenance.dataset.root}, {provenance.dataset.num_episodes} "
@@ -204,6 +207,23 @@ def verify(ctx: click.Context, store: str, array: str | None, level: str, recomp
     if not ok:
         failed = next(report for report in reports if not report.ok)
         raise click.ClickException(f"store {store} failed verification: {failed.problems[0]}; {_repair(failed)}")
+
+
+@main.command()
+@click.argument("store", type=click.Path(exists=True, file_okay=False))
+@click.option("--target-dtype", type=click.Choice(TARGET_DTYPES), required=True,
+              help="How the new store holds the array's rows (int8: half the bytes of float16).")  # fmt: skip
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="The new store (resumed where a conversion was cut short).")  # fmt: skip
+@click.option("--array", type=click.Choice(list(ARRAY_KINDS)), default=FEATURES, show_default=True,
+              help="The array re-encoded; the store's others are carried as they are.")  # fmt: skip
+@_reported
+def convert(store: str, target_dtype: str, out: str, array: str) -> None:
+    """Re-encode a finished store's array into a new store, without the teacher (locked, resumable, published only
+    when whole)."""
+    from featcache.convert import convert_store
+
+    click.echo(json.dumps(convert_store(store, out, target_dtype, array).to_dict(), indent=2))
 
 
 def _repair(report) -> str:

@@ -18,11 +18,13 @@ from featcache.errors import BadInputError
 from featcache.store.layout import StoreLayout
 from featcache.store.records import VERIFY_LEVELS
 from featcache.teachers.lam.config import PRESETS as LAM_PRESETS
+from featcache.teachers.pi3.config import PRESETS as PI3_PRESETS
 from featcache.teachers.vggt.config import PRECISIONS
 from featcache.teachers.vggt.config import PRESETS as VGGT_PRESETS
 
 __all__ = [
     "ON_ERROR",
+    "TARGET_DTYPES",
     "VERIFY_LEVELS",
     "ExtractOptions",
     "SourceOptions",
@@ -33,6 +35,7 @@ __all__ = [
 ]
 
 ON_ERROR = ("fail", "skip-episode")
+TARGET_DTYPES = ("float16", "int8")
 DEFAULT_WORKER_FAILURES = 3
 _LAYOUT_DEFAULTS = {f.name: f.default for f in fields(StoreLayout)}
 
@@ -109,9 +112,9 @@ class SourceOptions(_Options):
 class TeacherOptions(_Options):
     name: str = _option(
         "vggt-1b",
-        f"Teacher preset: a VGGT ({', '.join(VGGT_PRESETS)}: features), or UniVLA's latent action model "
-        f"({', '.join(LAM_PRESETS)}: four codes per frame). Each fills its own array of the store; the tiny ones "
-        "are for demos and tests, with --random-init.",
+        f"Teacher preset: a VGGT ({', '.join(VGGT_PRESETS)}: features), Pi3 ({', '.join(PI3_PRESETS)}: "
+        f"pi3_features), or UniVLA's latent action model ({', '.join(LAM_PRESETS)}: four codes per frame). Each "
+        "fills its own array of the store; the tiny ones are for demos and tests, with --random-init.",
         "--teacher", "teacher",
     )  # fmt: skip
     config: str | None = _option(None, "A config JSON of the teacher's kind (any size).", "--teacher-config", "teacher",
@@ -157,6 +160,12 @@ class ExtractOptions(_Options):
                                     "--frames-per-shard", "store")  # fmt: skip
     compressor: str = _option(_LAYOUT_DEFAULTS["compressor"], "Codec of the array extracted (none, zstd, blosc).",
                               "--compressor", "store", choices=COMPRESSORS)  # fmt: skip
+    target_dtype: str = _option(
+        "float16",
+        "How the teacher's features are stored: float16, or int8 (half the bytes: a fixed per-channel mean removed, "
+        "a fixed randomized Hadamard rotation, int8 codes with one float16 scale per token; docs/store-format.md).",
+        "--target-dtype", "store", choices=TARGET_DTYPES,
+    )  # fmt: skip
     batch_size: int = _option(8, "Windows per teacher forward pass.", "--batch-size", "cluster")
     workers: int | None = _option(
         None,
@@ -211,6 +220,8 @@ class ExtractOptions(_Options):
             (self.on_error in ON_ERROR, f"--on-error must be one of {', '.join(ON_ERROR)}, got {self.on_error!r}"),
             (self.compressor in COMPRESSORS,
              f"--compressor must be one of {', '.join(COMPRESSORS)}, got {self.compressor!r}"),
+            (self.target_dtype in TARGET_DTYPES,
+             f"--target-dtype must be one of {', '.join(TARGET_DTYPES)}, got {self.target_dtype!r}"),
             (bool(self.out), "--out is required: the store to create or resume"),
         ]  # fmt: skip
         for ok, message in checks:

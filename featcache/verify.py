@@ -82,10 +82,10 @@ def check_shard(job: VerifyJob, unit: ShardUnit) -> ShardCheck:
     start, stop = record.start, record.stop
     quarantined = {q["episode"] for q in record.quarantined} | {q.episode for q in store.quarantine if q.camera == camera}
     expected = ~np.isin(store.episode_index(camera, start, stop), list(quarantined))
-    bad = store.layout.kind.invalid_rows(rows) & expected
+    bad = store.layout.encoding.invalid_rows(rows) & expected
     if bad.any():
         return ShardCheck(camera, shard, None, f"camera {camera}: shard {shard} of {store.layout.array} holds "
-                          f"{store.layout.kind.invalid} at frames {(start + np.flatnonzero(bad)).tolist()[:8]}")  # fmt: skip
+                          f"{store.layout.encoding.invalid} at frames {(start + np.flatnonzero(bad)).tolist()[:8]}")  # fmt: skip
     return ShardCheck(camera, shard, record)
 
 
@@ -162,9 +162,13 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
         fresh = teacher_spec.compute(teacher, inputs, 1, np.array([frame]), camera)[0]
         # From the verified shard bytes: rows of a store not yet published are checked before readers may see them.
         _, rows = store.recorded_rows(camera, record.shard)
-        error = store.layout.kind.difference(fresh, rows[frame - record.start])
+        encoding = store.layout.encoding
+        if encoding.quantised:  # compared as stored: the recomputation quantised by the store's quantiser
+            fresh = store.quantiser(camera).encode(fresh[None])[0]
+        error = encoding.difference(fresh, rows[frame - record.start])
         worst = max(worst, error)
-        if error > store.layout.kind.recompute_tolerance:
-            report.problems.append(f"camera {camera}: frame {frame} differs from a recomputation (relative error {error:.3g})")
+        if error > encoding.recompute_tolerance:
+            measure = "bytes differing" if encoding.quantised else "relative error"
+            report.problems.append(f"camera {camera}: frame {frame} differs from a recomputation ({measure} {error:.3g})")
         report.recomputed += 1
     report.recompute_max_error = worst

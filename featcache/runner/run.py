@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 from tqdm import tqdm
 
 from featcache import __version__
+from featcache.arrays import array_kind
 from featcache.errors import BadInputError, FeatcacheError, StoreError
 from featcache.options import ExtractOptions
 from featcache.runner.executors import DaskExecutor, Executor, InProcess
@@ -104,6 +105,11 @@ def wanted_provenance(info: DatasetInfo, teacher: TeacherRecipe, layout: StoreLa
 
 def store_layout(info: DatasetInfo, teacher: TeacherRecipe, options: ExtractOptions) -> StoreLayout:
     """The layout of the array ``teacher`` fills."""
+    kind = array_kind(teacher.array)
+    # The default (float16) is each kind's own dtype: latent actions stay uint8 codes.
+    if options.target_dtype != ExtractOptions.target_dtype and options.target_dtype not in kind.encodings:
+        raise BadInputError(f"--target-dtype {options.target_dtype}: the {teacher.array} array is stored as "
+                            f"{kind.dtype} only")  # fmt: skip
     return StoreLayout(
         cameras=info.cameras,
         num_frames=info.num_frames,
@@ -111,6 +117,7 @@ def store_layout(info: DatasetInfo, teacher: TeacherRecipe, options: ExtractOpti
         frames_per_shard=options.frames_per_shard,
         compressor=options.compressor,
         array=teacher.array,
+        dtype=options.target_dtype if options.target_dtype in kind.encodings else None,
     )
 
 
@@ -232,7 +239,13 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     )
     log.info("extract: %s: %d shards to compute, %d already done, store %s", teacher.array, len(units),
              layout.num_shards * len(layout.cameras) - len(units), options.out)  # fmt: skip
-    _execute(executor, job, prepared.writer.store, units, summary, options.progress, began)
+    store = prepared.writer.store
+    # A quantised encoding's per-camera quantiser is fixed by the camera's first shard: that one runs first.
+    first = [next(u for u in units if u.camera == camera) for camera in layout.cameras if layout.encoding.quantised
+             and any(u.camera == camera for u in units) and not (store.path / layout.quantiser_path(camera)).exists()]
+    for batch in (first, [u for u in units if u not in first]) if first else (units,):
+        if summary.shards_failed == 0:
+            _execute(executor, job, store, batch, summary, options.progress, began)
     return prepared
 
 
@@ -263,7 +276,7 @@ def _execute(executor: Executor, job: ExtractJob, store: FeatureStore, units, su
                 rate = summary.frames / max(now - began, 1e-9)
                 log.info("extract: %d/%d shards, %.1f frames/s", summary.shards_done, len(units), rate)
     # Tasks finish in any order; failures are reported in store order, so the first one named is the same every time.
-    summary.failures = [message for _, message in sorted(failed)]
+    summary.failures += [message for _, message in sorted(failed)]
 
 
 def _recorded(store: FeatureStore, unit, receipt: ShardReceipt) -> bool:

@@ -106,7 +106,8 @@ def compute_shard(
     source = _source(job.source, job.dataset_fingerprint)
     teacher, device_lock = _teacher(job.teacher, _device(job.device))
     layout = writer.layout
-    rows = np.full((unit.stop - unit.start, *layout.row_shape), layout.kind.fill_value, dtype=layout.dtype)
+    rows = np.full((unit.stop - unit.start, *layout.stored_row_shape), layout.encoding.fill_value,
+                   dtype=layout.stored_dtype)  # fmt: skip
     quarantined: list[dict[str, Any]] = []
     sources: dict[str, list] = {}
     if unit.kept:
@@ -120,6 +121,7 @@ def compute_shard(
         frames = np.concatenate([np.arange(count) + unit.start + offset for offset, count, _ in decoded])
         inputs = job.teacher.join([part for _, _, part in decoded])
         computed = job.teacher.compute(teacher, inputs, job.batch_size, frames, unit.camera, device_lock)
+        computed = writer.encode(unit.camera, computed)
         position = 0
         for offset, count, _ in decoded:
             rows[offset : offset + count] = computed[position : position + count]

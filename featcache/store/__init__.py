@@ -13,6 +13,7 @@ _EXPORTS = {
     "lock_path": "layout",
     "rebuild_path": "layout",
     "PreparedStore": "lifecycle",
+    "carry_other_arrays": "lifecycle",
     "clean_leftovers": "lifecycle",
     "create_store": "lifecycle",
     "open_existing_store": "lifecycle",

@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from featcache.arrays import COMPRESSORS, FEATURES, ArrayKind, array_kind
+from featcache.arrays import COMPRESSORS, FEATURES, ArrayKind, RowEncoding, array_kind
 from featcache.errors import StoreError
 
 __all__ = [
@@ -36,6 +36,7 @@ FRAME_INDEX = "frame_index"
 RECORDS_DIR_V1 = "_featcache/shards"
 RECORDS = "_records"
 VERIFIED = "_verified"
+QUANTISER = "_quantiser.json"
 INDEX_CHUNK = 65536
 
 
@@ -47,7 +48,7 @@ class StoreLayout:
     num_frames: int
     row_shape: tuple[int, ...]
     frames_per_shard: int = 64
-    dtype: str | None = None  # the kind's (featcache.arrays); recorded so the file says what its rows are
+    dtype: str | None = None  # the kind's, or one of its encodings (featcache.arrays): what its rows are stored as
     compressor: str = "none"
     array: str = FEATURES
 
@@ -56,8 +57,9 @@ class StoreLayout:
         self.kind.check_row_shape(self.row_shape)
         if self.dtype is None:
             object.__setattr__(self, "dtype", self.kind.dtype)
-        if self.dtype != self.kind.dtype:
-            raise StoreError(f"the {self.array} array holds {self.kind.dtype}, not {self.dtype}")
+        if self.encoding.quantised and (self.row_shape[-1] & (self.row_shape[-1] - 1)):
+            raise StoreError(f"{self.dtype} rows are rotated by a Hadamard matrix: their width must be a power of two, "
+                             f"not {self.row_shape[-1]}")  # fmt: skip
         if not self.cameras:
             raise StoreError("a store needs at least one camera")
         for camera in self.cameras:
@@ -71,6 +73,19 @@ class StoreLayout:
     @property
     def kind(self) -> ArrayKind:
         return array_kind(self.array)
+
+    @property
+    def encoding(self) -> RowEncoding:
+        return self.kind.encoding(self.dtype)
+
+    @property
+    def stored_dtype(self) -> str:
+        return self.encoding.dtype
+
+    @property
+    def stored_row_shape(self) -> tuple[int, ...]:
+        """A row as the shard files hold it (``row_shape`` is what readers are served)."""
+        return tuple(self.encoding.stored_row_shape(self.row_shape))
 
     @property
     def num_patches(self) -> int:
@@ -120,6 +135,10 @@ class StoreLayout:
     def pending_record_path(self, camera: str, shard: int) -> str:
         """The record of a shard file about to replace the recorded one (a shard that grew or is recomputed)."""
         return f"{self.records_dir(camera)}/{shard:08d}.next.json"
+
+    def quantiser_path(self, camera: str) -> str:
+        """The camera's quantiser (a ``quantised`` encoding's mean and rotation seed), fixed by its first shard."""
+        return f"{self.array_path(camera)}/{QUANTISER}"
 
     def verified_path(self, camera: str, shard: int) -> str:
         """Proof that a shard's recorded bytes passed verification (``featcache run`` publishes only those)."""

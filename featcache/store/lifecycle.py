@@ -38,6 +38,7 @@ from featcache.store.writer import (
 
 __all__ = [
     "PreparedStore",
+    "carry_other_arrays",
     "clean_leftovers",
     "create_store",
     "open_existing_store",
@@ -379,7 +380,7 @@ def _link_or_copy(source: str, destination: str) -> None:
         shutil.copy2(source, destination)
 
 
-def _carry_other_arrays(built: Path, path: Path, drop: Collection[str]) -> None:
+def carry_other_arrays(built: Path, path: Path, drop: Collection[str] = ()) -> None:
     """Give the replacement every array of the store at ``path`` that it does not hold itself, but those in
     ``drop``, as it is now: its files hard-linked (its shard files are never written in place, only replaced by
     rename), its provenance copied."""
@@ -423,7 +424,7 @@ def swap_in(built: str | Path, path: str | Path, drop: Collection[str] = ()) -> 
     """
     built, path = Path(built), Path(path)
     _require_lock(path)
-    _carry_other_arrays(built, path, drop)
+    carry_other_arrays(built, path, drop)
     old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{OLD_SUFFIX}")
     # Names the replacement until the swap is over: after a crash, recover_swap tells by it whether what sits under
     # the rebuild's name is the replacement (not swapped yet) or the store it replaced (swapped).

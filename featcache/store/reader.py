@@ -16,6 +16,7 @@ import zarr
 
 from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.errors import MissingArrayError, MissingRowsError, StoreError, listed
+from featcache.quantise import Int8Quantiser
 from featcache.spec import fingerprint
 from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, PROVENANCE_ATTR, StoreLayout
 from featcache.store.provenance import (
@@ -110,6 +111,7 @@ class FeatureStore:
         self._decoded: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self._direct: dict[str, bool] = {}
         self._codecs: dict[str, ShardCodec] = {}
+        self._quantisers: dict[str, Int8Quantiser] = {}
         self._left_out: dict[str, dict[int, str]] = {
             camera: {q.episode: q.error for q in self.provenance.quarantine if q.camera == camera}
             for camera in self.cameras
@@ -280,6 +282,9 @@ class FeatureStore:
                 raise MissingRowsError(f"{where} has no completion record")
             if record.store_id != self.provenance.store_id:
                 raise StoreError(f"store {self.path} was replaced since it was opened; open it again")
+            if self.layout.encoding.quantised and record.quantiser != self.quantiser(camera).digest:
+                raise StoreError(f"{where} was encoded with quantiser {record.quantiser}, not the camera's "
+                                 f"({self.quantiser(camera).digest}): its rows cannot be decoded")  # fmt: skip
             if verify:
                 accepted = record.versions + (pending.versions[:1] if pending else ())
                 if found not in accepted:
@@ -323,6 +328,21 @@ class FeatureStore:
             raise StoreError(f"{self._where(camera, shard)} cannot be decoded ({type(err).__name__}: "
                              f"{' '.join(str(err).split())}); check it with featcache verify") from None  # fmt: skip
 
+    def quantiser(self, camera: str) -> Int8Quantiser:
+        """The camera's quantiser (an array of a quantised encoding, ``--target-dtype int8``): what its codes and
+        scales decode with, on the CPU (``targets``) or a GPU (``featcache.quantise.dequantise_torch``)."""
+        if camera not in self._quantisers:
+            if not self.layout.encoding.quantised:
+                raise StoreError(f"store {self.path}: the {self.layout.array} array is {self.layout.dtype}, not quantised")
+            path = self._file(self.layout.quantiser_path(camera))
+            try:
+                self._quantisers[camera] = Int8Quantiser.from_dict(json.loads(path.read_text()), str(path))
+            except FileNotFoundError:
+                raise StoreError(f"store {self.path}: camera {camera} has no quantiser ({path} is missing)") from None
+            except (OSError, ValueError) as err:
+                raise StoreError(f"store {self.path}: cannot read {path}: {err}") from None
+        return self._quantisers[camera]
+
     def codec(self, camera: str) -> ShardCodec:
         if camera not in self._codecs:
             metadata = (self.path / self.layout.array_path(camera) / "zarr.json").read_bytes()
@@ -364,14 +384,16 @@ class FeatureStore:
             self._left_out[camera].setdefault(int(entry["episode"]), entry["error"])
 
     def targets(
-        self, camera: str, indices: Sequence[int] | np.ndarray, out: np.ndarray | None = None
+        self, camera: str, indices: Sequence[int] | np.ndarray, out: np.ndarray | None = None, encoded: bool = False
     ) -> np.ndarray:
         """Rows ``[k, *row_shape]`` (teacher targets ``[k, Np, D]``, or codes ``[k, 4]``) for global frame
         ``indices``; raises for any row not served.
 
         Served rows are those of the published state, in shards recorded complete, outside quarantined episodes.
-        ``out``: a C-contiguous ``[k, *row_shape]`` array of the array's dtype to fill (a reused or pinned buffer).
-        An array kind with a ``decode`` (featcache.arrays) serves the decoded rows: ``out`` then holds the stored ones.
+        An int8 array's rows are served decoded (float16); with ``encoded``, as stored (``[k, Np, D + 2]`` int8:
+        ``quantiser(camera).split`` gives codes and scales). ``out``: a C-contiguous array of the returned shape and
+        dtype to fill (a reused or pinned buffer); for a kind with its own ``decode`` (featcache.arrays), of the
+        stored rows.
         """
         self._camera(camera)
         rows = np.asarray(indices, dtype=np.int64).reshape(-1)
@@ -396,20 +418,27 @@ class FeatureStore:
         for shard in shards.tolist():
             self._shard(camera, shard)  # opened (and verified) first: its record may name quarantined episodes
         self._refuse_quarantined(camera, rows)
-        shape = (len(rows), *self.layout.row_shape)
-        if out is None:
-            out = np.empty(shape, dtype=self.layout.dtype)
-        elif out.shape != shape or out.dtype != np.dtype(self.layout.dtype) or not out.flags.c_contiguous:
-            raise StoreError(f"out must be a C-contiguous {self.layout.dtype} array of shape {shape}")
+        decode = self.layout.encoding.quantised and not encoded
+        served = (len(rows), *(self.layout.row_shape if decode else self.layout.stored_row_shape))
+        served_dtype = np.dtype(self.layout.kind.dtype if decode else self.layout.stored_dtype)
+        if out is not None and (out.shape != served or out.dtype != served_dtype or not out.flags.c_contiguous):
+            raise StoreError(f"out must be a C-contiguous {served_dtype} array of shape {served}")
+        stored = np.empty((len(rows), *self.layout.stored_row_shape), dtype=self.layout.stored_dtype) if (
+            decode or out is None) else out  # fmt: skip
         direct = self._direct_layout(camera)
         for k, row in enumerate(rows.tolist()):
             shard, within = divmod(row, per_shard)
             if direct:
-                self._shard(camera, shard).read_row(within, out[k], self._where(camera, shard))
+                self._shard(camera, shard).read_row(within, stored[k], self._where(camera, shard))
             else:
-                out[k] = self._decoded_rows(camera, shard)[within]
-        decode = self.layout.kind.decode
-        return out if decode is None else decode(out)
+                stored[k] = self._decoded_rows(camera, shard)[within]
+        if not decode:
+            return stored if encoded or self.layout.kind.decode is None else self.layout.kind.decode(stored)
+        decoded = self.quantiser(camera).decode(stored)
+        if out is None:
+            return decoded
+        out[...] = decoded
+        return out
 
     def _refuse_quarantined(self, camera: str, rows: np.ndarray) -> None:
         left_out = self._left_out[camera]

@@ -46,13 +46,13 @@ def direct_layout(array: zarr.Array, layout: StoreLayout) -> bool:
         return False
     sharding = codecs[0]
     return (
-        tuple(sharding.chunk_shape) == (1, *layout.row_shape)
+        tuple(sharding.chunk_shape) == (1, *layout.stored_row_shape)
         and len(sharding.codecs) == 1
         and isinstance(sharding.codecs[0], BytesCodec)
         and _name(sharding.codecs[0].endian) == "little"
         and [type(c) for c in sharding.index_codecs] == [BytesCodec, Crc32cCodec]
         and _name(sharding.index_location) == "end"
-        and np.dtype(layout.dtype).byteorder in ("=", "<", "|")
+        and np.dtype(layout.stored_dtype).byteorder in ("=", "<", "|")
     )
 
 
@@ -77,7 +77,7 @@ class ShardCodec:
     def encode(self, shard: int, rows: np.ndarray) -> bytes:
         contents: dict = {}
         start, stop = self.layout.shard_range(shard)
-        self._array(contents)[start:stop] = rows.astype(self.layout.dtype, copy=False)
+        self._array(contents)[start:stop] = rows.astype(self.layout.stored_dtype, copy=False)
         return contents[self._key(shard)].to_bytes()
 
     def decode(self, shard: int, data: bytes) -> np.ndarray:

@@ -21,6 +21,7 @@ import zarr.codecs
 
 from featcache.arrays import FEATURES
 from featcache.errors import NonFiniteTargetsError, StoreError
+from featcache.quantise import ROTATION_SEED, Int8Quantiser
 from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, INDEX_CHUNK, PROVENANCE_ATTR, StoreLayout
 from featcache.store.provenance import (
     DatasetState,
@@ -67,12 +68,12 @@ def _lay_out(root: zarr.Group, layout: StoreLayout, episode_index: np.ndarray, f
         group = root.require_group(camera)
         group.create_array(
             layout.array,
-            shape=(layout.num_frames, *layout.row_shape),
-            chunks=(1, *layout.row_shape),
-            shards=(layout.frames_per_shard, *layout.row_shape),
-            dtype=layout.dtype,
-            fill_value=layout.kind.fill_value,
-            compressors=layout.kind.compressors(layout.compressor),
+            shape=(layout.num_frames, *layout.stored_row_shape),
+            chunks=(1, *layout.stored_row_shape),
+            shards=(layout.frames_per_shard, *layout.stored_row_shape),
+            dtype=layout.stored_dtype,
+            fill_value=layout.encoding.fill_value,
+            compressors=layout.kind.compressors(layout.compressor, layout.dtype),
             dimension_names=layout.kind.dimension_names,
             overwrite=True,
         )
@@ -189,11 +190,45 @@ class StoreWriter:
             raise StoreError(f"store {self.path}: shard {shard} of {camera} has no record covering rows up to {stop}")
         return rows[: stop - record.start]
 
+    def encode(self, camera: str, rows: np.ndarray) -> np.ndarray:
+        """Rows ``[n, *row_shape]`` as the shard files store them: of a quantised encoding, encoded with the
+        camera's quantiser, which these rows fix where the camera has none yet (its first shard written)."""
+        if not self.layout.encoding.quantised:
+            return rows
+        valid = np.isfinite(rows.reshape(len(rows), -1)).all(axis=1)  # not a quarantined row (NaN): fill, below
+        path = self.path / self.layout.quantiser_path(camera)
+        if not path.exists():
+            finite = rows[valid]
+            if not len(finite):
+                raise StoreError(f"store {self.path}: camera {camera}: no valid rows to fix its quantiser with")
+            fitted = Int8Quantiser.fit(finite, ROTATION_SEED)
+            temp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}{TEMP_SUFFIX}")
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                with open(temp, "w") as f:
+                    f.write(fitted.to_json())
+                    f.flush()
+                    os.fsync(f.fileno())
+                try:
+                    os.link(temp, path)  # never replaces the one another task fixed first: every shard uses that
+                except FileExistsError:
+                    pass
+                fsync_path(path.parent)
+            except OSError as err:
+                raise storage_error(f"write the quantiser of {camera} in", self.path, err) from err
+            finally:
+                temp.unlink(missing_ok=True)
+        encoded = np.full((len(rows), *self.layout.stored_row_shape), self.layout.encoding.fill_value,
+                          dtype=self.layout.stored_dtype)  # fmt: skip
+        encoded[valid] = self.store.quantiser(camera).encode(rows[valid])
+        return encoded
+
     def write_shard(
         self, camera: str, shard: int, features: np.ndarray, quarantined: list[dict] = (),
         sources: dict[str, list] | None = None,
     ) -> ShardRecord:
-        """Write a shard's rows ``[frames, *row_shape]``, make them durable, then record the shard complete.
+        """Write a shard's rows ``[frames, *stored_row_shape]`` (``encode``), make them durable, then record the
+        shard complete.
 
         ``quarantined``: ``{"episode", "error"}`` of episodes whose rows here are left unwritten (fill) on purpose.
         ``sources``: the dataset files the rows were decoded from (``ShardRecord.sources``).
@@ -203,7 +238,7 @@ class StoreWriter:
         if camera not in self.layout.cameras:
             raise StoreError(f"store {self.path} has no camera {camera!r}")
         start, stop = self.layout.shard_range(shard)
-        expected = (stop - start, *self.layout.row_shape)
+        expected = (stop - start, *self.layout.stored_row_shape)
         if features.shape != expected:
             raise StoreError(f"shard {shard} of {camera}: {self.array} shape {features.shape}, expected {expected}")
         self._refuse_invalid_rows(camera, start, features, quarantined)
@@ -222,6 +257,7 @@ class StoreWriter:
                 camera, shard, start, stop, nbytes, checksum, now(), list(quarantined),
                 replaces={"checksum": previous.checksum, "nbytes": previous.nbytes} if previous else None,
                 store_id=self.provenance.store_id, sources=dict(sources or {}),
+                quantiser=self.store.quantiser(camera).digest if self.layout.encoding.quantised else None,
             )  # fmt: skip
             pending = self.path / self.layout.pending_record_path(camera, shard)
             if previous is not None:
@@ -235,8 +271,8 @@ class StoreWriter:
         return record
 
     def _refuse_invalid_rows(self, camera: str, start: int, rows: np.ndarray, quarantined: list[dict]) -> None:
-        kind = self.layout.kind
-        invalid = kind.invalid_rows(rows)
+        encoding = self.layout.encoding
+        invalid = encoding.invalid_rows(rows)
         if not invalid.any():
             return
         episodes = self.store.episode_index(camera, start, start + len(rows))
@@ -245,7 +281,7 @@ class StoreWriter:
             frames = (start + np.flatnonzero(invalid)).tolist()
             raise NonFiniteTargetsError(
                 f"store {self.path}: the {self.array} rows of {camera} at frames {frames[:8]}"
-                f"{' …' if len(frames) > 8 else ''} hold {kind.invalid}; the shard was not written"
+                f"{' …' if len(frames) > 8 else ''} hold {encoding.invalid}; the shard was not written"
             )
 
     def recover(self) -> None:

@@ -2,7 +2,8 @@
 
 Reading them in DataLoader workers would send every row (1 MiB for VGGT-1B) through shared memory a second time;
 the loader's own transfer then caps target reads at a fraction of what the disk gives (docs/benchmarks.md, stage 3).
-The workers decode images; the store is read here, straight into the batch's (pinned, on CUDA) tensor.
+The workers decode images; the store is read here, straight into the batch's (pinned, on CUDA) tensor. An int8
+store's rows are read as stored (codes and scales, half the bytes) and decoded after the copy to the device.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from typing import Any
 
 import torch
 
+from featcache.quantise import SCALE_BYTES, dequantise_torch
 from featcache.store import FeatureStore, open_store
 
 __all__ = ["TargetReader"]
@@ -21,10 +23,21 @@ class TargetReader:
         self.camera, self.pin_memory = camera, pin_memory
         self.store: FeatureStore = open_store(cache, verify_checksums=verify_checksums)
 
+        self.encoded = self.store.layout.encoding.quantised
+
     def __call__(self, batch: dict[str, Any]) -> dict[str, Any]:
-        """``batch`` with ``targets`` ``[B, Np, D]`` float16: the store's rows of ``batch["index"]``."""
+        """``batch`` with ``targets``: the store's rows of ``batch["index"]``, ``[B, Np, D]`` float16, or of an int8
+        store as stored (``[B, Np, D + 2]`` int8), for ``decode`` once on the device."""
         layout = self.store.layout
-        shape = (len(batch["index"]), layout.num_patches, layout.feature_dim)
-        targets = torch.empty(shape, dtype=torch.float16, pin_memory=self.pin_memory)
-        self.store.targets(self.camera, batch["index"].numpy(), out=targets.numpy())
+        dtype, row = (torch.int8, layout.stored_row_shape) if self.encoded else (torch.float16, layout.row_shape)
+        targets = torch.empty((len(batch["index"]), *row), dtype=dtype, pin_memory=self.pin_memory)
+        self.store.targets(self.camera, batch["index"].numpy(), out=targets.numpy(), encoded=self.encoded)
         return batch | {"targets": targets}
+
+    def decode(self, targets: torch.Tensor) -> torch.Tensor:
+        """``__call__``'s targets, moved, as ``[B, Np, D]`` float16 on their device."""
+        if not self.encoded:
+            return targets
+        codes, scale_bytes = targets[..., :-SCALE_BYTES], targets[..., -SCALE_BYTES:].contiguous()
+        scales = scale_bytes.view(torch.float16).squeeze(-1)  # little-endian, as every CUDA and x86 host is
+        return dequantise_torch(codes, scales, self.store.quantiser(self.camera)).to(torch.float16)

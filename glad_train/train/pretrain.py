@@ -176,6 +176,7 @@ class PretrainRecipe(Trainer):
     def on_device(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         batch = self.read_targets(batch)
         moved = {k: batch[k].to(self.env.device, non_blocking=True) for k in self.batch_keys}
+        moved["targets"] = self.read_targets.decode(moved["targets"])
         if "boxes" in batch:  # an augmented or centre-cropped image: its target resampled to the region it shows
             moved["targets"] = crop_targets(moved["targets"], self.paired.grid, batch["boxes"])
         return moved

@@ -1,0 +1,194 @@
+"""int8 target arrays: the rotated per-token quantisation's error on Gaussian and outlier-heavy rows, the rotation
+fixed by its seed, stores extracted and converted to int8 read back as float16 near the float16 store's, the
+quantiser each shard was encoded with checked, mixed dtypes refused, conversion resumable and byte-stable."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from featcache.cli import main
+from featcache.convert import convert_store
+from featcache.errors import BadInputError, LockHeldError, StoreError
+from featcache.quantise import ROTATION_SEED, Int8Quantiser, hadamard, per_token_dequantise, per_token_int8
+from featcache.runner import ExtractOptions, extract
+from featcache.sources import SourceSpec
+from featcache.store import open_store
+from tests.helpers import lock_held_elsewhere
+
+TOP = "observation.images.top"
+
+
+def _relative_l2(approx: np.ndarray, exact: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(approx - exact, axis=-1) / np.linalg.norm(exact, axis=-1)
+
+
+def outlier_rows(rng: np.random.Generator, frames: int = 8, tokens: int = 64, dim: int = 2048) -> np.ndarray:
+    """Gaussian rows with "massive" channels as trained ViTs have: a few fixed channels 10–100× the rest, nearly
+    constant across inputs, and one token-dependent spike."""
+    rows = rng.normal(size=(frames, tokens, dim)).astype(np.float32)
+    for channel, size in ((3, 100.0), (700, 40.0), (1500, 10.0)):
+        rows[..., channel] = size * (1 + 0.05 * rng.normal(size=(frames, tokens)))
+    rows[:, 5, 42] += 60.0
+    return rows
+
+
+def test_rotated_int8_is_under_one_percent_where_plain_per_token_int8_is_not():
+    rng = np.random.default_rng(0)
+    gaussian = rng.normal(size=(8, 64, 2048)).astype(np.float32)
+    heavy = outlier_rows(rng)
+    for rows, plain_floor in ((gaussian, 0.0), (heavy, 0.05)):
+        quantiser = Int8Quantiser.fit(rows[:2], ROTATION_SEED)  # fitted on the first "shard", as a store does
+        rotated = _relative_l2(quantiser.decode(quantiser.encode(rows)).astype(np.float32), rows)
+        plain = _relative_l2(per_token_dequantise(*per_token_int8(rows)), rows)
+        assert rotated.mean() < 0.01 and rotated.max() < 0.013
+        assert plain.mean() > plain_floor
+    # The ordinary channels of an outlier-heavy row: plain int8 drowns them, the rotation does not.
+    normal = np.setdiff1d(np.arange(2048), [3, 42, 700, 1500])
+    quantiser = Int8Quantiser.fit(heavy[:2], ROTATION_SEED)
+    rotated = quantiser.decode(quantiser.encode(heavy)).astype(np.float32)[..., normal]
+    plain = per_token_dequantise(*per_token_int8(heavy))[..., normal]
+    assert _relative_l2(rotated, heavy[..., normal]).mean() < 0.012
+    assert _relative_l2(plain, heavy[..., normal]).mean() > 0.1
+
+
+def test_the_rotation_is_orthogonal_and_fixed_by_its_seed():
+    mean = np.zeros(256, dtype=np.float32)
+    rotation = Int8Quantiser(mean, 7).rotate(np.eye(256, dtype=np.float32))
+    assert np.allclose(rotation @ rotation.T, np.eye(256), atol=1e-5)
+    assert np.array_equal(Int8Quantiser(mean, 7).signs, Int8Quantiser(mean, 7).signs)
+    assert not np.array_equal(Int8Quantiser(mean, 7).signs, Int8Quantiser(mean, 8).signs)
+    x = np.random.default_rng(1).normal(size=(3, 256)).astype(np.float32)
+    assert np.allclose(Int8Quantiser(mean + 1, 7).unrotate(Int8Quantiser(mean + 1, 7).rotate(x)), x, atol=1e-5)
+    sylvester = np.array([[1.0]])
+    while len(sylvester) < 32:
+        sylvester = np.block([[sylvester, sylvester], [sylvester, -sylvester]])
+    assert np.allclose(hadamard(x[:, :32]), x[:, :32] @ sylvester, atol=1e-4)
+    # A scale rounded to float16 never lets a code pass ±127; the fill value (-128) is never a code.
+    codes, _ = per_token_int8(np.array([[1.0, -1.0, 0.5004]], dtype=np.float32) * 1234.567)
+    assert codes.min() >= -127 and codes.max() <= 127
+
+
+@pytest.fixture(scope="module")
+def stores(sample_dataset, tiny_teacher, tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("int8")
+    out = {}
+    for dtype in ("float16", "int8"):
+        options = ExtractOptions(out=str(root / f"{dtype}.zarr"), frames_per_shard=4, target_dtype=dtype, progress=False)
+        out[dtype] = Path(extract(SourceSpec(root=str(sample_dataset)), tiny_teacher, options).store)
+    return out
+
+
+def test_an_int8_store_serves_float16_rows_near_the_float16_stores_in_half_the_bytes(stores):
+    half, int8 = open_store(stores["float16"]), open_store(stores["int8"])
+    frames = range(half.num_frames)
+    exact = half.targets(TOP, frames).astype(np.float32)
+    served = int8.targets(TOP, frames)
+    assert served.dtype == np.float16 and served.shape == exact.shape
+    assert _relative_l2(served.astype(np.float32), exact).max() < 0.02
+    stored = int8.targets(TOP, frames, encoded=True)
+    assert stored.dtype == np.int8 and stored.shape == (*exact.shape[:-1], exact.shape[-1] + 2)
+    codes, scales = int8.quantiser(TOP).split(stored)
+    assert codes.shape == exact.shape and scales.dtype == np.float16
+    record = int8.record(TOP, 0)
+    assert record.quantiser == int8.quantiser(TOP).digest
+    assert record.nbytes < 0.55 * half.record(TOP, 0).nbytes
+    result = CliRunner().invoke(main, ["verify", str(stores["int8"]), "--recompute", "3"])
+    assert result.exit_code == 0 and json.loads(result.stdout)["arrays"]["features"]["recompute_max_error"] == 0.0
+
+
+def test_a_quantiser_that_is_not_the_one_a_shard_was_encoded_with_is_refused(stores, tmp_path):
+    import shutil
+
+    copy = Path(shutil.copytree(stores["int8"], tmp_path / "s.zarr"))
+    path = copy / TOP / "features" / "_quantiser.json"
+    data = json.loads(path.read_text())
+    data["mean"][0] += 1.0
+    path.write_text(json.dumps(data))
+    with pytest.raises(StoreError, match="_quantiser.json: its mean and seed do not match its digest"):
+        open_store(copy).targets(TOP, [0])
+    other = Int8Quantiser(np.asarray(data["mean"], dtype=np.float32), ROTATION_SEED)
+    path.write_text(other.to_json())
+    with pytest.raises(StoreError, match=f"shard 0 of {TOP} was encoded with quantiser sha256:.*not the camera's"):
+        open_store(copy).targets(TOP, [0])
+
+
+def test_mixed_dtypes_are_refused(stores, sample_dataset, tmp_path):
+    args = ["extract", "--root", str(sample_dataset), "--teacher", "vggt-tiny", "--random-init", "--seed", "1",
+            "--grid", "4x4", "--frames-per-shard", "4"]  # fmt: skip
+    result = CliRunner().invoke(main, [*args, "--target-dtype", "int8", "--out", str(stores["float16"])])
+    assert result.exit_code == 2 and "layout.dtype" in result.output and "float16" in result.output, result.output
+    result = CliRunner().invoke(main, ["extract", "--root", str(sample_dataset), "--teacher", "univla-lam-tiny",
+                                       "--random-init", "--target-dtype", "int8", "--out", str(tmp_path / "l.zarr")])
+    assert result.exit_code == 2 and "--target-dtype int8: the latent_actions array is stored as uint8 only" in (
+        result.output)  # fmt: skip
+    assert not (tmp_path / "l.zarr").exists()
+    with pytest.raises(StoreError, match="out must be a C-contiguous float16 array"):
+        open_store(stores["int8"]).targets(TOP, [0, 1], out=np.empty((2, 16, 130), dtype=np.int8))
+
+
+def _shard_bytes(store: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(store)): p.read_bytes() for p in sorted(store.glob("*/features/c/**/*")) if p.is_file()}
+
+
+def test_conversion_equals_extraction_and_is_resumable_byte_stable_and_locked(stores, monkeypatch, tmp_path):
+    from featcache.store import StoreWriter
+
+    converted = tmp_path / "converted.zarr"
+    summary = convert_store(stores["float16"], converted, "int8")
+    assert summary.published and summary.shards_converted == 2 * 5
+    assert _shard_bytes(converted) == _shard_bytes(stores["int8"])  # the same bytes as an int8 extraction
+    # Cut short after three shards: nothing published; the rerun converts only the rest, to the same bytes.
+    written = []
+    original = StoreWriter.write_shard
+
+    def fail_after_three(self, *args, **kwargs):
+        if len(written) == 3:
+            raise KeyboardInterrupt
+        written.append(args[:2])
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(StoreWriter, "write_shard", fail_after_three)
+    cut = tmp_path / "cut.zarr"
+    with pytest.raises(KeyboardInterrupt):
+        convert_store(stores["float16"], cut, "int8")
+    assert open_store(cut).published is None
+    monkeypatch.setattr(StoreWriter, "write_shard", original)
+    resumed = convert_store(stores["float16"], cut, "int8")
+    assert (resumed.shards_skipped, resumed.shards_converted) == (3, 7)
+    assert _shard_bytes(cut) == _shard_bytes(converted)
+    assert np.array_equal(open_store(cut).targets(TOP, range(19)), open_store(converted).targets(TOP, range(19)))
+    with lock_held_elsewhere(tmp_path / "locked.zarr"), pytest.raises(LockHeldError):
+        convert_store(stores["float16"], tmp_path / "locked.zarr", "int8")
+    with pytest.raises(BadInputError, match="its features array is int8 already"):
+        convert_store(stores["int8"], tmp_path / "again.zarr", "int8")
+    # Back to float16: within the int8 error of the original.
+    back = convert_store(converted, tmp_path / "back.zarr", "float16")
+    assert back.published and open_store(tmp_path / "back.zarr").layout.dtype == "float16"
+
+
+def test_convert_carries_the_other_arrays_and_refuses_what_is_not_finished(stores, lam_config_file, sample_dataset,
+                                                                           tmp_path):  # fmt: skip
+    import shutil
+
+    from featcache.teachers.registry import resolve_teacher
+
+    store = Path(shutil.copytree(stores["float16"], tmp_path / "both.zarr"))
+    lam = resolve_teacher("univla-lam", config=str(lam_config_file), random_init=True, lam_window=3)
+    extract(SourceSpec(root=str(sample_dataset)), lam, ExtractOptions(out=str(store), frames_per_shard=4, progress=False))
+    result = CliRunner().invoke(main, ["convert", str(store), "--target-dtype", "int8", "--out", str(tmp_path / "n.zarr")])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["carried_arrays"] == ["latent_actions"]
+    codes = open_store(tmp_path / "n.zarr", array="latent_actions")
+    assert np.array_equal(codes.targets(TOP, range(19)), open_store(store, array="latent_actions").targets(TOP, range(19)))
+    with pytest.raises(BadInputError, match="holds a store that is not a conversion of .* cut short"):
+        convert_store(store, stores["int8"], "int8")  # an int8 extraction is not resumed as a conversion
+    unfinished = tmp_path / "unfinished.zarr"
+    extract(SourceSpec(root=str(sample_dataset)), lam, ExtractOptions(out=str(unfinished), frames_per_shard=4,
+                                                                      progress=False, publish=False))  # fmt: skip
+    with pytest.raises(BadInputError, match="is not complete .* finish it"):
+        convert_store(unfinished, tmp_path / "u8.zarr", "uint8", array="latent_actions")
