@@ -174,22 +174,33 @@ def bench_teacher_spec(grid: tuple[int, int] = (16, 16)):
     return resolve_teacher(config=teacher_config_file("vggt-bench", BENCH_TEACHER), random_init=True, grid=grid)
 
 
+def _block_flops(d: float, ratio: float, n: int) -> float:
+    """Forward FLOPs of one pre-norm transformer block over ``n`` tokens of width ``d``."""
+    linear = 2 * n * (4 * d * d + 2 * d * d * ratio)  # qkv + proj + 2 MLP matmuls
+    attention = 2 * 2 * n * n * d  # q k^T and attention x v
+    return linear + attention
+
+
 def vggt_flops_per_frame(config, tokens: int | None = None) -> float:
     """Forward FLOPs of the aggregator for one frame (window 1): 2 x multiply-adds of every block's matmuls and
     attention (patch embedding ViT + frame blocks + global blocks); the patch convolution is included, norms and
     RoPE are not. For 518x518: 37x37 patches + 5 special tokens (the ViT has 1 + 4 + 1369)."""
     patches = (config.img_size // config.patch_size) ** 2
     n = tokens or patches + config.patch_start_idx
-
-    def block(d: float, ratio: float, n: int) -> float:
-        linear = 2 * n * (4 * d * d + 2 * d * d * ratio)  # qkv + proj + 2 MLP matmuls
-        attention = 2 * 2 * n * n * d  # q k^T and attention x v
-        return linear + attention
-
     pe = config.patch_embed
     conv = 2 * patches * 3 * config.patch_size**2 * pe.embed_dim
-    vit = pe.depth * block(pe.embed_dim, pe.mlp_ratio, patches + 1 + config.num_register_tokens)
-    return conv + vit + 2 * config.depth * block(config.embed_dim, config.mlp_ratio, n)
+    vit = pe.depth * _block_flops(pe.embed_dim, pe.mlp_ratio, patches + 1 + config.num_register_tokens)
+    return conv + vit + 2 * config.depth * _block_flops(config.embed_dim, config.mlp_ratio, n)
+
+
+def pi3_flops_per_frame(config, frame_hw: tuple[int, int] = (504, 504)) -> float:
+    """The same count for Pi3's trunk on one ``frame_hw`` frame (256x256 frames become 504x504): the encoder ViT,
+    then every decoder block over the patches and the 5 register tokens."""
+    enc, dec = config.encoder, config.decoder
+    patches = (frame_hw[0] // enc.patch_size) * (frame_hw[1] // enc.patch_size)
+    conv = 2 * patches * 3 * enc.patch_size**2 * enc.embed_dim
+    vit = enc.depth * _block_flops(enc.embed_dim, enc.mlp_ratio, patches + 1 + enc.num_register_tokens)
+    return conv + vit + dec.depth * _block_flops(dec.embed_dim, dec.mlp_ratio, patches + dec.num_register_tokens)
 
 
 def training_step(model, optimizer, keys: Sequence[str]) -> Callable[[dict, object], None]:

@@ -1,6 +1,7 @@
 """Stage 6 (needs a CUDA GPU): the VGGT-1B teacher over batches of 518x518 frames, per precision and batch size.
 
     python bench/gpu_aggregator.py --batch 8,16,32,64 --steps 5
+    python bench/gpu_aggregator.py --teacher pi3 --batch 8,16,32   # Pi3's trunk on 504x504 frames, the same way
 
 Builds ``VGGTTeacher`` on ``Aggregator(PRESETS["vggt-1b"])`` with random weights (the speed does not depend on the
 values; nothing is downloaded) and times ``teacher.encode`` (the forward pass up to the target layer, pooling on the
@@ -63,26 +64,53 @@ def matmul_tflops(device: torch.device, size: int, iters: int) -> float:
     return 2 * size**3 * iters / (time.perf_counter() - began) / 1e12
 
 
+def _is_pi3(preset: str) -> bool:
+    return preset.startswith("pi3")
+
+
+def frame_hw(preset: str) -> tuple[int, int]:
+    """The teacher's input for 256x256 frames: VGGT's 518 crop, Pi3's 504x504."""
+    return (504, 504) if _is_pi3(preset) else FRAME_HW
+
+
+def teacher_config(preset: str):
+    from featcache.teachers.pi3.config import PRESETS as PI3_PRESETS
+    from featcache.teachers.vggt import PRESETS
+
+    return PI3_PRESETS[preset] if _is_pi3(preset) else PRESETS[preset]
+
+
+def flops_per_frame(preset: str) -> float:
+    from _common import pi3_flops_per_frame, vggt_flops_per_frame
+
+    config = teacher_config(preset)
+    return pi3_flops_per_frame(config, frame_hw(preset)) if _is_pi3(preset) else vggt_flops_per_frame(config)
+
+
 def random_teacher(preset: str, device: torch.device, precision: str, compile: bool = False):
     """A random-weight teacher built straight on the device (no 909 M-parameter init on the host)."""
-    from featcache.teachers.vggt import PRESETS, Aggregator, TargetSpec, VGGTTeacher
+    from featcache.teachers.pi3.model import Pi3Trunk
+    from featcache.teachers.pi3.teacher import Pi3Teacher
+    from featcache.teachers.vggt import Aggregator, TargetSpec, VGGTTeacher
 
     torch.manual_seed(0)
+    trunk_kind, teacher_kind = (Pi3Trunk, Pi3Teacher) if _is_pi3(preset) else (Aggregator, VGGTTeacher)
     with torch.device(device):
-        aggregator = Aggregator(PRESETS[preset]).requires_grad_(False)
-    return VGGTTeacher(aggregator, TargetSpec(), device=device, precision=precision, compile=compile)
+        trunk = trunk_kind(teacher_config(preset)).requires_grad_(False)
+    return teacher_kind(trunk, TargetSpec(), device=device, precision=precision, compile=compile)
 
 
-def pinned_batch(batch: int, device: torch.device) -> torch.Tensor:
+def pinned_batch(batch: int, device: torch.device, hw: tuple[int, int] = FRAME_HW) -> torch.Tensor:
     """What ``VGGTTeacher.prepare`` hands over: uint8 ``[B, 1, 3, H, W]``, pinned when the teacher is on CUDA."""
-    images = torch.randint(0, 256, (batch, 1, 3, *FRAME_HW), dtype=torch.uint8)
+    images = torch.randint(0, 256, (batch, 1, 3, *hw), dtype=torch.uint8)
     return images.pin_memory() if device.type == "cuda" else images
 
 
-def time_encode(teacher, batch: int, steps: int, warmup: int) -> tuple[float, float | None]:
+def time_encode(teacher, batch: int, steps: int, warmup: int, hw: tuple[int, int] = FRAME_HW
+                ) -> tuple[float, float | None]:  # fmt: skip
     """(frames/s, peak activation GiB on CUDA) of ``teacher.encode`` over ``steps`` batches after ``warmup``."""
     device = teacher.device
-    images = pinned_batch(batch, device)
+    images = pinned_batch(batch, device, hw)
     cuda = device.type == "cuda"
     if cuda:
         torch.cuda.empty_cache()
@@ -107,11 +135,13 @@ def sweep(preset: str, device: torch.device, precisions: list[str], batches: lis
     rates = []
     for precision in precisions:
         teacher = random_teacher(preset, device, precision, compile)
-        per_frame = activation_bytes_per_frame(teacher.aggregator.config, FRAME_HW, teacher.precision)
+        # The memory plan is VGGT's (featcache.teachers.vggt.memory); Pi3's is not estimated.
+        per_frame = float("nan") if _is_pi3(preset) else activation_bytes_per_frame(teacher.aggregator.config,
+                                                                                    FRAME_HW, teacher.precision)
         for batch in batches:
             estimate = batch * per_frame / 2**30
             try:
-                fps, peak = time_encode(teacher, batch, steps, warmup)
+                fps, peak = time_encode(teacher, batch, steps, warmup, frame_hw(preset))
             except torch.OutOfMemoryError:
                 rates.append(Rate(precision, batch, None, None, estimate))
                 break  # larger batches will not fit either
@@ -122,10 +152,9 @@ def sweep(preset: str, device: torch.device, precisions: list[str], batches: lis
     return rates
 
 
-def print_rates(rates: list[Rate], config, device: torch.device, matmul_rate: float, compile: bool) -> None:
-    from _common import table, vggt_flops_per_frame
+def print_rates(rates: list[Rate], flops: float, device: torch.device, matmul_rate: float, compile: bool) -> None:
+    from _common import table
 
-    flops = vggt_flops_per_frame(config)
     nominal = nominal_tflops(card_name(device))
     rows = []
     for r in rates:
@@ -156,19 +185,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--compile", action="store_true", help="torch.compile the teacher's blocks (slow start)")
     parser.add_argument("--dry-run", action="store_true", help="on the CPU with the tiny teacher: checks the script")
+    parser.add_argument("--teacher", choices=("vggt-1b", "pi3"), default="vggt-1b",
+                        help="the released-size teacher timed (its tiny preset with --dry-run)")
 
 
 def aggregator_stage(args: argparse.Namespace, device: torch.device) -> None:
-    from featcache.teachers.vggt import PRESETS
-
-    preset = "vggt-tiny" if args.dry_run else "vggt-1b"
+    preset = {"vggt-1b": "vggt-tiny", "pi3": "pi3-tiny"}[args.teacher] if args.dry_run else args.teacher
     batches = [2] if args.dry_run else [int(b) for b in parse_list(args.batch)]
     steps, warmup = (1, 0) if args.dry_run else (args.steps, args.warmup)
     matmul_rate = matmul_tflops(device, *((256, 2) if args.dry_run else (8192, 50)))
     rates = sweep(preset, device, parse_list(args.precision), batches, steps, warmup, args.compile)
-    print(f"## Teacher only: {preset}, random weights, [B, 1, 3, 518, 518] uint8 batches, "
+    height, width = frame_hw(preset)
+    print(f"## Teacher only: {preset}, random weights, [B, 1, 3, {height}, {width}] uint8 batches, "
           f"{warmup} warm-up + {steps} timed batches\n")
-    print_rates(rates, PRESETS[preset], device, matmul_rate, args.compile)
+    print_rates(rates, flops_per_frame(preset), device, matmul_rate, args.compile)
 
 
 def cuda_or_exit(args: argparse.Namespace, script: str) -> torch.device | int:

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from featcache.arrays import FEATURES
+from featcache.arrays import FEATURES, PI3_FEATURES
 from featcache.crop import PREPROCESSING
 from featcache.errors import TeacherError
 from featcache.options import TeacherOptions
@@ -27,6 +27,8 @@ from featcache.teachers.lam.config import LAMConfig
 from featcache.teachers.lam.spec import CUSTOM as LAM_CUSTOM
 from featcache.teachers.lam.spec import DEFAULT_WINDOW as LAM_WINDOW
 from featcache.teachers.lam.spec import LAMSpec
+from featcache.teachers.pi3.config import PRESETS as PI3_PRESETS
+from featcache.teachers.pi3.config import Pi3Config
 from featcache.teachers.vggt.config import PRECISIONS, PRESETS, TargetSpec, VGGTConfig
 from featcache.teachers.vggt.fit import check_weights
 from featcache.teachers.vggt.frames import check_grid, frame_windows, patch_grid
@@ -34,9 +36,18 @@ from featcache.teachers.vggt.frames import check_grid, frame_windows, patch_grid
 if TYPE_CHECKING:  # resolving a teacher imports no torch: only building one does
     from featcache.teachers.vggt.teacher import VGGTTeacher
 
-__all__ = ["LAMSpec", "TeacherSpec", "build_teacher", "load_teacher", "resolve_teacher", "spec_from_provenance"]
+__all__ = [
+    "LAMSpec",
+    "Pi3Spec",
+    "TeacherSpec",
+    "build_teacher",
+    "load_teacher",
+    "resolve_teacher",
+    "spec_from_provenance",
+]
 
 CUSTOM = "vggt-custom"
+PI3_CUSTOM = "pi3-custom"
 
 
 @dataclass(frozen=True)
@@ -53,6 +64,7 @@ class TeacherSpec:
     compile: bool = False  # torch.compile each block: the same values, faster after the first batch
 
     array: ClassVar[str] = FEATURES
+    config_kind: ClassVar[type] = VGGTConfig
 
     @property
     def row_shape(self) -> tuple[int, int]:
@@ -102,7 +114,7 @@ class TeacherSpec:
         """The spec a store's ``teacher`` provenance was made with, to recompute its rows."""
         return cls(
             name=data["name"],
-            config=VGGTConfig.from_dict(data["config"]),
+            config=cls.config_kind.from_dict(data["config"]),
             target=TargetSpec(layer=data["layer"], grid=tuple(data["grid"]), window=data["window"]),
             weights=data["weights"],
             weights_sha256=data["weights_sha256"],
@@ -118,6 +130,45 @@ class TeacherSpec:
             "window": self.target.window,
             "precision": self.precision,
         }
+
+
+@dataclass(frozen=True)
+class Pi3Spec(TeacherSpec):
+    """Pi3's features (yyfz/Pi3): VGGT's target, from Pi3's trunk after Pi3's preprocessing, into their own array.
+    ``target.layer`` counts decoder block pairs (frame-wise, then global), as VGGT's layers are counted."""
+
+    config: Pi3Config
+
+    array: ClassVar[str] = PI3_FEATURES
+    config_kind: ClassVar[type] = Pi3Config
+
+    def check_frames(self, frame_shapes: dict[str, tuple[int, int]]) -> None:
+        from featcache.teachers.pi3.preprocess import target_size
+
+        patch = self.config.patch_size
+        for shape in frame_shapes.values():
+            height, width = target_size(*shape)
+            check_grid(self.target.grid, (height // patch, width // patch))
+
+    def build(self, device: str = "cpu"):
+        from featcache.teachers.pi3.teacher import Pi3Teacher
+        from featcache.teachers.pi3.weights import load_pi3, random_pi3
+
+        if self.random_init_seed is not None:
+            trunk = random_pi3(self.config, seed=self.random_init_seed)
+        else:
+            trunk = load_pi3(self.weights, self.config)
+            _check_loaded(self, trunk.weights_sha256)
+        return Pi3Teacher(trunk, self.target, device=device, precision=self.precision, compile=self.compile)
+
+    def provenance(self) -> dict[str, Any]:
+        from featcache.teachers.pi3.preprocess import PREPROCESSING as PI3_PREPROCESSING
+
+        return super().provenance() | {"preprocessing": PI3_PREPROCESSING}
+
+
+def _is_pi3(name: str) -> bool:
+    return name in PI3_PRESETS or name == PI3_CUSTOM
 
 
 _VGGT_ONLY = {"layer": "--layer", "grid": "--grid", "window": "--window", "compile": "--compile"}
@@ -155,24 +206,31 @@ def resolve_teacher(teacher: str | TeacherOptions | None = None, **fields: Any) 
 
 
 def _resolve(name, config_path, weights, random_init, seed, layer, grid, window) -> TeacherSpec:
+    kind, presets, custom, hub_id = (Pi3Spec, PI3_PRESETS, PI3_CUSTOM, "yyfz233/Pi3") if _is_pi3(name) else (
+        TeacherSpec, PRESETS, CUSTOM, "facebook/VGGT-1B")  # fmt: skip
     if config_path is not None:
-        config, name = VGGTConfig.from_json(config_path), CUSTOM
-    elif name in PRESETS:
-        config = PRESETS[name]
+        config, name = kind.config_kind.from_json(config_path), custom
+    elif name in presets:
+        config = presets[name]
     else:
-        known = ", ".join([*PRESETS, *LAM_PRESETS])
+        known = ", ".join([*PRESETS, *PI3_PRESETS, *LAM_PRESETS])
         raise TeacherError(f"unknown teacher {name!r}; known: {known} (or --teacher-config JSON)")
     target = TargetSpec(layer=layer, grid=tuple(grid), window=window)
     if not -config.depth <= layer < config.depth:
         raise TeacherError(f"--layer {layer} out of range for a teacher of depth {config.depth}")
-    if _random_weights(random_init, weights, "PATH (or a hub id such as facebook/VGGT-1B)"):
-        return TeacherSpec(name, config, target, random_init_seed=seed)
+    if _random_weights(random_init, weights, f"PATH (or a hub id such as {hub_id})"):
+        return kind(name, config, target, random_init_seed=seed)
     # The checkpoint is pinned by its file: a hub id's model.safetensors is downloaded here, once, into the hub cache.
     # Only its header is read (to refuse a checkpoint that does not fit) and its bytes hashed; the workers load that
     # same cached file, so they never ask the hub, and build_teacher checks they loaded what was hashed here.
     path = checkpoint_path(weights)
-    check_weights(path, config)
-    return TeacherSpec(name, config, target, weights=str(path), weights_sha256=pinned_sha256(path))
+    if kind is Pi3Spec:
+        from featcache.teachers.pi3.weights import check_pi3_weights
+
+        check_pi3_weights(path, config)
+    else:
+        check_weights(path, config)
+    return kind(name, config, target, weights=str(path), weights_sha256=pinned_sha256(path))
 
 
 def _random_weights(random_init: bool, weights: str | None, what: str) -> bool:
@@ -205,7 +263,7 @@ def spec_from_provenance(data: dict[str, Any]) -> TeacherSpec | LAMSpec:
     """The spec an array's ``teacher`` provenance was made with, to recompute its rows."""
     if data["name"] in LAM_PRESETS or data["name"] == LAM_CUSTOM:
         return LAMSpec.from_provenance(data)
-    return TeacherSpec.from_provenance(data)
+    return (Pi3Spec if _is_pi3(data["name"]) else TeacherSpec).from_provenance(data)
 
 
 def build_teacher(spec: TeacherSpec, device: str = "cpu") -> VGGTTeacher:
@@ -216,12 +274,14 @@ def build_teacher(spec: TeacherSpec, device: str = "cpu") -> VGGTTeacher:
         aggregator = random_aggregator(spec.config, seed=spec.random_init_seed)
     else:
         aggregator = load_aggregator(spec.weights, spec.config)
-        if spec.weights_sha256 and aggregator.weights_sha256 != spec.weights_sha256:
-            raise TeacherError(
-                f"teacher weights {spec.weights} changed since the run started "
-                f"(sha256 {aggregator.weights_sha256}, expected {spec.weights_sha256})"
-            )
+        _check_loaded(spec, aggregator.weights_sha256)
     return VGGTTeacher(aggregator, spec.target, device=device, precision=spec.precision, compile=spec.compile)
+
+
+def _check_loaded(spec: TeacherSpec, sha256: str | None) -> None:
+    if spec.weights_sha256 and sha256 != spec.weights_sha256:
+        raise TeacherError(f"teacher weights {spec.weights} changed since the run started (sha256 {sha256}, "
+                           f"expected {spec.weights_sha256})")  # fmt: skip
 
 
 @lru_cache(maxsize=2)

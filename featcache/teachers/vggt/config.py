@@ -90,11 +90,11 @@ class VGGTConfig:
             "patch_embed.norm.bias": (vit.embed_dim,),
         }
         for i in range(vit.depth):
-            shapes |= _block_shapes(f"patch_embed.blocks.{i}.", vit.embed_dim, vit.mlp_ratio, None)
+            shapes |= block_shapes(f"patch_embed.blocks.{i}.", vit.embed_dim, vit.mlp_ratio, None)
         for kind in ("frame_blocks", "global_blocks"):
             for i in range(self.depth):
                 head_dim = dim // self.num_heads if self.qk_norm else None
-                shapes |= _block_shapes(f"{kind}.{i}.", dim, self.mlp_ratio, head_dim)
+                shapes |= block_shapes(f"{kind}.{i}.", dim, self.mlp_ratio, head_dim)
         return {f"aggregator.{key}": shape for key, shape in shapes.items()}
 
     @classmethod
@@ -125,7 +125,7 @@ class VGGTConfig:
             raise TeacherError(f"teacher config {path}: {err}") from None
 
 
-def _block_shapes(prefix: str, dim: int, mlp_ratio: float, qk_norm_dim: int | None) -> dict[str, tuple[int, ...]]:
+def block_shapes(prefix: str, dim: int, mlp_ratio: float, qk_norm_dim: int | None) -> dict[str, tuple[int, ...]]:
     """A pre-norm transformer block with layer scale (``featcache.teachers.dinov2.Block``)."""
     hidden = int(dim * mlp_ratio)
     shapes = {

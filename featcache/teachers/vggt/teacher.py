@@ -44,7 +44,10 @@ def pool_patch_tokens(tokens: torch.Tensor, rows: int, cols: int, grid: tuple[in
 class VGGTTeacher:
     """Computes teacher targets ``[N, Np, 2*embed_dim]`` for batches of frame windows.
 
-    ``aggregator`` is moved to ``device`` (and, with ``precision="bf16"``, cast to bfloat16) in place.
+    ``aggregator``: the trunk whose layer outputs are the targets (``layer_output``, ``patch_start_idx``,
+    ``config.patch_size``, ``config.depth``, ``config.feature_dim``): VGGT's aggregator here, Pi3's trunk in
+    ``Pi3Teacher``, which changes only the preprocessing. It is moved to ``device`` (and, with
+    ``precision="bf16"``, cast to bfloat16) in place.
     ``precision``: see ``Precision``; by default ``default_precision(device)``. ``compile``: compile the aggregator's
     transformer blocks with ``torch.compile`` (the first batches of each shape then take a while; CUDA only pays
     that back).
@@ -81,9 +84,8 @@ class VGGTTeacher:
     def feature_dim(self) -> int:
         return self.aggregator.config.feature_dim
 
-    @property
-    def preprocessing(self) -> str:
-        return PREPROCESSING
+    preprocessing: str = PREPROCESSING
+    resize_frames = staticmethod(resize_frames)  # [N, H, W, 3] uint8 → [N, 3, H', W'] uint8, the teacher's input
 
     def _autocast(self) -> AbstractContextManager:
         if self.precision == "bf16-autocast":
@@ -113,7 +115,7 @@ class VGGTTeacher:
         if windows.ndim != 5 or windows.shape[1] != self.spec.window:
             raise TeacherError(f"expected windows [N, {self.spec.window}, H, W, 3], got {list(windows.shape)}")
         n, window = windows.shape[:2]
-        images = resize_frames(windows.reshape(n * window, *windows.shape[2:]))
+        images = self.resize_frames(windows.reshape(n * window, *windows.shape[2:]))
         images = images.reshape(n, window, *images.shape[1:])
         return images.pin_memory() if self.device.type == "cuda" else images
 
