@@ -46,6 +46,7 @@ bench: $(STAMP)
 	$(PY) bench/posttrain_step.py
 	$(PY) bench/augment_alignment.py
 	$(PY) bench/lam_speed.py
+	$(PY) bench/pi3_speed.py
 	$(PY) bench/start_time.py
 	$(PY) bench/gpu_aggregator.py --optional
 

@@ -1,4 +1,5 @@
-"""VGGT crop-mode geometry: which part of a frame the teacher sees. Pure arithmetic, no torch.
+"""Which part of a frame a teacher sees: VGGT's crop mode, or Pi3's resize of the whole frame. Pure arithmetic, no
+torch.
 
 Shared by the teacher's preprocessing and by the training side, which must show the student the same region
 (and must not import the teacher).
@@ -6,11 +7,14 @@ Shared by the teacher's preprocessing and by the training side, which must show 
 
 from __future__ import annotations
 
-__all__ = ["PREPROCESSING", "TARGET_WIDTH", "PATCH", "resized_height", "crop_size", "seen_rows"]
+__all__ = ["PI3_PREPROCESSING", "PREPROCESSING", "TARGET_WIDTH", "PATCH", "resized_height", "crop_size", "seen_rows",
+           "seen_rows_of"]
 
 TARGET_WIDTH = 518
 PATCH = 14
 PREPROCESSING = "vggt-crop-518: width to 518, height to round(H*518/W/14)*14 (Pillow bicubic), centre crop to 518"
+# Pi3 resizes the whole frame (featcache.teachers.pi3.preprocess): every row and column is seen.
+PI3_PREPROCESSING = "pi3-lanczos-255000px/to-tensor"
 
 
 def resized_height(height: int, width: int) -> int:
@@ -30,3 +34,12 @@ def seen_rows(height: int, width: int) -> tuple[int, int]:
         return 0, height
     kept = round(height * TARGET_WIDTH / resized)
     return (height - kept) // 2, kept
+
+
+def seen_rows_of(preprocessing: str, height: int, width: int) -> tuple[int, int] | None:
+    """``seen_rows`` for the teacher preprocessing a store names; ``None`` for one this featcache does not know."""
+    if preprocessing == PREPROCESSING:
+        return seen_rows(height, width)
+    if preprocessing == PI3_PREPROCESSING:
+        return 0, height
+    return None

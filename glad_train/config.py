@@ -34,6 +34,8 @@ Strategy = Literal["ddp", "fsdp", "hsdp"]
 ReportTo = Literal["jsonl", "tensorboard"]
 ImageAug = Literal["none", "univla"]
 Gripper = Literal["auto", "raw", "open-is-one"]
+TargetArray = Literal["features", "pi3_features"]  # the store's geometry-feature arrays (featcache.arrays)
+Fusion = Literal["late", "early"]
 
 # --image-aug's default by --preset: UniVLA trains the 7B with its augmentation; the toy student trains without.
 IMAGE_AUG_DEFAULT: dict[str, str] = {"tiny": "none", "univla-7b": "univla"}
@@ -101,6 +103,12 @@ class RunConfig:
                                     "--tokenizer", metavar="PATH")
     freeze_vision: bool = _option(False, "Keep the vision towers fixed.", "--freeze-vision")
     # the GLaD objective
+    target_array: TargetArray = _option("features", "The store array of geometry targets: features (VGGT's) or "
+                                        "pi3_features (featcache extract --teacher pi3).", "--target-array")
+    fusion: Fusion = _option("late", "late: align the LLM's hidden states at the image tokens (GLaD); early: align "
+                             "the fused DINOv2+SigLIP patch features (the projector's input) and add the aligned "
+                             "features back to them, by a learned weight, before the projector (docs/training.md).",
+                             "--fusion")
     distill_weight: float = _option(1.0, "λ in CE + λ·distill.", "--distill-weight")
     distill_loss: DistillLoss = _option("mse", "Distance between the aligned states and the teacher's features.",
                                         "--distill-loss")
@@ -304,6 +312,9 @@ class PosttrainConfig(RunConfig):
             raise ConfigError("--actions bins: post-training predicts latent actions and decodes them to a chunk")
         if self.align_layer is not None:
             raise ConfigError("--align-layer: post-training aligns the last layer, the states its decoder reads")
+        if self.fusion != "late":
+            raise ConfigError("--fusion early changes the student's forward (the fusion before the projector), "
+                              "which UniVLA's evaluation does not run: post-training fuses late")
         if self.freeze_vision:
             raise ConfigError("--freeze-vision: post-training trains LoRA on the towers as UniVLA does; the base "
                               "weights are frozen already")  # fmt: skip

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from featcache.arrays import FEATURES
 from featcache.images import to_rgb
 from featcache.sources import SourceSpec, open_source
 from featcache.store import FeatureStore, open_store
@@ -40,6 +41,7 @@ class PairedSpec:
     camera: str
     view: StudentView
     verify_checksums: bool = True
+    array: str = FEATURES  # the store array of the targets
 
 
 def _local_repo_id(root: str) -> str:
@@ -154,7 +156,7 @@ class GladDataset(Dataset):
     @property
     def store(self) -> FeatureStore:
         if self._store is None:
-            self._store = open_store(self.spec.cache, verify_checksums=self.spec.verify_checksums)
+            self._store = open_store(self.spec.cache, verify_checksums=self.spec.verify_checksums, array=self.spec.array)
         return self._store
 
     def _prompt_ids(self, task: str, history: tuple[int, ...] = ()) -> list[int]:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from featcache.arrays import LATENT_ACTIONS
+from featcache.arrays import FEATURES, LATENT_ACTIONS
 from featcache.errors import MissingArrayError, MissingRowsError
 from featcache.sources import DatasetInfo, SourceSpec, open_source
 from featcache.sources.content import content_check
@@ -40,6 +40,7 @@ class PairedData:
     feature_dim: int
     frame_shape: tuple[int, int]  # (H, W) of the camera's frames
     quarantined: frozenset[int] = frozenset()  # episodes without targets for this camera (left out of training)
+    array: str = FEATURES  # the store array of the targets
 
     def usable(self, episodes: list[int]) -> list[int]:
         return [e for e in episodes if e not in self.quarantined]
@@ -54,13 +55,14 @@ class PairedData:
 
 
 def open_paired(cache: str, root: str | None = None, camera: str | None = None,
-                verify_checksums: bool = True) -> PairedData:
-    """Open the store at ``cache`` and its dataset (``root``, default: the one named in its provenance).
+                verify_checksums: bool = True, array: str = FEATURES) -> PairedData:
+    """Open the store at ``cache`` (its ``array`` of targets) and its dataset (``root``, default: the one named in
+    its provenance).
 
     Raises ``DataMismatchError`` naming what differs when the store was made from another dataset or lacks the
     camera, and ``MissingRowsError`` when the store is not complete for that camera.
     """
-    store = open_store(cache, verify_checksums=verify_checksums)
+    store = open_store(cache, verify_checksums=verify_checksums, array=array)
     recorded = store.provenance.dataset
     published = store.published
     if published is None:
@@ -133,6 +135,7 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
         grid=(grid[0], grid[1]),
         feature_dim=store.layout.feature_dim,
         frame_shape=source.frame_shape(camera),
+        array=array,
         quarantined=frozenset(q.episode for q in store.quarantine if q.camera == camera),
     )
 

@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from featcache.arrays import FEATURES
 from featcache.quantise import SCALE_BYTES, dequantise_torch
 from featcache.store import FeatureStore, open_store
 
@@ -19,9 +20,10 @@ __all__ = ["TargetReader"]
 
 
 class TargetReader:
-    def __init__(self, cache: str, camera: str, verify_checksums: bool = True, pin_memory: bool = False) -> None:
+    def __init__(self, cache: str, camera: str, verify_checksums: bool = True, pin_memory: bool = False,
+                 array: str = FEATURES) -> None:  # fmt: skip
         self.camera, self.pin_memory = camera, pin_memory
-        self.store: FeatureStore = open_store(cache, verify_checksums=verify_checksums)
+        self.store: FeatureStore = open_store(cache, verify_checksums=verify_checksums, array=array)
 
         self.encoded = self.store.layout.encoding.quantised
 

@@ -1,7 +1,8 @@
 """The student's view of a frame: the region the teacher saw, resized to UniVLA's 224x224.
 
 The teacher's pooled grid cell (i, j) covers the same part of the image as the student's patch (i, j) only when both
-see the same region: VGGT's crop mode centre-crops frames taller than they are wide, so the student crops them too.
+see the same region: VGGT's crop mode centre-crops frames taller than they are wide, so the student crops them too;
+Pi3 sees the whole frame.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from featcache.crop import PREPROCESSING, seen_rows
+from featcache.crop import PI3_PREPROCESSING, PREPROCESSING, seen_rows_of
 from glad_train.errors import DataMismatchError
 from glad_train.model.univla import resize_frame
 
@@ -28,13 +29,13 @@ class Crop:
 
 def teacher_crop(height: int, width: int, preprocessing: str) -> Crop:
     """The region of a ``height x width`` frame that the teacher's features describe."""
-    if preprocessing != PREPROCESSING:
+    seen = seen_rows_of(preprocessing, height, width)
+    if seen is None:
         raise DataMismatchError(
-            f"the store's teacher preprocessing is {preprocessing!r}; glad_train knows only {PREPROCESSING!r}, so "
-            "it cannot tell which part of the frame the targets describe"
+            f"the store's teacher preprocessing is {preprocessing!r}; glad_train knows only {PREPROCESSING!r} and "
+            f"{PI3_PREPROCESSING!r}, so it cannot tell which part of the frame the targets describe"
         )
-    top, rows = seen_rows(height, width)
-    return Crop(top, 0, rows, width)
+    return Crop(seen[0], 0, seen[1], width)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from torch import nn
 from glad_train.errors import ConfigError
 from glad_train.model.univla import IGNORE_INDEX, UniVLA, pixel_values
 
-__all__ = ["AlignmentHead", "GladModel", "GladOutput", "ObjectiveTerms", "distill_loss", "term"]
+__all__ = ["AlignmentHead", "EarlyFusion", "GladModel", "GladOutput", "ObjectiveTerms", "distill_loss", "term"]
 
 
 class AlignmentHead(nn.Module):
@@ -70,32 +70,64 @@ class GladOutput(ObjectiveTerms):
     action_accuracy: torch.Tensor = term(loss=False)  # of the labelled tokens (the action tokens and </s>), greedy
 
 
+class EarlyFusion(nn.Module):
+    """The paper's "weighted fusion" ablation, as defined here (the paper gives no more): the alignment head reads
+    the towers' fused patch features ``v`` (the projector's input), its output ``a = MLP(v)`` is what is distilled
+    toward the teacher, and the projector reads ``v + w · P(a)``: ``P`` a linear map back to the towers' width and
+    ``w`` a learned scalar, 0 at the start, so training starts from the unchanged student."""
+
+    def __init__(self, vision_dim: int, teacher_dim: int) -> None:
+        super().__init__()
+        self.align = AlignmentHead(vision_dim, vision_dim, teacher_dim)
+        self.back = nn.Linear(teacher_dim, vision_dim)
+        self.weight = nn.Parameter(torch.zeros(()))
+
+    def forward(self, patches: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the projector's input, the aligned features)."""
+        aligned = self.align(patches)
+        return patches + self.weight * self.back(aligned).to(patches.dtype), aligned
+
+
 class GladModel(nn.Module):
     """The UniVLA student and the alignment head as one module: what DDP wraps, or FSDP shards (the root unit).
 
     ``align_layer``: ``k`` of ``hidden_states[k]``, in 1..(LLaMA blocks); ``None``: the last, after the final norm.
+    ``fusion``: ``late`` (GLaD: the head reads the LLM's states at the image tokens) or ``early`` (``EarlyFusion``:
+    the head reads the projector's input, and feeds back into it).
     """
 
     def __init__(self, student: UniVLA, teacher_dim: int, align_layer: int | None = None,
-                 distill_weight: float = 1.0, distill_kind: str = "mse") -> None:
+                 distill_weight: float = 1.0, distill_kind: str = "mse", fusion: str = "late") -> None:
         super().__init__()
         blocks = student.language_model.config.num_hidden_layers
         self.align_layer = blocks if align_layer is None else align_layer
         if not 1 <= self.align_layer <= blocks:
             raise ConfigError(f"--align-layer must be in 1..{blocks} (the student's LLaMA blocks), got {align_layer}")
+        if fusion == "early" and align_layer is not None:
+            raise ConfigError("--align-layer picks an LLM layer to align: early fusion aligns before the LLM")
         self.student = student
         width = student.language_model.config.hidden_size
-        self.align = AlignmentHead(width, width, teacher_dim)
+        if fusion == "late":
+            self.align = AlignmentHead(width, width, teacher_dim)
+        elif fusion == "early":
+            self.fusion = EarlyFusion(student.vision_backbone.embed_dim, teacher_dim)
+        else:
+            raise ConfigError(f"--fusion must be late or early, got {fusion!r}")
+        self.fusion_kind = fusion
         self.distill_weight = distill_weight
         self.distill_kind = distill_kind
 
     def forward(self, pixels: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor,
                 labels: torch.Tensor, targets: torch.Tensor) -> GladOutput:
         """``pixels``: uint8 ``[B, 3, 224, 224]``; the rest as ``Collate`` makes them; ``targets`` ``[B, Np, D]``."""
-        out = self.student(input_ids=input_ids, attention_mask=attention_mask, pixel_values=pixel_values(pixels),
-                           labels=labels, output_hidden_states=True)
-        states = out.hidden_states[self.align_layer][:, self.student.image_positions]
-        distill = distill_loss(self.align(states), targets, self.distill_kind)
+        if self.fusion_kind == "early":
+            patches, aligned = self.fusion(self.student.patch_features(pixel_values(pixels)))
+            out = self.student(input_ids=input_ids, attention_mask=attention_mask, patches=patches, labels=labels)
+        else:
+            out = self.student(input_ids=input_ids, attention_mask=attention_mask, pixel_values=pixel_values(pixels),
+                               labels=labels, output_hidden_states=True)
+            aligned = self.align(out.hidden_states[self.align_layer][:, self.student.image_positions])
+        distill = distill_loss(aligned, targets, self.distill_kind)
         # The image tokens sit between BOS and input token 1, so input token p >= 1 is predicted at Np + p - 1.
         predicted = out.logits[:, self.student.num_patches : -1].argmax(-1)
         shifted = labels[:, 1:]

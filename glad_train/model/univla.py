@@ -187,16 +187,21 @@ class UniVLA(nn.Module):
         """Where the image tokens sit in the LLM's sequence (and in every ``hidden_states`` entry): 1..256."""
         return slice(IMAGE_START, IMAGE_START + self.num_patches)
 
-    def forward(self, input_ids: torch.Tensor, *, pixel_values: torch.Tensor,
+    def patch_features(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """The towers' fused patch features ``[B, 256, 1024 + 1152]``: the projector's input."""
+        vision_dtype = self.vision_backbone.featurizer.patch_embed.proj.weight.dtype
+        return self.vision_backbone(pixel_values.to(vision_dtype))
+
+    def forward(self, input_ids: torch.Tensor, *, pixel_values: torch.Tensor | None = None,
                 attention_mask: torch.Tensor | None = None, labels: torch.Tensor | None = None,
-                output_hidden_states: bool = False) -> UniVLAOutput:
+                output_hidden_states: bool = False, patches: torch.Tensor | None = None) -> UniVLAOutput:
         """UniVLA's multimodal forward: the projected patches go right after BOS; their labels are ``IGNORE_INDEX``.
 
         ``input_ids`` (``[B, T]``) start with BOS; ``pixel_values`` are what :func:`pixel_values` makes (cast here
-        to the towers' dtype). ``logits`` cover the whole ``1 + 256 + T - 1`` sequence.
+        to the towers' dtype), or ``patches`` the projector's input already (``patch_features``, changed: early
+        fusion). ``logits`` cover the whole ``1 + 256 + T - 1`` sequence.
         """
-        vision_dtype = self.vision_backbone.featurizer.patch_embed.proj.weight.dtype
-        features = self.projector(self.vision_backbone(pixel_values.to(vision_dtype)))
+        features = self.projector(self.patch_features(pixel_values) if patches is None else patches)
         tokens = self.language_model.get_input_embeddings()(input_ids)
         embeds = torch.cat([tokens[:, :IMAGE_START], features.to(tokens.dtype), tokens[:, IMAGE_START:]], dim=1)
         image_shape = features.shape[:2]

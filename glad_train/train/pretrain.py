@@ -60,7 +60,10 @@ class PretrainRecipe(Trainer):
 
     def setup_data(self, checkpoint: dict[str, Any] | None) -> None:
         cfg = self.config
-        self.paired = paired = open_paired(cfg.cache, cfg.root, cfg.camera, cfg.verify_checksums)
+        self.paired = paired = open_paired(cfg.cache, cfg.root, cfg.camera, cfg.verify_checksums, cfg.target_array)
+        teacher = paired.store.provenance.teacher
+        log.info("targets: the %s array of store %s (teacher %s, layer %s, grid %s)", cfg.target_array, cfg.cache,
+                 teacher.name, teacher.params.get("layer"), teacher.params.get("grid"))  # fmt: skip
         if paired.grid != PATCH_GRID:
             rows, cols = PATCH_GRID
             raise DataMismatchError(
@@ -76,7 +79,7 @@ class PretrainRecipe(Trainer):
             left_out = {q.episode for q in codes.quarantine if q.camera == paired.camera}
             self.paired = paired = replace(paired, quarantined=paired.quarantined | left_out)
         view = StudentView(teacher_crop(*paired.frame_shape, paired.preprocessing))
-        spec = PairedSpec(paired.root, paired.cache, paired.camera, view, cfg.verify_checksums)
+        spec = PairedSpec(paired.root, paired.cache, paired.camera, view, cfg.verify_checksums, cfg.target_array)
         train_eps, val_eps = map(paired.usable, split_episodes(len(paired.info.episodes), cfg.val_episodes))
         if paired.quarantined:
             log.warning("leaving out quarantined episodes %s (no targets or latent actions for %s)",
@@ -93,7 +96,7 @@ class PretrainRecipe(Trainer):
         extras = self.item_extras()
         self.train_data = GladDataset(spec, train_frames, self.tokenizer, self.actions, with_targets=False,
                                       augment=augment, **extras)
-        self.read_targets = TargetReader(paired.cache, paired.camera, cfg.verify_checksums, pin)
+        self.read_targets = TargetReader(paired.cache, paired.camera, cfg.verify_checksums, pin, cfg.target_array)
         self.loader = make_loader(self.train_data, self.sampler, collate, cfg.num_workers, pin)
         self.val_loader = None
         if len(val_frames):
@@ -169,7 +172,8 @@ class PretrainRecipe(Trainer):
         cfg = self.config
         if cfg.freeze_vision:
             student.vision_backbone.requires_grad_(False)
-        return GladModel(student, self.paired.feature_dim, cfg.align_layer, cfg.distill_weight, cfg.distill_loss)
+        return GladModel(student, self.paired.feature_dim, cfg.align_layer, cfg.distill_weight, cfg.distill_loss,
+                         cfg.fusion)
 
     batch_keys = ("pixels", "input_ids", "attention_mask", "labels", "targets")  # the objective's arguments
 

@@ -76,7 +76,9 @@ def test_cli_logs_json_lines_in_featcaches_format(train_store, tmp_path, restore
     ours = [json.loads(line) for line in result.stderr.splitlines() if '"logger": "glad_train"' in line]
     assert [(r["level"], r["message"].split()[0]) for r in ours] == [
         ("WARNING", "the"),  # the store's features are of a random-weight teacher
-        ("INFO", "actions:"), ("INFO", "step"), ("INFO", "step"), ("INFO", "step"), ("WARNING", "loss_curve.png")]
-    assert "made with random weights" in ours[0]["message"] and "bins" in ours[1]["message"]
-    assert ours[4]["message"].startswith("step 2: loss ")
+        ("INFO", "targets:"), ("INFO", "actions:"), ("INFO", "step"), ("INFO", "step"), ("INFO", "step"),
+        ("WARNING", "loss_curve.png")]
+    assert "made with random weights" in ours[0]["message"] and "teacher vggt-tiny" in ours[1]["message"]
+    assert "bins" in ours[2]["message"]
+    assert ours[5]["message"].startswith("step 2: loss ")
     assert "WARNING:glad_train" not in result.stderr

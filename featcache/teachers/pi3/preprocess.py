@@ -10,11 +10,12 @@ import numpy as np
 import torch
 from PIL import Image
 
+from featcache.crop import PI3_PREPROCESSING as PREPROCESSING  # recorded in a store's provenance
+
 __all__ = ["PIXEL_LIMIT", "PREPROCESSING", "preprocess_frame", "resize_frames", "target_size"]
 
 PIXEL_LIMIT = 255_000
 PATCH = 14
-PREPROCESSING = "pi3-lanczos-255000px/to-tensor"  # recorded in a store's provenance
 
 
 def target_size(height: int, width: int) -> tuple[int, int]:
