@@ -168,10 +168,10 @@ INT8 = register_encoding(
         fill_value=-128,  # featcache.quantise.UNWRITTEN_CODE: codes are clipped to ±127
         invalid="unwritten codes or a non-finite scale",
         invalid_rows=_int8_invalid,
-        # The recomputed row quantised by the store's quantiser against the stored bytes, bit for bit: the fraction
-        # of bytes that differ. A recomputation on another device may round a few codes the other way.
+        # Stored rows against each other (a conversion's check); verify compares the two quantisations decoded, with
+        # the kind's own difference and tolerance.
         difference=_fraction_differing,
-        recompute_tolerance=1e-3,
+        recompute_tolerance=0.0,
         stored_row_shape=lambda row_shape: (*row_shape[:-1], row_shape[-1] + 2),
         quantised=True,
     )

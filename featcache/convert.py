@@ -15,8 +15,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from featcache.arrays import FEATURES, array_kind
 from featcache.errors import BadInputError
 from featcache.store import (
@@ -65,6 +63,9 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, array: 
                             f"{source.layout.num_frames} frames): finish it (featcache extract) before converting")  # fmt: skip
     if source.layout.dtype == target_dtype:
         raise BadInputError(f"store {store}: its {array} array is {target_dtype} already")
+    if source.layout.encoding.quantised:  # its rows would carry the quantisation error under an extraction's name
+        raise BadInputError(f"store {store}: its {array} array is {source.layout.dtype}; convert re-encodes exact "
+                            "rows only (extract a float16 store to have them back)")  # fmt: skip
     if out.resolve() == store.resolve():
         raise BadInputError("--out must be a new store, not the store converted")
     layout = replace(source.layout, dtype=target_dtype)
@@ -74,8 +75,8 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, array: 
     software = provenance.software | {"converted_from": origin}
     wanted = replace(provenance, layout=layout, software=software, created_at=now(), published=None, quarantine=(),
                      store_id=None)  # fmt: skip
-    dataset = provenance.dataset
-    known = {dataset.num_episodes: dataset.fingerprint}
+    # Each array's dataset state, as the checks of the new store's other (carried) arrays ask for them.
+    known = {p.dataset.num_episodes: p.dataset.fingerprint for p in source.arrays.values()}
     first = layout.cameras[0]
     indices = (source.episode_index(first), source.frame_index(first))
     summary = ConvertSummary(str(store), str(out), array, target_dtype)
@@ -96,10 +97,7 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, array: 
                     summary.shards_skipped += 1
                     summary.bytes_after += done[shard].nbytes
                     continue
-                values = source.quantiser(camera).decode(rows) if source.layout.encoding.quantised else rows
-                invalid = source.layout.encoding.invalid_rows(rows).reshape(-1, *(1,) * (rows.ndim - 1))
-                values = np.where(invalid, np.nan, values)
-                written = writer.write_shard(camera, shard, writer.encode(camera, values), record.quarantined,
+                written = writer.write_shard(camera, shard, writer.encode(camera, rows), record.quarantined,
                                              record.sources)  # fmt: skip
                 summary.shards_converted += 1
                 summary.bytes_after += written.nbytes

@@ -29,12 +29,22 @@ __all__ = [
     "hadamard",
     "per_token_dequantise",
     "per_token_int8",
+    "rotation_signs",
 ]
 
 ROTATION_SEED = 0  # the signs of every store's rotation; recorded with each quantiser
 SCALE_BYTES = 2  # one float16 per token
 UNWRITTEN_CODE = -128  # the fill value: no code takes it (codes are clipped to ±127)
 _LEVELS = 127
+QUANTISER_FORMAT = "featcache-int8-hadamard-1"
+
+
+def rotation_signs(seed: int, dim: int) -> np.ndarray:
+    """``dim`` signs ±1 from ``seed``: SHA-256 in counter mode, the same on every machine and library version."""
+    stream = b"".join(hashlib.sha256(seed.to_bytes(8, "little", signed=True) + block.to_bytes(8, "little")).digest()
+                      for block in range(-(-dim // 256)))  # fmt: skip
+    bits = np.unpackbits(np.frombuffer(stream, dtype=np.uint8))[:dim]
+    return np.where(bits == 1, 1.0, -1.0).astype(np.float32)
 
 
 @lru_cache(maxsize=8)
@@ -88,6 +98,13 @@ class Int8Quantiser:
 
     mean: np.ndarray  # [D] float32
     seed: int
+    # ±1 per channel; None: drawn from ``seed`` (``rotation_signs``). Stored in the quantiser file and its digest,
+    # so decoding never depends on how a library draws random numbers.
+    signs: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.signs is None:
+            object.__setattr__(self, "signs", rotation_signs(self.seed, int(self.mean.shape[0])))
 
     @classmethod
     def fit(cls, rows: np.ndarray, seed: int) -> Int8Quantiser:
@@ -100,12 +117,9 @@ class Int8Quantiser:
         return int(self.mean.shape[0])
 
     @cached_property
-    def signs(self) -> np.ndarray:
-        return np.where(np.random.default_rng(self.seed).integers(0, 2, self.dim) == 1, 1.0, -1.0).astype(np.float32)
-
-    @cached_property
     def digest(self) -> str:
-        data = np.ascontiguousarray(self.mean, dtype="<f4").tobytes() + self.seed.to_bytes(8, "little", signed=True)
+        data = (np.ascontiguousarray(self.mean, dtype="<f4").tobytes() + self.seed.to_bytes(8, "little", signed=True)
+                + np.packbits(self.signs > 0).tobytes())
         return f"sha256:{hashlib.sha256(data).hexdigest()}"
 
     def rotate(self, rows: np.ndarray) -> np.ndarray:
@@ -142,12 +156,18 @@ class Int8Quantiser:
         return self.unrotate(per_token_dequantise(codes, scales)).astype(np.float16)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"seed": self.seed, "mean": self.mean.astype(np.float32).tolist(), "digest": self.digest}
+        return {"format": QUANTISER_FORMAT, "seed": self.seed, "mean": self.mean.astype(np.float32).tolist(),
+                "signs": np.packbits(self.signs > 0).tobytes().hex(), "digest": self.digest}  # fmt: skip
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str) -> Int8Quantiser:
+        if data.get("format") != QUANTISER_FORMAT:
+            raise ValueError(f"{where}: quantiser format {data.get('format')!r}, this featcache reads "
+                             f"{QUANTISER_FORMAT!r}")  # fmt: skip
         try:
-            quantiser = cls(np.asarray(data["mean"], dtype=np.float32), int(data["seed"]))
+            mean = np.asarray(data["mean"], dtype=np.float32)
+            bits = np.unpackbits(np.frombuffer(bytes.fromhex(data["signs"]), dtype=np.uint8))[: len(mean)]
+            quantiser = cls(mean, int(data["seed"]), np.where(bits == 1, 1.0, -1.0).astype(np.float32))
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{where}: not a quantiser ({err})") from None
         if quantiser.digest != data.get("digest"):

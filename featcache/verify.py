@@ -162,13 +162,15 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
         fresh = teacher_spec.compute(teacher, inputs, 1, np.array([frame]), camera)[0]
         # From the verified shard bytes: rows of a store not yet published are checked before readers may see them.
         _, rows = store.recorded_rows(camera, record.shard)
-        encoding = store.layout.encoding
-        if encoding.quantised:  # compared as stored: the recomputation quantised by the store's quantiser
-            fresh = store.quantiser(camera).encode(fresh[None])[0]
-        error = encoding.difference(fresh, rows[frame - record.start])
+        encoding, stored = store.layout.encoding, rows[frame - record.start]
+        if encoding.quantised:
+            # The recomputation quantised by the store's quantiser, both decoded: 0 where the bytes are equal, and
+            # otherwise the codes a recomputation on another device rounded the other way, measured as features.
+            quantiser = store.quantiser(camera)
+            fresh, stored = quantiser.decode(quantiser.encode(fresh[None]))[0], quantiser.decode(stored[None])[0]
+        error = store.layout.kind.difference(fresh, stored)
         worst = max(worst, error)
-        if error > encoding.recompute_tolerance:
-            measure = "bytes differing" if encoding.quantised else "relative error"
-            report.problems.append(f"camera {camera}: frame {frame} differs from a recomputation ({measure} {error:.3g})")
+        if error > store.layout.kind.recompute_tolerance:
+            report.problems.append(f"camera {camera}: frame {frame} differs from a recomputation (relative error {error:.3g})")
         report.recomputed += 1
     report.recompute_max_error = worst

@@ -184,7 +184,10 @@ def extract(
             log.warning("extract: the dataset of store %s changed: rebuilding its %s array too", options.out, name)
             other = spec_from_provenance(provenance.teacher.to_dict())
             layout = provenance.layout
-            other_options = replace(options, frames_per_shard=layout.frames_per_shard, compressor=layout.compressor)
+            # Rebuilt as it was stored: its sharding, codec and encoding, whatever this run asked of its own array.
+            dtype = layout.dtype if layout.dtype in layout.kind.encodings else ExtractOptions.target_dtype
+            other_options = replace(options, frames_per_shard=layout.frames_per_shard, compressor=layout.compressor,
+                                    target_dtype=dtype)
             prepared.append(_extract_array(executor, source, other, other_options, dataset, summary, began))
             summary.rebuilt_arrays.append(name)
         _finish(prepared, summary, options.publish and not summary.shards_failed)

@@ -282,9 +282,8 @@ class FeatureStore:
                 raise MissingRowsError(f"{where} has no completion record")
             if record.store_id != self.provenance.store_id:
                 raise StoreError(f"store {self.path} was replaced since it was opened; open it again")
-            if self.layout.encoding.quantised and record.quantiser != self.quantiser(camera).digest:
-                raise StoreError(f"{where} was encoded with quantiser {record.quantiser}, not the camera's "
-                                 f"({self.quantiser(camera).digest}): its rows cannot be decoded")  # fmt: skip
+            if self.layout.encoding.quantised:
+                self._check_quantiser(camera, record, where)
             if verify:
                 accepted = record.versions + (pending.versions[:1] if pending else ())
                 if found not in accepted:
@@ -296,6 +295,17 @@ class FeatureStore:
             shard_file.close()
             raise
         return shard_file, record
+
+    def _check_quantiser(self, camera: str, record: ShardRecord, where: str) -> None:
+        """A quantised shard's rows decode only with the quantiser they were encoded with; a record naming none
+        holds only rows of quarantined episodes (never served)."""
+        if record.quantiser is None:
+            episodes = set(self.episode_index(camera, record.start, record.stop).tolist())
+            if not episodes <= {int(q["episode"]) for q in record.quarantined}:
+                raise StoreError(f"{where} names no quantiser but holds rows of episodes it does not quarantine")
+        elif record.quantiser != self.quantiser(camera).digest:
+            raise StoreError(f"{where} was encoded with quantiser {record.quantiser}, not the camera's "
+                             f"({self.quantiser(camera).digest}): its rows cannot be decoded")  # fmt: skip
 
     def _checksum(self, camera: str, shard: int, shard_file: ShardFile) -> tuple[str, int]:
         """(sha256, size) of an open shard file, hashed once per process for each version of the file."""

@@ -192,36 +192,51 @@ class StoreWriter:
 
     def encode(self, camera: str, rows: np.ndarray) -> np.ndarray:
         """Rows ``[n, *row_shape]`` as the shard files store them: of a quantised encoding, encoded with the
-        camera's quantiser, which these rows fix where the camera has none yet (its first shard written)."""
+        camera's quantiser, which the first valid rows written fix where the camera has none yet. Non-finite rows
+        (quarantined episodes) become the fill value."""
         if not self.layout.encoding.quantised:
             return rows
-        valid = np.isfinite(rows.reshape(len(rows), -1)).all(axis=1)  # not a quarantined row (NaN): fill, below
-        path = self.path / self.layout.quantiser_path(camera)
-        if not path.exists():
-            finite = rows[valid]
-            if not len(finite):
-                raise StoreError(f"store {self.path}: camera {camera}: no valid rows to fix its quantiser with")
-            fitted = Int8Quantiser.fit(finite, ROTATION_SEED)
-            temp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}{TEMP_SUFFIX}")
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                with open(temp, "w") as f:
-                    f.write(fitted.to_json())
-                    f.flush()
-                    os.fsync(f.fileno())
-                try:
-                    os.link(temp, path)  # never replaces the one another task fixed first: every shard uses that
-                except FileExistsError:
-                    pass
-                fsync_path(path.parent)
-            except OSError as err:
-                raise storage_error(f"write the quantiser of {camera} in", self.path, err) from err
-            finally:
-                temp.unlink(missing_ok=True)
+        valid = np.isfinite(rows.reshape(len(rows), -1)).all(axis=1)
         encoded = np.full((len(rows), *self.layout.stored_row_shape), self.layout.encoding.fill_value,
                           dtype=self.layout.stored_dtype)  # fmt: skip
-        encoded[valid] = self.store.quantiser(camera).encode(rows[valid])
+        if valid.any():
+            if not self._has_quantiser(camera):
+                self._fix_quantiser(camera, Int8Quantiser.fit(rows[valid], ROTATION_SEED))
+            encoded[valid] = self.store.quantiser(camera).encode(rows[valid])
         return encoded
+
+    def _has_quantiser(self, camera: str) -> bool:
+        return (self.path / self.layout.quantiser_path(camera)).exists()
+
+    def _fix_quantiser(self, camera: str, fitted: Int8Quantiser) -> None:
+        path = self.path / self.layout.quantiser_path(camera)
+        temp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}{TEMP_SUFFIX}")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(temp, "w") as f:
+                f.write(fitted.to_json())
+                f.flush()
+                os.fsync(f.fileno())
+            try:
+                os.link(temp, path)  # never replaces the one another task fixed first: every shard uses that
+            except FileExistsError:
+                pass
+            fsync_path(path.parent)
+        except OSError as err:
+            raise storage_error(f"write the quantiser of {camera} in", self.path, err) from err
+        finally:
+            temp.unlink(missing_ok=True)
+
+    def _quantiser_digest(self, camera: str, rows: np.ndarray) -> str | None:
+        """What a quantised shard's record names: the camera's quantiser; none only for a shard of fill rows alone
+        (every episode in it quarantined) written before any valid row fixed one."""
+        if not self.layout.encoding.quantised:
+            return None
+        if self._has_quantiser(camera):
+            return self.store.quantiser(camera).digest
+        if not self.layout.encoding.invalid_rows(rows).all():
+            raise StoreError(f"store {self.path}: camera {camera}: rows encoded without the camera's quantiser")
+        return None
 
     def write_shard(
         self, camera: str, shard: int, features: np.ndarray, quarantined: list[dict] = (),
@@ -257,7 +272,7 @@ class StoreWriter:
                 camera, shard, start, stop, nbytes, checksum, now(), list(quarantined),
                 replaces={"checksum": previous.checksum, "nbytes": previous.nbytes} if previous else None,
                 store_id=self.provenance.store_id, sources=dict(sources or {}),
-                quantiser=self.store.quantiser(camera).digest if self.layout.encoding.quantised else None,
+                quantiser=self._quantiser_digest(camera, features),
             )  # fmt: skip
             pending = self.path / self.layout.pending_record_path(camera, shard)
             if previous is not None:

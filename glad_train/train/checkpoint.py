@@ -263,6 +263,8 @@ def check_resumable(saved: dict[str, Any], config: RunConfig, world_size: int, t
     was, wanted = saved["config"], config.to_dict()
     if was.get("image_aug") is None:  # a checkpoint from before --image-aug trained with its preset's default
         was = was | {"image_aug": IMAGE_AUG_DEFAULT.get(was.get("preset", "tiny"))}
+    # A checkpoint from before --target-array and --fusion trained on VGGT's features, fused late.
+    was = {"target_array": "features", "fusion": "late"} | was
     differences = [f"{k}: checkpoint {was.get(k)!r}, now {wanted[k]!r}" for k in wanted
                    if k not in RESUME_SAFE_FIELDS | RESUME_CHECKED_FIELDS and was.get(k) != wanted[k]]
     batch_then, batch_now = was["batch_size"] * saved["world_size"], config.batch_size * world_size

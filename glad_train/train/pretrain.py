@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,7 +42,7 @@ from glad_train.data import (
     split_episodes,
     teacher_crop,
 )
-from glad_train.errors import DataMismatchError
+from glad_train.errors import ConfigError, DataMismatchError
 from glad_train.model import PATCH_GRID, GladModel, GladOutput, UniVLA, make_student, rebuild_buffers
 from glad_train.train.checkpoint import check_resumable
 from glad_train.train.parallel import Parallel
@@ -50,6 +51,7 @@ from glad_train.train.trainer import RunResult, Trainer
 __all__ = ["PretrainRecipe", "PretrainResult", "pretrain"]
 
 log = logging.getLogger("glad_train")
+EARLY_FUSION_FILE = "early_fusion.pt"
 
 PretrainResult = RunResult
 
@@ -147,6 +149,10 @@ class PretrainRecipe(Trainer):
 
     def setup_model(self) -> None:
         cfg = self.config
+        if cfg.init_from is not None and (Path(cfg.init_from) / EARLY_FUSION_FILE).exists():
+            raise ConfigError(f"--init-from {cfg.init_from} is an early-fusion student ({EARLY_FUSION_FILE}): its "
+                              "forward is not UniVLA's, so its export cannot start another run (continue it with "
+                              "--resume)")  # fmt: skip
         # A resumed run's tensors are in its checkpoint's sharded training state: only the layout is built here (on
         # the meta device, from the checkpoint's config.json), sharded, then filled by load_training_state.
         resuming = self.checkpoint_path is not None
@@ -184,6 +190,14 @@ class PretrainRecipe(Trainer):
         if "boxes" in batch:  # an augmented or centre-cropped image: its target resampled to the region it shows
             moved["targets"] = crop_targets(moved["targets"], self.paired.grid, batch["boxes"])
         return moved
+
+    def export_files(self, whole: dict[str, torch.Tensor], folder: Path) -> None:
+        """The student in UniVLA's layout; an early-fusion student's fusion beside it (UniVLA's code ignores it,
+        and glad-train refuses such a folder as --init-from: the student alone is not what was trained)."""
+        super().export_files(whole, folder)
+        if self.config.fusion == "early":
+            torch.save({k[len("fusion."):]: v for k, v in whole.items() if k.startswith("fusion.")},
+                       folder / EARLY_FUSION_FILE)  # fmt: skip
 
     def checkpoint_contents(self) -> dict[str, Any]:
         bounds = (self.actions.low, self.actions.high) if isinstance(self.actions, BinnedActions) else None

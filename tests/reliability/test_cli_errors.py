@@ -25,7 +25,7 @@ def invoke(*args: str):
         (["extract", "--teacher-weights", "VGGT-1B/model.safetensors", "--root", ".", "--out", "s"], 2,
          "teacher weights not found: VGGT-1B/model.safetensors (no such file)"),
         (["extract", "--teacher", "vggt-9b", "--random-init", "--root", ".", "--out", "s.zarr"], 2,
-         "known: vggt-1b, vggt-tiny, univla-lam, univla-lam-tiny"),
+         "known: vggt-1b, vggt-tiny, pi3, pi3-tiny, univla-lam, univla-lam-tiny"),
         (["extract", "--random-init", "--window", "0", "--root", ".", "--out", "s"], 2, "window must be >= 1"),
         (["extract", "--random-init", "--layer", "40", "--root", ".", "--out", "s"], 2, "--layer 40 out of range"),
         (["extract", "--random-init", "--root", "."], 2, "Missing option '--out'"),

@@ -21,6 +21,7 @@ from featcache.store import open_store
 from tests.helpers import lock_held_elsewhere
 
 TOP = "observation.images.top"
+FIRST_SIGNS = [-1, -1, 1, 1, -1, 1, 1, 1, -1, 1, -1, -1, -1, 1, 1, 1]  # rotation_signs(0, 16), fixed
 
 
 def _relative_l2(approx: np.ndarray, exact: np.ndarray) -> np.ndarray:
@@ -101,6 +102,41 @@ def test_an_int8_store_serves_float16_rows_near_the_float16_stores_in_half_the_b
     assert result.exit_code == 0 and json.loads(result.stdout)["arrays"]["features"]["recompute_max_error"] == 0.0
 
 
+def test_the_rotation_signs_are_stored_and_the_same_on_every_machine(stores):
+    from featcache.quantise import rotation_signs
+
+    data = json.loads((stores["int8"] / TOP / "features" / "_quantiser.json").read_text())
+    quantiser = open_store(stores["int8"]).quantiser(TOP)
+    assert data["format"] == "featcache-int8-hadamard-1" and data["digest"] == quantiser.digest
+    assert np.array_equal(quantiser.signs, rotation_signs(ROTATION_SEED, 128))
+    # SHA-256 in counter mode, not a library's random stream: these are the signs on any machine, forever.
+    assert rotation_signs(0, 16).tolist() == FIRST_SIGNS
+
+
+def test_a_first_shard_of_quarantined_episodes_only_leaves_the_quantiser_to_the_next(sample_dataset, tiny_teacher,
+                                                                                    monkeypatch, tmp_path):  # fmt: skip
+    from featcache.errors import SourceError
+    from featcache.sources import lerobot
+
+    original = lerobot.LeRobotSource.frames
+
+    def broken_first_episode(self, camera, episode, first, stop):
+        if episode.index == 0:
+            raise SourceError("episode 0: a broken frame")
+        return original(self, camera, episode, first, stop)
+
+    monkeypatch.setattr(lerobot.LeRobotSource, "frames", broken_first_episode)
+    options = ExtractOptions(out=str(tmp_path / "q.zarr"), frames_per_shard=4, target_dtype="int8",
+                             on_error="skip-episode", progress=False)  # fmt: skip
+    summary = extract(SourceSpec(root=str(sample_dataset)), tiny_teacher, options)
+    assert summary.published and {q["episode"] for q in summary.quarantined} == {0}
+    store = open_store(summary.store)
+    assert store.record(TOP, 0).quantiser is None and store.record(TOP, 2).quantiser == store.quantiser(TOP).digest
+    assert store.targets(TOP, range(5, 19)).dtype == np.float16
+    with pytest.raises(StoreError, match="episode 0 is quarantined"):
+        store.targets(TOP, [0])
+
+
 def test_a_quantiser_that_is_not_the_one_a_shard_was_encoded_with_is_refused(stores, tmp_path):
     import shutil
 
@@ -166,9 +202,9 @@ def test_conversion_equals_extraction_and_is_resumable_byte_stable_and_locked(st
         convert_store(stores["float16"], tmp_path / "locked.zarr", "int8")
     with pytest.raises(BadInputError, match="its features array is int8 already"):
         convert_store(stores["int8"], tmp_path / "again.zarr", "int8")
-    # Back to float16: within the int8 error of the original.
-    back = convert_store(converted, tmp_path / "back.zarr", "float16")
-    assert back.published and open_store(tmp_path / "back.zarr").layout.dtype == "float16"
+    # Never back to float16: the rows would carry the quantisation error under an extraction's name.
+    with pytest.raises(BadInputError, match="convert re-encodes exact rows only"):
+        convert_store(converted, tmp_path / "back.zarr", "float16")
 
 
 def test_convert_carries_the_other_arrays_and_refuses_what_is_not_finished(stores, lam_config_file, sample_dataset,

@@ -68,10 +68,16 @@ def test_early_fusion_starts_from_the_unchanged_student_and_learns_its_weight(tr
     out.loss.backward()
     assert early.fusion.weight.grad is not None and early.fusion.weight.grad.abs() > 0
     assert early.fusion.align.net[0].in_features == student.vision_backbone.embed_dim
-    result = pretrain(tiny_config(train_store, tmp_path / "early", steps=3, fusion="early"))
-    assert result is not None
+    pretrain(tiny_config(train_store, tmp_path / "early", steps=3, fusion="early"))
     distill = [r["distill"] for r in read_metrics(tmp_path / "early" / "metrics.jsonl") if "distill" in r]
     assert len(distill) == 3 and all(d > 0 for d in distill)
+    export = tmp_path / "early" / "checkpoints" / "step_00000003"
+    fusion = torch.load(export / "early_fusion.pt")
+    assert {"weight", "back.weight", "align.net.0.weight"} <= fusion.keys() and fusion["weight"] != 0
+    from glad_train.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="is an early-fusion student .*its export cannot start another run"):
+        pretrain(tiny_config(train_store, tmp_path / "again", steps=1, init_from=str(export)))
 
 
 def test_early_fusion_is_refused_where_it_cannot_be_honoured(train_store, tmp_path):
