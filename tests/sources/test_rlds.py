@@ -159,9 +159,10 @@ def test_rlds_names_a_folder_that_must_be_rlds(rlds, sample_dataset, tmp_path):
         assert not (tmp_path / "s.zarr").exists()
 
 
-def test_a_shard_added_grows_the_store_as_lerobot_growth_does(tiny_teacher, tmp_path):
+@pytest.mark.parametrize("target_dtype", ["float16", "int8"])
+def test_a_shard_added_grows_the_store_as_lerobot_growth_does(tiny_teacher, tmp_path, target_dtype):
     folder = tmp_path / "grows" / "1.0.0"
-    options = dict(frames_per_shard=4, progress=False)
+    options = dict(frames_per_shard=4, progress=False, target_dtype=target_dtype)
     write_rlds_dataset(folder, [[5, 3]])
     store = tmp_path / "s.zarr"
     extract(SourceSpec(root=str(folder)), tiny_teacher, ExtractOptions(out=str(store), **options))
@@ -177,7 +178,7 @@ def test_a_shard_added_grows_the_store_as_lerobot_growth_does(tiny_teacher, tmp_
     grown, whole = open_store(store), open_store(fresh.store)
     assert grown.provenance.dataset.num_episodes == 3
     assert grown.provenance.dataset.fingerprint == whole.provenance.dataset.fingerprint
-    for camera in ("image", "wrist_image"):
+    for camera in ("image", "wrist_image"):  # an int8 array keeps its quantiser: the same bytes as a fresh one
         assert np.array_equal(grown.targets(camera, range(15)), whole.targets(camera, range(15)))
     # An old shard rewritten with other frames is a change, not growth: refused, naming its episodes.
     write_rlds_dataset(folder, [[5, 3], [7]], frame_of=lambda episode, frame, camera: 255 - v2_frame(episode, frame, (48, 64)))  # fmt: skip

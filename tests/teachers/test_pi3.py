@@ -41,9 +41,11 @@ def test_the_trunk_equals_the_official_code(fixture):
     images = io["images_uint8"].float() / 255
     with torch.inference_mode():
         _close(trunk.encode(images), io["encoder_patch_tokens"], 1e-4)
-        features = trunk(images)[-1]
+        features = trunk(images)
         _close(features, io["decoder_features"], 1e-4)
         assert torch.equal(trunk.layer_output(images, -1), features)
+        assert trunk.layer_output(images, 0).shape == features.shape and not torch.equal(trunk.layer_output(images, 0),
+                                                                                          features)  # fmt: skip
     _close(pool_patch_tokens(features[:, -1, config.patch_start_idx:], 18, 18, (16, 16)),
            io["last_frame_patch_tokens_pooled16"], 1e-4)  # fmt: skip
 

@@ -23,8 +23,8 @@ __all__ = ["Pi3Trunk"]
 
 
 class Pi3Trunk(nn.Module):
-    """``[B, N, 3, H, W]`` RGB in [0, 1] → per decoder pair ``[B, N, 5 + h*w, 2C]``: the frame-wise block's tokens
-    beside the global block's, as ``Pi3.decode`` returns its last pair."""
+    """``[B, N, 3, H, W]`` RGB in [0, 1] → ``[B, N, 5 + h*w, 2C]``: the last decoder pair's frame-wise tokens beside
+    its global tokens, what ``Pi3.decode`` returns (``layer_output``: another pair's)."""
 
     def __init__(self, config: Pi3Config) -> None:
         super().__init__()
@@ -48,8 +48,8 @@ class Pi3Trunk(nn.Module):
         pixels = imagenet_normalize(images).reshape(batch * frames, 3, height, width)
         return self.encoder(pixels.to(self.register_token.dtype))
 
-    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
-        return [torch.cat(pair, dim=-1) for pair in self._pairs(images)]
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.layer_output(images, -1)
 
     def layer_output(self, images: torch.Tensor, layer: int) -> torch.Tensor:
         """``forward(images)[layer]`` (pairs counted from 0, or from the end when negative), without the pairs
