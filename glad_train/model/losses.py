@@ -80,7 +80,7 @@ class EarlyFusion(nn.Module):
         super().__init__()
         self.align = AlignmentHead(vision_dim, vision_dim, teacher_dim)
         self.back = nn.Linear(teacher_dim, vision_dim)
-        self.weight = nn.Parameter(torch.zeros(()))
+        self.weight = nn.Parameter(torch.zeros(1))  # one value; not 0-dim, which FSDP2 cannot shard
 
     def forward(self, patches: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(the projector's input, the aligned features)."""

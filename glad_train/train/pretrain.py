@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from featcache.arrays import FEATURES, LATENT_ACTIONS
+from featcache.arrays import LATENT_ACTIONS
 from featcache.store import FeatureStore
 from glad_train.config import PretrainConfig
 from glad_train.data import (
@@ -76,7 +76,7 @@ class PretrainRecipe(Trainer):
         self.tokenizer = load_tokenizer(cfg.tokenizer)
         self.actions, codes = self._actions(checkpoint)
         # What made every array the run reads: a resume refuses targets or codes rebuilt since by another teacher.
-        self.inputs = {FEATURES: _rows_identity(paired.store), LATENT_ACTIONS: codes and _rows_identity(codes)}
+        self.inputs = {cfg.target_array: _rows_identity(paired.store), LATENT_ACTIONS: codes and _rows_identity(codes)}
         if codes is not None:
             left_out = {q.episode for q in codes.quarantine if q.camera == paired.camera}
             self.paired = paired = replace(paired, quarantined=paired.quarantined | left_out)

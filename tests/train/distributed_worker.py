@@ -12,6 +12,7 @@ import torch.distributed as dist
 # The runs, all with 2 processes x 1 sample per micro-batch: the global micro-batch of the 1-process reference
 # (test_distributed.REFERENCE), so that both see the same samples at every step.
 COMMON = dict(steps=6, batch_size=1, grad_accum=2, val_episodes=2, warmup_steps=2, device="cpu")
+EARLY = dict(steps=2, fusion="early")
 
 
 def run_rank(rank: int, world_size: int, port: int, store: str, base: str) -> None:
@@ -55,6 +56,8 @@ def run_rank(rank: int, world_size: int, port: int, store: str, base: str) -> No
                                                  activation_checkpointing=True,
                                                  resume=str(out / "fsdp" / "checkpoints" / "step_00000003"),
                                                  keep_checkpoints=1, **COMMON)),
+            # Early fusion, sharded: its head and learned weight in the root unit.
+            "fsdp-early": pretrain(tiny_config(store, out / "fsdp-early", **(COMMON | EARLY | {"strategy": "fsdp"}))),
         }
         torch.save({name: {"history": r.history, "validation": r.validation, "checkpoint": r.checkpoint}
                     for name, r in runs.items()} | {"hashed": hashed}, results / f"sharded-rank{rank}.pt")

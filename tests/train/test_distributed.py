@@ -16,7 +16,7 @@ from glad_train import pretrain
 from glad_train.data import EpochBatchSampler
 from glad_train.model import load_univla
 from tests.train.conftest import tiny_config
-from tests.train.distributed_worker import COMMON, run_rank
+from tests.train.distributed_worker import COMMON, EARLY, run_rank
 
 # The 1-process run the 2-process runs must equal: the same global micro-batch (1 process x 2 samples), validation
 # after step 3 (where the 2-process runs stop and resume) and after step 6.
@@ -89,6 +89,11 @@ def test_fsdp_on_two_processes_equals_one_process_and_resumes_on_the_same_curve(
     assert all(torch.allclose(exported[k], expected[k], atol=TOLERANCE) for k in expected)
     shards = sorted(p.name for p in (Path(resumed["checkpoint"]) / "train").iterdir())
     assert shards == [".metadata", "__0_0.distcp", "__1_0.distcp"]
+
+
+def test_early_fusion_under_fsdp_on_two_processes_equals_one_process(two_ranks, train_store, tmp_path):
+    one = pretrain(tiny_config(train_store, tmp_path, **(REFERENCE | EARLY)))
+    _assert_same_curve(two_ranks["sharded"][0]["fsdp-early"]["history"], one.history)
 
 
 def test_each_rank_checksums_the_checkpoint_shards_it_wrote(two_ranks):

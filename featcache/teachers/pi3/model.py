@@ -52,8 +52,8 @@ class Pi3Trunk(nn.Module):
         return self.layer_output(images, -1)
 
     def layer_output(self, images: torch.Tensor, layer: int) -> torch.Tensor:
-        """``forward(images)[layer]`` (pairs counted from 0, or from the end when negative), without the pairs
-        after it."""
+        """The ``layer``-th decoder pair's output (counted from 0, or from the end when negative; -1 is ``forward``'s),
+        without the pairs after it."""
         depth = self.config.depth
         if not -depth <= layer < depth:
             raise TeacherError(f"layer {layer} out of range for a Pi3 of {depth} decoder block pairs")
