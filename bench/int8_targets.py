@@ -245,7 +245,8 @@ def main() -> None:
     table(["store", "bytes/frame", "MiB/frame", "write frames/s", "read frames/s", "write speed / float16's",
            "read speed / float16's"], throughput(vggt_rows(rng, args.frames, massive=True), args.rounds))
     print("## The distillation loss with int8 against float16 targets, same batches and predictions\n")
-    table(["batches", "loss (float16)", "batch-to-batch std", "mean |Δloss|", "Δloss / std", "1 − gradient cosine (worst batch)"],
+    table(["batches", "loss (float16)", "batch-to-batch std", "mean abs Δloss", "Δloss / std",
+           "1 − gradient cosine (worst batch)"],
           loss_effect(8, 8))
     print("## Two short glad-train runs (tiny student), the same store as float16 and converted to int8\n")
     rows, plot = two_trainings(args.steps)
