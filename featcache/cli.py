@@ -59,7 +59,7 @@ def _grid(value: str) -> tuple[int, int]:
     help="Log lines on stderr: auto is text on a terminal, JSON lines otherwise.",
 )  # fmt: skip
 def main(debug: bool, log_format: str) -> None:
-    """Offline VGGT teacher features for GLaD distillation."""
+    """Offline teacher targets for GLaD distillation: VGGT's and Pi3's features, UniVLA's latent-action codes."""
     configure_logging(log_format)
 
 
