@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -102,12 +103,16 @@ class ArrayKind:
     def row_rank(self) -> int:
         return len(self.dimension_names) - 1
 
+    @cached_property
+    def _own_encoding(self) -> RowEncoding:
+        return RowEncoding(self.dtype, self.dtype, self.fill_value, self.invalid, self.invalid_rows, self.difference,
+                           self.recompute_tolerance, lambda row_shape: row_shape)  # fmt: skip
+
     def encoding(self, dtype: str) -> RowEncoding:
         """How rows of a layout of this kind with ``dtype`` are stored: the kind's own dtype, or one of
         ``encodings``."""
         if dtype == self.dtype:
-            return RowEncoding(dtype, dtype, self.fill_value, self.invalid, self.invalid_rows, self.difference,
-                               self.recompute_tolerance, lambda row_shape: row_shape)  # fmt: skip
+            return self._own_encoding
         if dtype in self.encodings:
             return ENCODINGS[dtype]
         raise StoreError(f"the {self.name} array holds {' or '.join((self.dtype, *self.encodings))}, not {dtype}")

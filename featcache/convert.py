@@ -54,10 +54,6 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, array: 
     where a conversion was cut short), then publish it."""
     store, out = Path(store), Path(out)
     source = open_store(store, array=array)
-    kind = array_kind(array)
-    if target_dtype != kind.dtype and target_dtype not in kind.encodings:
-        raise BadInputError(f"--target-dtype {target_dtype}: the {array} array is stored as "
-                            f"{' or '.join((kind.dtype, *kind.encodings))}")  # fmt: skip
     if not source.is_complete:
         raise BadInputError(f"store {store} is not complete (published {source.num_frames} of "
                             f"{source.layout.num_frames} frames): finish it (featcache extract) before converting")  # fmt: skip
@@ -66,6 +62,10 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, array: 
     if source.layout.encoding.quantised:  # its rows would carry the quantisation error under an extraction's name
         raise BadInputError(f"store {store}: its {array} array is {source.layout.dtype}; convert re-encodes exact "
                             "rows only (extract a float16 store to have them back)")  # fmt: skip
+    kind = array_kind(array)
+    if target_dtype not in kind.encodings:
+        raise BadInputError(f"--target-dtype {target_dtype}: the {array} array is stored as "
+                            f"{' or '.join((kind.dtype, *kind.encodings))}")  # fmt: skip
     if out.resolve() == store.resolve():
         raise BadInputError("--out must be a new store, not the store converted")
     layout = replace(source.layout, dtype=target_dtype)

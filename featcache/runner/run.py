@@ -242,13 +242,17 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     )
     log.info("extract: %s: %d shards to compute, %d already done, store %s", teacher.array, len(units),
              layout.num_shards * len(layout.cameras) - len(units), options.out)  # fmt: skip
-    store = prepared.writer.store
-    # A quantised encoding's per-camera quantiser is fixed by the camera's first shard: that one runs first.
-    first = [next(u for u in units if u.camera == camera) for camera in layout.cameras if layout.encoding.quantised
-             and any(u.camera == camera for u in units) and not (store.path / layout.quantiser_path(camera)).exists()]
-    for batch in (first, [u for u in units if u not in first]) if first else (units,):
-        if summary.shards_failed == 0:
-            _execute(executor, job, store, batch, summary, options.progress, began)
+    writer = prepared.writer
+    # A quantised encoding's per-camera quantiser is fixed by the camera's first shard: that one runs first, alone.
+    first: list = []
+    if layout.encoding.quantised:
+        firsts = {}
+        for unit in units:
+            firsts.setdefault(unit.camera, unit)
+        first = [unit for camera, unit in firsts.items() if not writer.has_quantiser(camera)]
+    for batch in (first, [unit for unit in units if unit not in first]):
+        if batch and summary.shards_failed == 0:
+            _execute(executor, job, writer.store, batch, summary, options.progress, began)
     return prepared
 
 

@@ -200,12 +200,13 @@ class StoreWriter:
         encoded = np.full((len(rows), *self.layout.stored_row_shape), self.layout.encoding.fill_value,
                           dtype=self.layout.stored_dtype)  # fmt: skip
         if valid.any():
-            if not self._has_quantiser(camera):
+            if not self.has_quantiser(camera):
                 self._fix_quantiser(camera, Int8Quantiser.fit(rows[valid], ROTATION_SEED))
             encoded[valid] = self.store.quantiser(camera).encode(rows[valid])
         return encoded
 
-    def _has_quantiser(self, camera: str) -> bool:
+    def has_quantiser(self, camera: str) -> bool:
+        """Whether the camera's quantiser is fixed (a quantised encoding's)."""
         return (self.path / self.layout.quantiser_path(camera)).exists()
 
     def _fix_quantiser(self, camera: str, fitted: Int8Quantiser) -> None:
@@ -232,7 +233,7 @@ class StoreWriter:
         (every episode in it quarantined) written before any valid row fixed one."""
         if not self.layout.encoding.quantised:
             return None
-        if self._has_quantiser(camera):
+        if self.has_quantiser(camera):
             return self.store.quantiser(camera).digest
         if not self.layout.encoding.invalid_rows(rows).all():
             raise StoreError(f"store {self.path}: camera {camera}: rows encoded without the camera's quantiser")

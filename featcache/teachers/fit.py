@@ -5,7 +5,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-__all__ = ["fit_problems"]
+from featcache.errors import WeightsMismatchError
+
+__all__ = ["fit_problems", "refuse_misfit"]
 
 _MAX_LISTED = 12
 
@@ -33,3 +35,11 @@ def fit_problems(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, An
         for kind, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped))
         if items
     ]
+
+
+def refuse_misfit(expected: Mapping[str, tuple[int, ...]], found: Mapping[str, Any], source: str, what: str) -> None:
+    """Raise ``WeightsMismatchError`` listing ``fit_problems``, where there are any: ``source`` "does not fit the
+    ``what`` config"."""
+    problems = fit_problems(expected, found)
+    if problems:
+        raise WeightsMismatchError(f"{source} does not fit the {what} config: " + "; ".join(problems))

@@ -84,6 +84,14 @@ class TeacherSpec:
     def build(self, device: str = "cpu") -> VGGTTeacher:
         return build_teacher(self, device)
 
+    def trunk_kind(self) -> tuple[Any, Any, Any]:
+        """(random init, checkpoint loader, teacher class) of this spec's trunk, imported here: torch only where a
+        teacher is built."""
+        from featcache.teachers.vggt.teacher import VGGTTeacher
+        from featcache.teachers.vggt.weights import load_aggregator, random_aggregator
+
+        return random_aggregator, load_aggregator, VGGTTeacher
+
     def compute(
         self,
         teacher: VGGTTeacher,
@@ -150,16 +158,11 @@ class Pi3Spec(TeacherSpec):
             height, width = target_size(*shape)
             check_grid(self.target.grid, (height // patch, width // patch))
 
-    def build(self, device: str = "cpu"):
+    def trunk_kind(self) -> tuple[Any, Any, Any]:
         from featcache.teachers.pi3.teacher import Pi3Teacher
         from featcache.teachers.pi3.weights import load_pi3, random_pi3
 
-        if self.random_init_seed is not None:
-            trunk = random_pi3(self.config, seed=self.random_init_seed)
-        else:
-            trunk = load_pi3(self.weights, self.config)
-            _check_loaded(self, trunk.weights_sha256)
-        return Pi3Teacher(trunk, self.target, device=device, precision=self.precision, compile=self.compile)
+        return random_pi3, load_pi3, Pi3Teacher
 
     def provenance(self) -> dict[str, Any]:
         from featcache.teachers.pi3.preprocess import PREPROCESSING as PI3_PREPROCESSING
@@ -267,21 +270,16 @@ def spec_from_provenance(data: dict[str, Any]) -> TeacherSpec | LAMSpec:
 
 
 def build_teacher(spec: TeacherSpec, device: str = "cpu") -> VGGTTeacher:
-    from featcache.teachers.vggt.teacher import VGGTTeacher
-    from featcache.teachers.vggt.weights import load_aggregator, random_aggregator
-
+    """The teacher ``spec`` names (VGGT's, or Pi3's: ``trunk_kind``), its weights checked to be the ones pinned."""
+    random_trunk, load_trunk, teacher_kind = spec.trunk_kind()
     if spec.random_init_seed is not None:
-        aggregator = random_aggregator(spec.config, seed=spec.random_init_seed)
+        trunk = random_trunk(spec.config, seed=spec.random_init_seed)
     else:
-        aggregator = load_aggregator(spec.weights, spec.config)
-        _check_loaded(spec, aggregator.weights_sha256)
-    return VGGTTeacher(aggregator, spec.target, device=device, precision=spec.precision, compile=spec.compile)
-
-
-def _check_loaded(spec: TeacherSpec, sha256: str | None) -> None:
-    if spec.weights_sha256 and sha256 != spec.weights_sha256:
-        raise TeacherError(f"teacher weights {spec.weights} changed since the run started (sha256 {sha256}, "
-                           f"expected {spec.weights_sha256})")  # fmt: skip
+        trunk = load_trunk(spec.weights, spec.config)
+        if spec.weights_sha256 and trunk.weights_sha256 != spec.weights_sha256:
+            raise TeacherError(f"teacher weights {spec.weights} changed since the run started (sha256 "
+                               f"{trunk.weights_sha256}, expected {spec.weights_sha256})")  # fmt: skip
+    return teacher_kind(trunk, spec.target, device=device, precision=spec.precision, compile=spec.compile)
 
 
 @lru_cache(maxsize=2)

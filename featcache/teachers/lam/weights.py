@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from featcache.errors import TeacherError, WeightsMismatchError
-from featcache.teachers.fit import fit_problems
+from featcache.teachers.fit import refuse_misfit
 from featcache.teachers.lam.config import HUB_CHECKPOINT_FILE, LAMConfig
 from featcache.teachers.lam.model import LatentActionModel
 
@@ -49,9 +49,7 @@ def _check_fits(model: LatentActionModel, state: Mapping[str, torch.Tensor], sou
     """The tensors ``model`` needs, unprefixed; anything missing, mis-shaped or unknown is refused, by name."""
     kept = {k: v for k, v in state.items() if not k.startswith(DROPPED_PREFIXES)}
     expected = {PREFIX + k: tuple(v.shape) for k, v in model.state_dict().items()}
-    problems = fit_problems(expected, kept)
-    if problems:
-        raise WeightsMismatchError(f"{source} does not fit the LAM config: " + "; ".join(problems))
+    refuse_misfit(expected, kept, source, "LAM")
     return {k[len(PREFIX) :]: v for k, v in kept.items()}
 
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import torch
 
 from featcache.errors import WeightsMismatchError
-from featcache.teachers.checkpoints import checkpoint_path, file_sha256
-from featcache.teachers.fit import fit_problems
+from featcache.teachers.fit import refuse_misfit
+from featcache.teachers.frozen import checkpoint_state, frozen_from, frozen_random
 from featcache.teachers.pi3.config import Pi3Config
 from featcache.teachers.pi3.model import Pi3Trunk
 from featcache.teachers.vggt.fit import checkpoint_shapes, read_state_dict
@@ -31,9 +31,7 @@ def _check(shapes: Mapping[str, object], config: Pi3Config, source: str) -> None
     trunk = _trunk(shapes)
     if not any(k.startswith("decoder.") for k in trunk):
         raise WeightsMismatchError(f"{source} holds no 'decoder.*' keys: not a Pi3 checkpoint")
-    problems = fit_problems(config.tensor_shapes(), trunk)
-    if problems:
-        raise WeightsMismatchError(f"{source} does not fit the Pi3 config: " + "; ".join(problems))
+    refuse_misfit(config.tensor_shapes(), trunk, source, "Pi3")
 
 
 def check_pi3_weights(path: str | Path, config: Pi3Config) -> None:
@@ -44,30 +42,14 @@ def check_pi3_weights(path: str | Path, config: Pi3Config) -> None:
 def load_pi3(weights: str | Path | Mapping[str, torch.Tensor], config: Pi3Config) -> Pi3Trunk:
     """Pi3's trunk, in eval mode, from a local file, a hub id (``yyfz233/Pi3``) or a state dict; ``weights_sha256``
     records the bytes loaded (``None`` for a state dict)."""
-    sha256 = None
-    if isinstance(weights, Mapping):
-        state, source = dict(weights), "the state dict"
-    else:
-        path = checkpoint_path(weights)
-        state, source, sha256 = read_state_dict(path), str(path), file_sha256(path)
+    state, source, sha256 = checkpoint_state(weights, read_state_dict)
     _check({k: tuple(v.shape) for k, v in state.items()}, config, source)
-    with torch.device("meta"):
-        model = Pi3Trunk(config)
     tensors = {k: v.float() for k, v in _trunk(state).items()}
     # Upstream deletes the encoder's mask token (unused at inference); DINOv2's module keeps the parameter.
     tensors["encoder.mask_token"] = torch.zeros(1, config.encoder.embed_dim)
-    model.load_state_dict(tensors, strict=True, assign=True)
-    model.weights_sha256 = sha256
-    return model.eval().requires_grad_(False)
+    return frozen_from(lambda: Pi3Trunk(config), tensors, sha256)
 
 
 def random_pi3(config: Pi3Config, seed: int = 0) -> Pi3Trunk:
     """A random-weight trunk (demos and tests only)."""
-    state = torch.random.get_rng_state()
-    try:
-        torch.manual_seed(seed)
-        model = Pi3Trunk(config)
-    finally:
-        torch.random.set_rng_state(state)
-    model.weights_sha256 = None
-    return model.eval().requires_grad_(False)
+    return frozen_random(lambda: Pi3Trunk(config), seed)

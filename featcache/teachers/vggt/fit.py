@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from featcache.errors import TeacherError, WeightsMismatchError
-from featcache.teachers.fit import fit_problems
+from featcache.teachers.fit import refuse_misfit
 from featcache.teachers.vggt.config import VGGTConfig
 
 if TYPE_CHECKING:  # a .pt checkpoint is read with torch; a .safetensors header without it
@@ -59,9 +59,7 @@ def check_fits(shapes: Mapping[str, tuple[int, ...]], config: VGGTConfig, source
     ours = {k: v for k, v in shapes.items() if k.startswith(PREFIX)}
     if not ours:
         raise WeightsMismatchError(f"{source} holds no '{PREFIX}*' keys: not a VGGT checkpoint")
-    problems = fit_problems(config.tensor_shapes(), ours)
-    if problems:
-        raise WeightsMismatchError(f"{source} does not fit the teacher config: " + "; ".join(problems))
+    refuse_misfit(config.tensor_shapes(), ours, source, "teacher")
 
 
 def check_weights(path: str | Path, config: VGGTConfig) -> None:
