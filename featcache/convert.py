@@ -17,6 +17,7 @@ from typing import Any
 
 from featcache.arrays import FEATURES, array_kind
 from featcache.errors import BadInputError
+from featcache.fsutil import now
 from featcache.store import (
     QuarantineEntry,
     StoreLock,
@@ -25,7 +26,6 @@ from featcache.store import (
     open_store,
     prepare_store,
 )
-from featcache.store.writer import now
 
 __all__ = ["ConvertSummary", "convert_store"]
 

@@ -16,6 +16,7 @@ from tqdm import tqdm
 from featcache import __version__
 from featcache.arrays import array_kind
 from featcache.errors import BadInputError, FeatcacheError, StoreError
+from featcache.fsutil import now
 from featcache.options import ExtractOptions
 from featcache.runner.executors import DaskExecutor, Executor, InProcess
 from featcache.runner.plan import ExtractJob, ShardReceipt, plan_units
@@ -34,7 +35,6 @@ from featcache.store import (
     prepare_store,
     swap_in,
 )
-from featcache.store.writer import now
 from featcache.teachers.registry import spec_from_provenance
 
 if TYPE_CHECKING:

@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 
 from featcache.errors import SourceError, listed
 from featcache.sources.base import DatasetInfo
-from featcache.store.records import checksum_file, write_json_atomic
+from featcache.fsutil import checksum_file, write_json_atomic
 
 __all__ = ["CHECK_CACHE", "changed_episodes", "changed_units", "column_unit", "content_check", "unit_entry"]
 

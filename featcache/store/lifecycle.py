@@ -26,7 +26,8 @@ from featcache.store.layout import EPISODE_INDEX, FORMAT_NAME, FRAME_INDEX, RECO
 from featcache.store.lock import StoreLock
 from featcache.store.provenance import DatasetState, Provenance, known_arrays
 from featcache.store.reader import FeatureStore, open_store, read_provenance
-from featcache.store.records import TEMP_SUFFIX, VERIFY_LEVELS, fsync_path, still_holds, write_json_atomic
+from featcache.fsutil import TEMP_SUFFIX, fsync_path, write_json_atomic
+from featcache.store.records import VERIFY_LEVELS, still_holds
 from featcache.store.writer import (
     PARTIAL_SUFFIX,
     StoreWriter,

@@ -8,6 +8,7 @@ import json
 import logging
 import os
 import socket
+import stat
 import threading
 from datetime import UTC, datetime
 from pathlib import Path
@@ -48,11 +49,31 @@ class StoreLock:
         entry = cls._held.get(lock_path(Path(store).resolve()))
         return entry is not None and entry[3] == threading.get_ident()
 
-    def _holder(self) -> dict:
+    @staticmethod
+    def _holder(fd: int) -> dict:
         try:
-            return json.loads(self.path.read_text() or "{}")
-        except (OSError, json.JSONDecodeError):
+            return json.loads(os.pread(fd, 4096, 0) or b"{}")
+        except (OSError, ValueError):
             return {}
+
+    def _open(self) -> int:
+        """The lock file's descriptor, only where it is a regular file of one name: the lock truncates and writes it,
+        so a symbolic link, a hard link or a device planted under its name would make it destroy another file."""
+        store = self.path.with_suffix("")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644)
+        except OSError as err:
+            if err.errno == errno.ELOOP:
+                raise StoreError(f"refusing the lock {self.path} of store {store}: it is a symbolic link, not a lock "
+                                 "file (remove it)") from None  # fmt: skip
+            raise StoreError(f"store {store} is not writable: cannot open its lock {self.path}: {err.strerror}") from err
+        found = os.fstat(fd)
+        if not stat.S_ISREG(found.st_mode) or found.st_nlink != 1:
+            os.close(fd)
+            what = "a hard link to another file" if stat.S_ISREG(found.st_mode) else "not a regular file"
+            raise StoreError(f"refusing the lock {self.path} of store {store}: it is {what}, not a lock file (remove it)")
+        return fd
 
     def acquire(self) -> StoreLock:
         if self._entered:
@@ -65,24 +86,19 @@ class StoreLock:
             entry[1] += 1
             self.took_over, self._entered = entry[2], True
             return self
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as err:
-            store = self.path.with_suffix("")
-            raise StoreError(f"store {store} is not writable: cannot open its lock {self.path}: {err.strerror}") from err
+        fd = self._open()
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
+            holder = self._holder(fd)
             os.close(fd)
             if err.errno not in (errno.EAGAIN, errno.EACCES):
                 raise StoreError(f"cannot lock {self.path}: {err.strerror}") from err
-            holder = self._holder()
             raise LockHeldError(
                 f"store {self.path.with_suffix('')} is being written by another process: pid {holder.get('pid', '?')} "
                 f"on {holder.get('host', '?')} since {holder.get('since', '?')} (lock {self.path})"
             ) from None
-        previous = self._holder()
+        previous = self._holder(fd)
         if previous.get("pid"):
             self.took_over = previous
             log.warning(

@@ -27,7 +27,8 @@ from featcache.store.provenance import (
     known_arrays,
     parse_store_attribute,
 )
-from featcache.store.records import ShardRecord, VerifiedRecord, checksum_fd, read_record, read_verified
+from featcache.fsutil import checksum_fd
+from featcache.store.records import ShardRecord, VerifiedRecord, read_record, read_verified
 from featcache.store.shards import ShardCodec, ShardFile, ShardFiles, direct_layout
 
 __all__ = ["Completeness", "FeatureStore", "open_store"]

@@ -12,7 +12,6 @@ import os
 import threading
 import uuid
 from dataclasses import replace
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +20,7 @@ import zarr.codecs
 
 from featcache.arrays import FEATURES
 from featcache.errors import NonFiniteTargetsError, StoreError
+from featcache.fsutil import TEMP_SUFFIX, checksum_file, fsync_path, now, write_json_atomic
 from featcache.quantise import ROTATION_SEED, Int8Quantiser
 from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, INDEX_CHUNK, PROVENANCE_ATTR, StoreLayout
 from featcache.store.provenance import (
@@ -32,27 +32,15 @@ from featcache.store.provenance import (
     store_attribute,
 )
 from featcache.store.reader import FeatureStore, metadata_checks, read_provenance
-from featcache.store.records import (
-    TEMP_SUFFIX,
-    ShardRecord,
-    VerifiedRecord,
-    checksum_file,
-    fsync_path,
-    still_holds,
-    write_json_atomic,
-)
+from featcache.store.records import ShardRecord, VerifiedRecord, still_holds
 
-__all__ = ["PARTIAL_SUFFIX", "StoreWriter", "add_array", "build_store", "now", "write_store_attribute"]
+__all__ = ["PARTIAL_SUFFIX", "StoreWriter", "add_array", "build_store", "write_store_attribute"]
 
 PARTIAL_SUFFIX = ".partial"
 
 
 def storage_error(action: str, path: Path, err: OSError) -> StoreError:
     return StoreError(f"cannot {action} {path}: {err.strerror or err}")
-
-
-def now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def _local(path: Path) -> zarr.storage.LocalStore:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -150,3 +151,46 @@ def _try_lock(store) -> str:
             return "held"
     except LockHeldError:
         return "refused"
+
+
+@pytest.mark.parametrize("planted", ["symlink", "hardlink", "fifo"])
+def test_a_lock_file_planted_beside_a_store_is_refused_and_what_it_names_kept(planted, tmp_path, sample_dataset):
+    """extract, run and convert truncate and write their lock: under a symlink, a hard link or a FIFO planted in its
+    name they would destroy another file (or hang); each refuses in one line, and the file it names is untouched."""
+    from click.testing import CliRunner
+
+    from featcache.cli import main
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    base = tmp_path / "base.zarr"
+    extract = ["extract", "--root", str(sample_dataset), "--teacher", "vggt-tiny", "--random-init", "--grid", "4x4"]
+    assert CliRunner().invoke(main, [*extract, "--out", str(base)]).exit_code == 0
+
+    def plant(store: Path) -> Path:
+        lock = store.with_name(store.name + ".lock")
+        if planted == "symlink":
+            lock.symlink_to(victim)
+        elif planted == "hardlink":
+            os.link(victim, lock)
+        else:
+            os.mkfifo(lock)
+        return lock
+
+    spec = tmp_path / "job.toml"
+    spec.write_text(f'[source]\nroot = "{sample_dataset}"\n[teacher]\nname = "vggt-tiny"\nrandom_init = true\n'
+                    f'grid = [4, 4]\n[store]\npath = "{tmp_path / "run.zarr"}"\n')  # fmt: skip
+    commands = {
+        "extract": [*extract, "--out", str(tmp_path / "new.zarr")],
+        "run": ["run", str(spec)],
+        "convert": ["convert", str(base), "--target-dtype", "int8", "--out", str(tmp_path / "int8.zarr")],
+    }
+    for name, command in commands.items():
+        store = Path(command[command.index("--out") + 1]) if "--out" in command else tmp_path / "run.zarr"
+        lock = plant(store)
+        result = CliRunner().invoke(main, command)
+        assert result.exit_code != 0, name
+        assert "not a lock file (remove it)" in result.output and str(lock) in result.output, (name, result.output)
+        assert victim.read_text() == "precious\n", name
+        assert not store.exists(), name
+        lock.unlink()
