@@ -239,15 +239,18 @@ def _repair(report) -> str:
 @click.option("--episodes", default=4, show_default=True, help="Episodes to write (>= 1).")
 @click.option("--image-size", default="96x128", show_default=True, help="HEIGHTxWIDTH of each camera.")
 @click.option("--seed", default=0, show_default=True)
-@click.option("--image-camera", is_flag=True, help="Store the wrist camera as PNG images instead of video.")
+@click.option("--image-camera", is_flag=True, help="Store the wrist camera as PNG images instead of video (LeRobot).")
+@click.option("--format", "layout", type=click.Choice(["lerobot-v3.0", "lerobot-v2.1", "lerobot-v2.0", "rlds"]),
+              default="lerobot-v3.0", show_default=True,
+              help="The layout to write: each one featcache reads (rlds: extract it with --rlds).")  # fmt: skip
 @_reported
-def sample_dataset(out: str, episodes: int, image_size: str, seed: int, image_camera: bool) -> None:
-    """Write a small LeRobot v3.0 dataset of rendered tabletop scenes (two cameras)."""
-    from featcache.sample import write_sample_dataset
+def sample_dataset(out: str, episodes: int, image_size: str, seed: int, image_camera: bool, layout: str) -> None:
+    """Write a small dataset of rendered tabletop scenes (two cameras), in any layout featcache reads."""
+    from featcache.sample import write_sample
 
     cameras = {"observation.images.top": "video", "observation.images.wrist": "image" if image_camera else "video"}
-    root = write_sample_dataset(out, episodes=episodes, image_size=_grid(image_size), seed=seed, cameras=cameras)
-    click.echo(f"wrote {root}")
+    root = write_sample(out, layout, episodes=episodes, image_size=_grid(image_size), seed=seed, cameras=cameras)
+    click.echo(f"wrote {root} ({layout})")
 
 
 @main.command()

@@ -9,29 +9,19 @@ dataset behind.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal, cast
 
-import numpy as np
 from lerobot.configs import RGBEncoderConfig, rgb_encoder_defaults
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.datasets.utils import INFO_PATH
 
 from featcache.errors import BadInputError, SourceError
-from featcache.sample.render import background_frame, render_cameras
-from featcache.sample.scenes import (
-    ACTION_NAMES,
-    STATE_NAMES,
-    EpisodeScript,
-    action_vector,
-    episode_script,
-    frame_progress,
-    gripper_pose,
-    state_vector,
-)
+from featcache.sample.episodes import SampleEpisode, sample_episodes
+from featcache.sample.scenes import ACTION_NAMES, STATE_NAMES
 
 __all__ = [
     "DEFAULT_CAMERAS",
@@ -39,6 +29,8 @@ __all__ = [
     "DEFAULT_REPO_ID",
     "CameraStorage",
     "append_sample_episodes",
+    "check_sample_options",
+    "prepare_empty_root",
     "scheduling_kept",
     "write_sample_dataset",
 ]
@@ -58,21 +50,6 @@ _READ_BACK_VIDEO_BACKEND = "pyav"
 _CAMERA_NAMES = ["height", "width", "channels"]
 
 
-def _episode_frames(
-    script: EpisodeScript, length: int, camera_keys: Sequence[str], background: np.ndarray
-) -> Iterator[dict[str, Any]]:
-    for frame_index in range(length):
-        progress = frame_progress(frame_index, length)
-        pose = gripper_pose(script, progress)
-        following = gripper_pose(script, frame_progress(frame_index + 1, length))
-        yield {
-            **render_cameras(script, progress, pose, camera_keys, background),
-            "observation.state": state_vector(pose),
-            "action": action_vector(pose, following),
-            "task": script.task,
-        }
-
-
 @contextmanager
 def scheduling_kept() -> Iterator[None]:
     """Put back this thread's CPU scheduling after encoding: run as root, SVT-AV1 (lerobot's default AV1 encoder)
@@ -90,8 +67,7 @@ def _record_episodes(dataset: LeRobotDataset, lengths: Sequence[int], seed: int)
     """Add one scripted episode per length, then finalize: v3.0 parquet files are unreadable without their footer."""
     camera_keys = dataset.meta.camera_keys
     height, width, _ = dataset.meta.features[camera_keys[0]]["shape"]
-    background = background_frame((height, width))
-    first_episode = dataset.meta.total_episodes
+    episodes = sample_episodes(lengths, camera_keys, (height, width), seed, first=dataset.meta.total_episodes)
     # SVT-AV1 prints some forty lines of settings per video at its default log level; errors only (1), unless the
     # user chose a level. The datasets library would draw a progress bar per episode.
     os.environ.setdefault("SVT_LOG", "1")
@@ -99,17 +75,28 @@ def _record_episodes(dataset: LeRobotDataset, lengths: Sequence[int], seed: int)
 
     datasets.disable_progress_bars()
     with scheduling_kept():
-        _add_episodes(dataset, lengths, seed, first_episode, camera_keys, background)
+        _add_episodes(dataset, episodes)
+    _remove_empty_folders(Path(dataset.root) / "images")
 
 
-def _add_episodes(
-    dataset: LeRobotDataset, lengths: Sequence[int], seed: int, first_episode: int, camera_keys, background
-) -> None:
+def _remove_empty_folders(folder: Path) -> None:
+    """lerobot's per-camera frame folders, empty once the episodes are encoded: a dataset holds no empty folders."""
+    if not folder.is_dir():
+        return
+    for child in folder.iterdir():
+        if child.is_dir():
+            _remove_empty_folders(child)
+    if not any(folder.iterdir()):
+        folder.rmdir()
+
+
+def _add_episodes(dataset: LeRobotDataset, episodes: Iterable[SampleEpisode]) -> None:
     try:
-        for offset, length in enumerate(lengths):
-            script = episode_script(seed, first_episode + offset)
-            for frame in _episode_frames(script, length, camera_keys, background):
-                dataset.add_frame(frame)
+        for episode in episodes:
+            for t in range(episode.length):
+                frame = {camera: frames[t] for camera, frames in episode.frames.items()}
+                dataset.add_frame(frame | {"observation.state": episode.states[t], "action": episode.actions[t],
+                                           "task": episode.task})  # fmt: skip
             # Encoding in this process: lerobot's parallel path starts a process pool per episode.
             dataset.save_episode(parallel_encoding=False)
     finally:
@@ -178,7 +165,14 @@ def _check_codec_fits_lengths(vcodec: str, lengths: Sequence[int]) -> None:
         raise ValueError(f"lerobot cannot write one-frame episodes as h264 video; got lengths {list(lengths)}")
 
 
-def _prepare_empty_root(root: Path) -> None:
+def check_sample_options(episodes: int, cameras: Mapping[str, str] | None,
+                         image_size: Sequence[int]) -> tuple[dict[str, CameraStorage], tuple[int, int]]:  # fmt: skip
+    """The cameras and image size checked, with the episode count, before anything is written."""
+    _check_episodes(episodes)
+    return _checked_cameras(cameras), _checked_image_size(image_size)
+
+
+def prepare_empty_root(root: Path) -> None:
     if root.exists() and not root.is_dir():
         raise SourceError(f"cannot write a sample dataset to {root}: it is a file, not a directory")
     if root.is_dir():
@@ -222,7 +216,7 @@ def write_sample_dataset(
     video_encoder = rgb_encoder_defaults() if vcodec is None else RGBEncoderConfig(vcodec=vcodec)
     if has_video:
         _check_codec_fits_lengths(video_encoder.vcodec, checked_lengths)
-    _prepare_empty_root(root)
+    prepare_empty_root(root)
     dataset = LeRobotDataset.create(
         repo_id=repo_id,
         fps=fps,
