@@ -125,29 +125,53 @@ _ARRAY_OPTION = click.option("--array", type=click.Choice(list(ARRAY_KINDS)),
 @click.option("--camera", help="Camera for --png (default: the first).")
 @click.option("--json", "as_json", is_flag=True, help="Print the provenance and status of each array as one JSON "
               "object (for jq and scripts) instead of a summary.")  # fmt: skip
+@click.option("--stats-frames", default=16, show_default=True, type=click.IntRange(min=0),
+              help="Recorded frames per camera the statistics are computed on (0: none).")  # fmt: skip
 @_reported
-def inspect(store: str, array: str | None, png: str | None, frames: int, camera: str | None, as_json: bool) -> None:
-    """Provenance, completeness and sizes of each array of a store."""
+def inspect(store: str, array: str | None, png: str | None, frames: int, camera: str | None, as_json: bool,
+            stats_frames: int) -> None:  # fmt: skip
+    """Provenance, completeness, sizes and row statistics of each array of a store (the statistics compare runs and
+    teachers: token norm, channel mean and spread, the first principal components' share of the variance; for
+    latent actions, the codes used)."""
+    from featcache.statistics import array_statistics, is_patch_array
     from featcache.store import open_store
 
-    if png and array not in (None, FEATURES):
-        raise BadInputError(f"--png draws the {FEATURES} array (frames beside their features' PCA); --array {array} "
-                            "has no picture")  # fmt: skip
     opened = {name: open_store(store, array=name) for name in _arrays_of(store, array)}
     drawn = None
     if png:
         from featcache.preview import render_preview
 
-        features = opened.get(FEATURES) or open_store(store, array=FEATURES)
-        drawn = str(render_preview(features, png, frames=frames, camera=camera))
+        drawable = [name for name, s in opened.items() if is_patch_array(s)]
+        if not drawable:
+            what = f"--array {array} has no picture" if array else "the store holds no such array"
+            raise BadInputError(f"--png draws an array of patch features beside its frames; {what}")
+        chosen = FEATURES if FEATURES in drawable else drawable[0]
+        drawn = str(render_preview(opened[chosen], png, frames=frames, camera=camera))
+    statistics = {name: {c: array_statistics(s, c, stats_frames) for c in s.cameras} if stats_frames else {}
+                  for name, s in opened.items()}  # fmt: skip
     if as_json:
-        described = {name: {"provenance": s.provenance.to_dict(), "status": s.summary()} for name, s in opened.items()}
+        described = {name: {"provenance": s.provenance.to_dict(), "status": s.summary(),
+                            "statistics": statistics[name]} for name, s in opened.items()}  # fmt: skip
         click.echo(json.dumps({"arrays": described, "png": drawn}, indent=2))
         return
     for name, opened_array in opened.items():
         click.echo(_summary_text(name, opened_array))
+        for camera_name, described in statistics[name].items():
+            click.echo(f"  {camera_name} statistics: {_statistics_text(described)}")
     if drawn:
         click.echo(f"preview: {drawn}")
+
+
+def _statistics_text(described: dict) -> str:
+    if not described["frames"]:
+        return "no frame written yet"
+    if "codes_used" in described:
+        return f"{described['frames']} frames: {described['codes_used']} codes used, {described['entropy_bits']:.2f} bits"
+    norm, mean, spread = described["token_norm"], described["channel_mean"], described["channel_std"]
+    pca = ", ".join(f"{v:.1%}" for v in described["pca_variance"])
+    return (f"{described['frames']} frames: token norm {norm['mean']:.3g} ± {norm['std']:.2g}; channel mean "
+            f"{mean['mean']:.3g} (spread {mean['std']:.2g}); channel std {spread['mean']:.3g} "
+            f"[{spread['min']:.2g}, {spread['max']:.2g}]; PCA 1-3: {pca} of the variance")
 
 
 def _summary_text(name: str, store: Any) -> str:

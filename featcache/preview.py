@@ -1,4 +1,5 @@
-"""A picture of a store: a few frames beside a PCA-to-RGB rendering of their teacher features."""
+"""A picture of a store: a few frames beside a PCA-to-RGB rendering of their teacher features (any array of patch
+tokens: VGGT's, Pi3's)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from featcache.sources import SourceSpec, open_source
 from featcache.sources.base import segments
 from featcache.store import FeatureStore
 
-__all__ = ["features_to_rgb", "render_preview"]
+__all__ = ["features_to_rgb", "recorded_rows_sample", "render_preview"]
 
 
 def features_to_rgb(features: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
@@ -26,15 +27,15 @@ def features_to_rgb(features: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     return (scaled * 255).astype(np.uint8).reshape(features.shape[0], *grid, 3)
 
 
-def _recorded_frames(store: FeatureStore, camera: str, count: int) -> dict[int, np.ndarray]:
-    """Up to ``count`` finite rows spread over the camera's recorded shards, verified, published or not: a preview
+def recorded_rows_sample(store: FeatureStore, camera: str, count: int) -> dict[int, np.ndarray]:
+    """Up to ``count`` valid rows spread over the camera's recorded shards, verified, published or not: a preview
     is for looking at a store while it is being made too. Reads at most ``count`` shards."""
     done = sorted(store.done_shards(camera, refresh=True))
     chosen = sorted({done[i] for i in np.linspace(0, len(done) - 1, min(count, len(done))).round().astype(int)})
     rows = {}
     for shard in chosen if done else ():
         record, values = store.recorded_rows(camera, shard)
-        finite = np.flatnonzero(np.isfinite(values).all(axis=(1, 2)))
+        finite = np.flatnonzero(~store.layout.kind.invalid_rows(values))
         for offset in finite[np.linspace(0, len(finite) - 1, min(len(finite), -(-count // len(chosen)))).astype(int)]:
             rows[record.start + int(offset)] = values[offset]
     return rows
@@ -60,7 +61,7 @@ def render_preview(store: FeatureStore, out: str | Path, frames: int = 4, camera
     if frames < 1:
         raise BadInputError(f"--frames must be >= 1, got {frames}")
     camera = camera or store.cameras[0]
-    written = _recorded_frames(store, store._camera(camera), frames)
+    written = recorded_rows_sample(store, store._camera(camera), frames)
     if not written:
         raise StoreError(f"store {store.path} has no written shard for camera {camera}")
     indices = sorted(written)
