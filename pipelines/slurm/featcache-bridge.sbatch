@@ -28,7 +28,8 @@ trap 'kill $SCHEDULER_PID 2>/dev/null || true; rm -f "$SCHEDULER_FILE"' EXIT
 for _ in $(seq 60); do [ -s "$SCHEDULER_FILE" ] && break; sleep 2; done
 export DASK_SCHEDULER=$("$VENV/bin/python" -c "import json,sys; print(json.load(open(sys.argv[1]))['address'])" "$SCHEDULER_FILE")
 
-# The workers: one per task, each task owns one GPU; one thread, since a task is a whole shard on the GPU.
+# The workers: one per task, each task owns one GPU; three task threads ([cluster] threads_per_worker's default):
+# while one shard runs the teacher on the GPU, the others decode and write.
 srun --kill-on-bad-exit=0 "$VENV/bin/dask" worker --scheduler-file "$SCHEDULER_FILE" \
   --nworkers 1 --nthreads 3 --memory-limit 0 --no-dashboard &
 WORKERS_PID=$!
