@@ -94,6 +94,8 @@ def _expand(value: Any, where: str, base: Path, is_path: bool) -> Any:
         return tuple(_expand(v, where, base, False) for v in value)
     if not isinstance(value, str):
         return value
+    if "\x00" in value:
+        raise BadInputError(f"{where} holds a NUL character")
     expanded = os.path.expandvars(value)
     unset = _UNEXPANDED.search(expanded)
     if unset:
@@ -109,9 +111,13 @@ def load_job_spec(path: str | Path) -> JobSpec:
     """Read and check a job spec. Paths are relative to the spec's folder; ``$VAR``/``${VAR}`` are expanded."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise BadInputError(f"job spec not found: {path}") from None
+    except UnicodeDecodeError as err:
+        raise BadInputError(f"job spec {path} is not UTF-8 text (byte {err.start} is {err.object[err.start]:#04x})") from None
+    except OSError as err:
+        raise BadInputError(f"cannot read job spec {path}: {err.strerror or err}") from None
     except tomllib.TOMLDecodeError as err:
         raise BadInputError(f"job spec {path} is not valid TOML: {err}") from None
     unknown = sorted(set(data) - set(SECTIONS))
