@@ -251,7 +251,7 @@ def write_tfrecord(path: Path, records: list[bytes]) -> None:
     """A TFRecord file of ``records``, framed as TensorFlow frames them."""
     import struct
 
-    from featcache.sources.tfrecord import masked_crc
+    from featcache.sources.rlds.tfrecord import masked_crc
 
     with open(path, "wb") as f:
         for data in records:

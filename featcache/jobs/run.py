@@ -18,7 +18,9 @@ from featcache.runner import ExtractFailed, extract
 from featcache.runner.run import check_device, make_executor, store_layout, wanted_provenance
 from featcache.sources import open_source
 from featcache.sources.content import content_check
-from featcache.store import StoreLock, StoreWriter, open_existing_store, recover_swap, swap_in, unverified_shards
+from featcache.store import (StoreLock, StoreWriter, open_existing_store, recorded_sources, recover_swap, swap_in,
+                             unverified_shards)  # fmt: skip
+from featcache.store.layout import DATASET_FILES
 from featcache.teachers.registry import resolve_teacher
 from featcache.verify import verify_store
 
@@ -105,7 +107,7 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
             and existing.is_complete
             and existing.published.fingerprint == info.fingerprint
             and not any(unverified_shards(existing, spec.verify.level).values())
-            and content_check(info, update_cache=True)(Path(spec.store)) is None
+            and content_check(info, recorded_sources, DATASET_FILES, update_cache=True)(Path(spec.store)) is None
         ):
             result.status = "up-to-date"
             log.info("run: store %s is up to date with its dataset and verified; nothing to do", spec.store)

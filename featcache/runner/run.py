@@ -22,7 +22,7 @@ from featcache.runner.executors import DaskExecutor, Executor, InProcess
 from featcache.runner.plan import ExtractJob, ShardReceipt, plan_units
 from featcache.sources.base import DatasetInfo, FrameSource, SourceSpec, segments
 from featcache.sources.content import content_check
-from featcache.sources.lerobot import open_source
+from featcache.sources.formats import open_source
 from featcache.store import (
     DatasetState,
     FeatureStore,
@@ -33,8 +33,10 @@ from featcache.store import (
     StoreLock,
     TeacherIdentity,
     prepare_store,
+    recorded_sources,
     swap_in,
 )
+from featcache.store.layout import DATASET_FILES
 from featcache.teachers.registry import spec_from_provenance
 
 if TYPE_CHECKING:
@@ -211,7 +213,7 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     prepared = prepare_store(
         options.out, wanted_provenance(info, teacher, layout), info.frame_indices(), info.fingerprint_of,
         rebuild=options.overwrite, rebuild_identical=options.rebuild_identical,
-        content_changed=content_check(info, update_cache=True),
+        content_changed=content_check(info, recorded_sources, DATASET_FILES, update_cache=True),
     )  # fmt: skip
     if summary.grew_from_frames is None:
         summary.grew_from_frames = prepared.grew_from_frames

@@ -14,9 +14,9 @@ import torch
 
 from featcache.errors import SourceError
 from featcache.runner.plan import ExtractJob, ShardReceipt, ShardUnit
-from featcache.sources.base import SourceSpec, segments
+from featcache.sources.base import FrameSource, SourceSpec, segments
 from featcache.sources.content import unit_entry
-from featcache.sources.lerobot import LeRobotSource, open_source
+from featcache.sources.formats import open_source
 from featcache.store.writer import StoreWriter
 from featcache.teachers.base import TeacherRecipe
 from featcache.teachers.registry import load_teacher
@@ -31,14 +31,14 @@ _DEVICE_LOCKS: dict[str, threading.Lock] = {}
 
 
 @lru_cache(maxsize=2)
-def _open_source(spec: SourceSpec, dataset_fingerprint: str) -> LeRobotSource:
+def _open_source(spec: SourceSpec, dataset_fingerprint: str) -> FrameSource:
     source = open_source(spec)
     if source.info.fingerprint != dataset_fingerprint:
         raise SourceError(f"dataset {source.root} changed since the run was planned; start the run again")
     return source
 
 
-def _source(spec: SourceSpec, dataset_fingerprint: str) -> LeRobotSource:
+def _source(spec: SourceSpec, dataset_fingerprint: str) -> FrameSource:
     with _LOADING:
         return _open_source(spec, dataset_fingerprint)
 
@@ -68,7 +68,7 @@ def _device(requested: str) -> str:
 
 
 def _decode_segments(
-    job: ExtractJob, source: LeRobotSource, unit: ShardUnit, sources: dict[str, list]
+    job: ExtractJob, source: FrameSource, unit: ShardUnit, sources: dict[str, list]
 ) -> tuple[list[tuple[int, int, Any]], list[dict[str, Any]]]:
     """The teacher's inputs for each episode run in the shard's new rows, as ``(offset in shard, rows, inputs)``;
     with ``skip-episode``, the episodes that cannot be decoded instead, with their errors. Each file decoded from is

@@ -1,14 +1,18 @@
-"""What the runner needs of a dataset: its episodes and cameras, and frames decoded in order."""
+"""What every caller needs of a dataset, whatever its format: its episodes and cameras (``DatasetInfo``), frames
+decoded in order, its rows and columns as training reads them, and their statistics (``FrameSource``)."""
 
 from __future__ import annotations
 
 import bisect
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, Protocol
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from featcache.errors import SourceError
 from featcache.spec import fingerprint
 
 __all__ = ["Episode", "DatasetInfo", "FrameSource", "Segment", "SourceSpec", "segments"]
@@ -97,7 +101,7 @@ class SourceSpec:
     repo_id: str | None = None
     revision: str | None = None
     cameras: tuple[str, ...] = ()
-    format: str | None = None  # "rlds": ``root`` must be an RLDS folder; else what ``root`` holds decides
+    format: str | None = None  # a registered format ("rlds": ``root`` must be an RLDS folder); else ``root`` decides
 
     @classmethod
     def from_provenance(cls, dataset: Any, root: str | None = None) -> SourceSpec:
@@ -105,20 +109,81 @@ class SourceSpec:
         return cls(root=root or dataset.root, repo_id=dataset.repo_id, revision=dataset.revision)
 
 
-class FrameSource(Protocol):
+class FrameSource(ABC):
+    """A dataset opened for reading, of any registered format (``featcache.sources.formats``).
+
+    A format implements the abstract members; the checks every format owes its callers (a frame range inside its
+    episode, a row inside the dataset, frames of the size the dataset gives) are made here, once.
+    """
+
+    spec: SourceSpec  # what was opened, pinned (a hub dataset: to the commit it names now): what workers reopen
+    root: Path  # the folder its files are in, resolved
     info: DatasetInfo
+    # How ``frames`` names the size frames must have, in its refusal: where that size comes from in this format.
+    declared_shape = "the dataset declares"
+
+    @property
+    def lerobot_reads(self) -> bool:
+        """Whether lerobot's own ``LeRobotDataset`` reads this dataset's rows (training then reads them through it)."""
+        return False
+
+    def fetch(self) -> None:
+        """Bring the dataset's files here where they are elsewhere (a hub dataset); a local folder needs nothing."""
+
+    @abstractmethod
+    def check_files(self) -> None:
+        """Refuse (``SourceError``, naming it) a missing file of the chosen cameras, before any work."""
+
+    @abstractmethod
+    def check_episode(self, episode: int) -> None:
+        """Refuse (``SourceError``, naming it) an episode whose rows are not what the metadata says."""
+
+    def frame_shape(self, camera: str) -> tuple[int, int]:
+        """(height, width) of ``camera``'s frames."""
+        return self.info.frame_shapes[camera]
 
     def frames(self, camera: str, episode: Episode, first: int, stop: int) -> np.ndarray:
         """Frames ``[first, stop)`` of an episode (positions within it) as ``[n, H, W, 3]`` uint8 RGB."""
-        ...
+        if not 0 <= first < stop <= episode.length:
+            raise SourceError(f"episode {episode.index} has {episode.length} frames; asked for [{first}, {stop})")
+        self.check_episode(episode.index)
+        what = f"episode {episode.index}, camera {camera}"
+        frames = self._decode(camera, episode, first, stop, what)
+        expected = self.frame_shape(camera)
+        if frames.shape[1:3] != expected:
+            raise SourceError(f"{what}: frames are {frames.shape[1]}x{frames.shape[2]}, {self.declared_shape} "
+                              f"{expected[0]}x{expected[1]}")  # fmt: skip
+        return frames
 
-    def check_files(self) -> None:
-        """Refuse (``SourceError``, naming it) a missing file of the chosen cameras, before any work."""
-        ...
+    @abstractmethod
+    def _decode(self, camera: str, episode: Episode, first: int, stop: int, what: str) -> np.ndarray:
+        """``frames``' work once the range is checked: the frames decoded, ``what`` naming them in errors."""
 
-    def check_episode(self, episode: int) -> None:
-        """Refuse (``SourceError``, naming it) an episode whose rows are not what the metadata says."""
-        ...
+    @abstractmethod
+    def column(self, name: str) -> np.ndarray:
+        """Numeric column ``name`` of every frame (the actions: ``action``), ``[num_frames, D]`` float64 by global
+        index."""
+
+    def row(self, index: int, camera: str) -> dict[str, Any]:
+        """Global frame ``index`` as a training item reads it, as lerobot's ``LeRobotDataset[i]`` names it: at least
+        ``index``, ``episode_index``, ``frame_index``, ``task`` and the ``action``, with ``camera``'s frame
+        (``[H, W, 3]`` uint8 RGB)."""
+        if not 0 <= index < self.info.num_frames:
+            raise SourceError(f"{self.root}: no frame {index} (the dataset has {self.info.num_frames})")
+        episode = self.info.episode_of(index)
+        position = index - episode.start
+        values = self._row_values(episode, position)
+        values[camera] = self.frames(camera, episode, position, position + 1)[0]
+        return values
+
+    @abstractmethod
+    def _row_values(self, episode: Episode, position: int) -> dict[str, Any]:
+        """``row``'s values but the frame, for the frame at ``position`` of ``episode``."""
+
+    @abstractmethod
+    def stats(self, column: str) -> dict[str, np.ndarray] | None:
+        """Per-dimension statistics of numeric column ``column`` over the dataset (``min``, ``max``, and ``q01``/
+        ``q99`` where the format has them), or ``None`` where the dataset holds none."""
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ or rewriting another column, such as actions or labels, changes nothing the targ
 hashes each unit it decodes frames from *before* decoding them and keeps the digest in the shard's record with the
 file's (size, mtime_ns): a file changed after it was hashed is then found changed later, never recorded as what
 was read. Every later run (and glad-train) checks those files cheaply: by (size, mtime_ns) against the records and
-what a check last found (a small cache in the store, ``dataset-files.json``), re-hashing only a unit whose file's
+what a check last found (a small cache file the caller names: the store's ``dataset-files.json``), re-hashing only a unit whose file's
 size or time differs. A unit whose bytes differ is a change of every old episode it holds.
 """
 
@@ -25,9 +25,8 @@ from featcache.errors import SourceError, listed
 from featcache.sources.base import DatasetInfo
 from featcache.fsutil import checksum_file, write_json_atomic
 
-__all__ = ["CHECK_CACHE", "changed_episodes", "changed_units", "column_unit", "content_check", "unit_entry"]
+__all__ = ["changed_episodes", "changed_units", "column_unit", "content_check", "unit_entry"]
 
-CHECK_CACHE = "dataset-files.json"  # in the store's folder: {unit: [size, mtime_ns, sha256]}
 _COLUMN = "#"
 
 # Per process, by what the file is now: a worker hashes each unit once however many of its shards read it.
@@ -155,16 +154,16 @@ def changed_episodes(info: DatasetInfo, changed: Mapping[str, str], num_episodes
     return f"the content of {'; '.join(named[:3])}{more} changed"
 
 
-def content_check(info: DatasetInfo, update_cache: bool) -> Callable[[Path], str | None]:
+def content_check(info: DatasetInfo, recorded: Callable[[Path], Mapping[str, set[tuple]]], cache_name: str,
+                  update_cache: bool) -> Callable[[Path], str | None]:  # fmt: skip
     """What changed in what the rows of a store (given its path) were decoded from, in ``info``'s dataset, as one
-    line naming the episodes (``prepare_store``'s ``content_changed``); ``update_cache`` only under the store's
-    lock."""
-    from featcache.store import recorded_sources
+    line naming the episodes (``prepare_store``'s ``content_changed``). The store's own parts are the caller's to
+    name: ``recorded`` (``featcache.store.recorded_sources``) gives what a store's records say each unit was, and
+    ``cache_name`` is the file in the store's folder that remembers what a check found (``{unit: [size, mtime_ns,
+    sha256]}``: ``featcache.store.layout.DATASET_FILES``); ``update_cache`` only under the store's lock."""
 
     def changed(path: Path) -> str | None:
-        units = changed_units(info.root, recorded_sources(path), info.unit_files, Path(path) / CHECK_CACHE,
-                              update_cache)
+        units = changed_units(info.root, recorded(path), info.unit_files, Path(path) / cache_name, update_cache)
         return changed_episodes(info, units, len(info.episodes))
 
     return changed
-

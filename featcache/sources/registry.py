@@ -8,6 +8,7 @@ from importlib import resources
 
 from featcache.errors import SourceError
 from featcache.sources.base import SourceSpec
+from featcache.sources.formats import DEFAULT_FORMAT
 
 __all__ = ["DatasetPreset", "dataset_preset", "dataset_presets", "resolve_source"]
 
@@ -18,7 +19,8 @@ class DatasetPreset:
     cameras: tuple[str, ...]
     repo_id: str = ""  # a hub repo; none for an RLDS folder, which is on disk only
     description: str = ""
-    format: str = "lerobot"  # lerobot (v2.0, v2.1, v3.0: local or from the hub) or rlds (a local folder)
+    format: str = DEFAULT_FORMAT  # a registered format (featcache.sources.formats): lerobot (v2.0, v2.1, v3.0: local
+    # or from the hub) or rlds (a local folder)
     version: str = ""  # the copy's LeRobot codebase version
     fps: float = 0.0
     episodes: int = 0
@@ -58,7 +60,8 @@ def resolve_source(
             raise SourceError(f"dataset preset {dataset!r} is an RLDS folder on disk (there is no hub copy to fetch): "
                               "give --rlds DIR, the folder holding its dataset_info.json and TFRecord shards")
         return SourceSpec(root=root, repo_id=repo_id or preset.repo_id, revision=revision,
-                          cameras=cameras or preset.cameras, format=fmt or ("rlds" if preset.format == "rlds" else None))
+                          cameras=cameras or preset.cameras,
+                          format=fmt or (preset.format if preset.format != DEFAULT_FORMAT else None))  # fmt: skip
     if root is None and repo_id is None:
         raise SourceError("give a dataset: --dataset NAME, --rlds DIR, --root DIR or --repo-id ID")
     return SourceSpec(root=root, repo_id=repo_id, revision=revision, cameras=cameras, format=fmt)

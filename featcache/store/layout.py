@@ -37,6 +37,7 @@ RECORDS_DIR_V1 = "_featcache/shards"
 RECORDS = "_records"
 VERIFIED = "_verified"
 QUANTISER = "_quantiser.json"
+DATASET_FILES = "dataset-files.json"  # what the last content check found of the dataset's files (sources.content)
 INDEX_CHUNK = 65536
 
 

@@ -17,7 +17,7 @@ from torch.utils.data import Dataset
 
 from featcache.arrays import FEATURES
 from featcache.images import to_rgb
-from featcache.sources import SourceSpec, open_source
+from featcache.sources import FrameSource, SourceSpec, open_source
 from featcache.store import FeatureStore, open_store
 from glad_train.data.actions import ActionTokens
 from glad_train.data.augment import UniVLAAugment, crop_targets
@@ -53,7 +53,7 @@ class SourceRows:
     """A dataset's rows as lerobot's ``LeRobotDataset[i]`` gives them (the camera's frame ``[C, H, W]`` uint8, the
     data columns, ``task``), read through featcache's source: for the layouts lerobot 0.6.1 refuses (v2.x)."""
 
-    def __init__(self, source: Any, camera: str) -> None:
+    def __init__(self, source: FrameSource, camera: str) -> None:
         self.source, self.camera = source, camera
 
     def __len__(self) -> int:
@@ -72,8 +72,7 @@ def _open_lerobot(root: str, camera: str) -> Any:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     source = open_source(SourceSpec(root=root))
-    meta = getattr(source, "meta", None)
-    if meta is None or not meta.lerobot_reads:  # an RLDS folder, a v2.x dataset
+    if not source.lerobot_reads:  # an RLDS folder, a v2.x dataset
         return SourceRows(source, camera)
     episodes = [e.index for e in source.info.episodes if e.length > 0]
     try:
@@ -84,14 +83,9 @@ def _open_lerobot(root: str, camera: str) -> Any:
 
 
 def action_bounds(root: str, column: str = "action") -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """OpenVLA's bin bounds: the 1st and 99th percentiles of each action dimension (min and max without them)."""
-    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-
-    meta = open_source(SourceSpec(root=root)).meta
-    if meta.lerobot_reads:
-        stats = (LeRobotDatasetMetadata(_local_repo_id(root), root=root).stats or {}).get(column)
-    else:
-        stats = meta.stats().get(column)
+    """OpenVLA's bin bounds: the 1st and 99th percentiles of each action dimension (min and max without them), from
+    the dataset's statistics of ``column`` (``FrameSource.stats``)."""
+    stats = open_source(SourceSpec(root=root)).stats(column)
     if not stats:
         raise ConfigError(f"the dataset at {root} has no statistics for {column!r}, needed for the action bins")
     low, high = (stats["q01"], stats["q99"]) if "q01" in stats and "q99" in stats else (stats["min"], stats["max"])

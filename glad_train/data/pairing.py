@@ -12,7 +12,8 @@ from featcache.arrays import FEATURES, LATENT_ACTIONS
 from featcache.errors import MissingArrayError, MissingRowsError
 from featcache.sources import DatasetInfo, SourceSpec, open_source
 from featcache.sources.content import content_check
-from featcache.store import FeatureStore, open_store
+from featcache.store import FeatureStore, open_store, recorded_sources
+from featcache.store.layout import DATASET_FILES
 from glad_train.errors import ConfigError, DataMismatchError
 
 log = logging.getLogger("glad_train")
@@ -108,7 +109,7 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
             f"store {cache} was not made from the dataset at {root} ({'; '.join(differences)}); "
             "extract a store from this dataset, or give the --root it was made from"
         )
-    changed = content_check(info, update_cache=False)(Path(cache))  # a reader: hashes what changed, records nothing
+    changed = content_check(info, recorded_sources, DATASET_FILES, update_cache=False)(Path(cache))  # a reader: hashes what changed, records nothing
     if changed:
         raise DataMismatchError(
             f"dataset {root}: {changed} since store {cache} was made from it, so its targets are not of these images; "

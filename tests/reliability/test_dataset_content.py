@@ -17,7 +17,7 @@ from PIL import Image
 from featcache.arrays import LATENT_ACTIONS
 from featcache.errors import DatasetChangedError
 from featcache.sources import SourceSpec, open_source
-from featcache.sources.content import CHECK_CACHE
+from featcache.store.layout import DATASET_FILES
 from featcache.store import open_store
 from featcache.teachers.registry import resolve_teacher
 from glad_train.data.pairing import open_paired
@@ -72,7 +72,7 @@ def test_a_touched_file_is_hashed_once_and_a_changed_video_is_named(dataset, tin
     video = dataset / info.episode_files[0][TOP]
     os.utime(video, ns=(1, 1))  # the same bytes at another time: re-hashed once, then remembered
     assert run_extract(dataset, tiny_teacher, out).shards_done == 0
-    assert json.loads((out / CHECK_CACHE).read_text())[info.episode_files[0][TOP]][:2] == [video.stat().st_size, 1]
+    assert json.loads((out / DATASET_FILES).read_text())[info.episode_files[0][TOP]][:2] == [video.stat().st_size, 1]
     data_file = dataset / info.episode_files[0][WRIST].partition("#")[0]
     table = pq.read_table(data_file)  # another column written into the data file: the images are the same
     pq.write_table(table.append_column("labels", pa.array(range(table.num_rows))), data_file)

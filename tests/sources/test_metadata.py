@@ -12,8 +12,8 @@ import pytest
 
 from featcache.sample import append_sample_episodes
 from featcache.sources import SourceSpec, open_source
-from featcache.sources.lerobot import _check_layout, episode_fingerprint
-from featcache.sources.metadata import DatasetMetadata
+from featcache.sources.lerobot.source import _check_layout, episode_fingerprint
+from featcache.sources.lerobot.metadata import DatasetMetadata
 
 
 def _plain(row: dict) -> str:

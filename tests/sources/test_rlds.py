@@ -19,7 +19,7 @@ from featcache.options import SourceOptions
 from featcache.runner import ExtractOptions, extract
 from featcache.sources import SourceSpec, open_source
 from featcache.sources.rlds import RLDSSource
-from featcache.sources.tfrecord import iter_records, parse_example
+from featcache.sources.rlds.tfrecord import iter_records, parse_example
 from featcache.store import open_store
 from tests.helpers import v2_frame, write_rlds_dataset, write_v2_dataset
 
@@ -52,7 +52,7 @@ def test_episodes_in_tfds_order_frames_in_step_order(rlds):
 
 def test_the_index_is_read_once_and_kept_while_the_shards_stay(rlds, monkeypatch):
     open_source(SourceSpec(root=str(rlds)))
-    import featcache.sources.rlds as module
+    import featcache.sources.rlds.source as module
 
     def refuse(path):
         raise AssertionError(f"{path} was indexed again")

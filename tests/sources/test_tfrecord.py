@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from featcache.errors import SourceError
-from featcache.sources.tfrecord import iter_records, masked_crc, parse_example, read_record
+from featcache.sources.rlds.tfrecord import iter_records, masked_crc, parse_example, read_record
 from tests.helpers import an_example, write_tfrecord
 
 

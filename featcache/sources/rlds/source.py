@@ -1,7 +1,7 @@
 """RLDS datasets as TFDS writes them (OXE ``bridge``, ``modified_libero_rlds``), read without TensorFlow.
 
 A folder holds ``dataset_info.json``, ``features.json`` and the split's TFRecord shards
-(``NAME-train.tfrecord-00000-of-00016`` …), one ``tf.train.Example`` per episode (``featcache.sources.tfrecord``),
+(``NAME-train.tfrecord-00000-of-00016`` …), one ``tf.train.Example`` per episode (``featcache.sources.rlds.tfrecord``),
 nested keys flattened with ``/``: ``steps/observation/<camera>`` a bytes list of the episode's JPEG (or PNG)
 frames, ``steps/action``, ``steps/language_instruction``, ``steps/is_first``/``is_last``. Episodes are in TFDS order
 (shards in order, records in order), frames in step order, and the global frame index is the running step count.
@@ -27,8 +27,9 @@ from PIL import Image
 
 from featcache.cache import cache_dir
 from featcache.errors import SourceError
-from featcache.sources.base import DatasetInfo, Episode, SourceSpec
-from featcache.sources.tfrecord import Record, iter_records, parse_example, read_record
+from featcache.sources.base import DatasetInfo, Episode, FrameSource, SourceSpec
+from featcache.sources.formats import register_source_format
+from featcache.sources.rlds.tfrecord import Record, iter_records, parse_example, read_record
 from featcache.spec import fingerprint
 
 __all__ = ["RLDSSource", "is_rlds"]
@@ -120,8 +121,10 @@ def _decode_image(data: bytes, what: str) -> np.ndarray:
         raise SourceError(f"{what}: the image bytes cannot be decoded ({err})") from None
 
 
-class RLDSSource:
+class RLDSSource(FrameSource):
     """Frames of an RLDS folder (``SourceSpec.root``), decoded with Pillow, one episode record at a time."""
+
+    declared_shape = "the dataset's first are"
 
     def __init__(self, spec: SourceSpec, split: str = "train") -> None:
         root = Path(spec.root).expanduser().resolve()
@@ -173,9 +176,6 @@ class RLDSSource:
         path = self.root / self._files[where.shard]
         return parse_example(read_record(path, where.record), f"{path}: episode {episode}")
 
-    def fetch(self) -> None:
-        """A local folder: nothing to download."""
-
     def check_files(self) -> None:
         for path in self.shards:
             if not path.is_file():
@@ -183,9 +183,6 @@ class RLDSSource:
 
     def check_episode(self, episode: int) -> None:
         """The record's checksums are checked whenever it is read."""
-
-    def frame_shape(self, camera: str) -> tuple[int, int]:
-        return self.info.frame_shapes[camera]
 
     def column(self, name: str) -> np.ndarray:
         """``steps/<name>`` of every frame (``action``: the step's action), ``[num_frames, D]`` float64, read
@@ -199,29 +196,27 @@ class RLDSSource:
             parts.append(values.astype(np.float64).reshape(episode.length, -1))
         return np.concatenate(parts)
 
-    def row(self, index: int, camera: str) -> dict[str, Any]:
-        """Global frame ``index`` as a training item reads it (as ``LeRobotSource.row``): ``index``,
-        ``episode_index``, ``frame_index``, ``task``, ``action`` (the step's), and ``camera``'s frame."""
-        if not 0 <= index < self.info.num_frames:
-            raise SourceError(f"{self.root}: no frame {index} (the dataset has {self.info.num_frames})")
-        episode = self.info.episode_of(index)
-        position = index - episode.start
-        actions = np.asarray(self._example(episode.index).get("steps/action", np.zeros(0)), dtype=np.float32)
-        return {"index": index, "episode_index": episode.index, "frame_index": position,
-                "task": episode.tasks[0] if episode.tasks else "",
-                "action": actions.reshape(episode.length, -1)[position] if actions.size else actions,
-                camera: self.frames(camera, episode, position, position + 1)[0]}  # fmt: skip
+    def stats(self, column: str) -> dict[str, np.ndarray]:
+        """Computed from ``column`` (a TFDS folder keeps no statistics): ``min``, ``max``, ``mean``, ``std``, and the
+        1st and 99th percentiles (``q01``, ``q99``) OpenVLA bins actions between."""
+        values = self.column(column)
+        return {"min": values.min(0), "max": values.max(0), "mean": values.mean(0), "std": values.std(0),
+                "q01": np.quantile(values, 0.01, axis=0), "q99": np.quantile(values, 0.99, axis=0)}  # fmt: skip
 
-    def frames(self, camera: str, episode: Episode, first: int, stop: int) -> np.ndarray:
-        if not 0 <= first < stop <= episode.length:
-            raise SourceError(f"episode {episode.index} has {episode.length} frames; asked for [{first}, {stop})")
-        what = f"episode {episode.index}, camera {camera}"
+    def _row_values(self, episode: Episode, position: int) -> dict[str, Any]:
+        """As ``LeRobotSource``'s rows name them: ``index``, ``episode_index``, ``frame_index``, ``task``, and
+        ``action`` (the step's)."""
+        actions = np.asarray(self._example(episode.index).get("steps/action", np.zeros(0)), dtype=np.float32)
+        return {"index": episode.start + position, "episode_index": episode.index, "frame_index": position,
+                "task": episode.tasks[0] if episode.tasks else "",
+                "action": actions.reshape(episode.length, -1)[position] if actions.size else actions}  # fmt: skip
+
+    def _decode(self, camera: str, episode: Episode, first: int, stop: int, what: str) -> np.ndarray:
         images = self._example(episode.index).get(CAMERA_PREFIX + camera)
         if not isinstance(images, list) or len(images) != episode.length:
             count = len(images) if isinstance(images, list) else 0
             raise SourceError(f"{self.root}: {what}: {count} images for {episode.length} steps")
-        frames = np.stack([_decode_image(bytes(images[i]), f"{self.root}: {what}, step {i}") for i in range(first, stop)])
-        if frames.shape[1:3] != self.info.frame_shapes[camera]:
-            raise SourceError(f"{what}: frames are {frames.shape[1]}x{frames.shape[2]}, the dataset's first are "
-                              f"{self.info.frame_shapes[camera][0]}x{self.info.frame_shapes[camera][1]}")
-        return frames
+        return np.stack([_decode_image(bytes(images[i]), f"{self.root}: {what}, step {i}") for i in range(first, stop)])
+
+
+register_source_format("rlds", is_rlds, RLDSSource)

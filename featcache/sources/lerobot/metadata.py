@@ -17,6 +17,7 @@ datasets are still downloaded by lerobot; their cached copy is then read here.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,11 @@ import pyarrow.parquet as pq
 
 from featcache.errors import SourceError
 
-__all__ = ["DatasetMetadata", "DatasetMetadataV2", "read_metadata"]
+__all__ = ["SUPPORTED_VERSION", "VERSION", "DatasetMetadata", "DatasetMetadataV2", "read_metadata"]
+
+SUPPORTED_VERSION = "v3.0"
+VERSION = re.compile(r"^v?(\d+)\.(\d+)")  # a codebase version (v3.0) or a hub tag naming one
+STATS = Path("meta") / "stats.json"
 
 EPISODES_DIR = Path("meta") / "episodes"
 REQUIRED_INFO = ("codebase_version", "fps", "features", "data_path", "video_path")
@@ -113,6 +118,17 @@ class DatasetMetadata:
         table = pq.read_table(self.root / "meta" / "tasks.parquet").to_pandas()
         return {int(row.task_index): str(task) for task, row in table.iterrows()}
 
+    def stats(self) -> dict[str, dict[str, Any]]:
+        """Per feature, statistics over the dataset (``min``, ``max``; v3.0 and v2.0 also ``mean``, ``std``, and
+        v3.0 ``q01``/``q99``): ``meta/stats.json`` as lerobot writes it, else what the layout keeps per episode."""
+        path = self.root / STATS
+        if path.is_file():
+            return json.loads(path.read_text())
+        return self._episode_stats()
+
+    def _episode_stats(self) -> dict[str, dict[str, Any]]:
+        return {}
+
 
 REQUIRED_INFO_V2 = ("codebase_version", "fps", "features", "data_path")
 EPISODES_JSONL = Path("meta") / "episodes.jsonl"
@@ -191,12 +207,8 @@ class DatasetMetadataV2(DatasetMetadata):
     def tasks(self) -> dict[int, str]:
         return {int(row["task_index"]): str(row["task"]) for row in _jsonl(self.root / "meta" / "tasks.jsonl")}
 
-    def stats(self) -> dict[str, dict[str, Any]]:
-        """Per feature, ``min`` and ``max`` over the dataset: ``stats.json`` (v2.0), or ``episodes_stats.jsonl`` (v2.1)
-        aggregated as lerobot aggregates them."""
-        path = self.root / "meta" / "stats.json"
-        if path.is_file():
-            return json.loads(path.read_text())
+    def _episode_stats(self) -> dict[str, dict[str, Any]]:
+        """v2.1's ``episodes_stats.jsonl`` aggregated as lerobot aggregates it (``min`` and ``max``)."""
         merged: dict[str, dict[str, Any]] = {}
         for entry in _jsonl(self.root / "meta" / "episodes_stats.jsonl"):
             for feature, values in entry["stats"].items():

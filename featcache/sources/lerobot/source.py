@@ -1,11 +1,9 @@
-"""LeRobot datasets, v3.0 and (local) v2.0/v2.1: metadata read with pyarrow (``featcache.sources.metadata``), frames
-decoded with PyAV; hub datasets (v3.0) pinned and downloaded through lerobot's own code. The only module that imports lerobot, and only for the
-hub."""
+"""LeRobot datasets, v3.0 and (local) v2.0/v2.1: metadata read with pyarrow (``featcache.sources.lerobot.metadata``),
+frames decoded with PyAV; hub datasets pinned and downloaded by ``featcache.sources.lerobot.hub``."""
 
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import replace
 from functools import cached_property, lru_cache
 from pathlib import Path
@@ -19,13 +17,12 @@ from featcache.errors import SourceError
 from featcache.sources.base import DatasetInfo, Episode, FrameSource, SourceSpec
 from featcache.sources.content import column_unit
 from featcache.sources.decode import decode_png, decode_video_run
-from featcache.sources.metadata import read_metadata
+from featcache.sources.formats import register_source_format
+from featcache.sources.lerobot.hub import download_pattern, failure, has_local_copy, hub_download, hub_metadata, pin_revision
+from featcache.sources.lerobot.metadata import SUPPORTED_VERSION, VERSION, read_metadata
 from featcache.spec import fingerprint
 
-__all__ = ["LeRobotSource", "open_source", "episode_fingerprint"]
-
-SUPPORTED_VERSION = "v3.0"
-_VERSION = re.compile(r"^v?(\d+)\.(\d+)")
+__all__ = ["LeRobotSource", "episode_fingerprint"]
 
 
 def _check_layout(root: Path) -> tuple[dict[str, Any], int]:
@@ -40,7 +37,7 @@ def _check_layout(root: Path) -> tuple[dict[str, Any], int]:
     except json.JSONDecodeError as err:
         raise SourceError(f"{info_path} is not valid JSON: {err}") from None
     version = str(info.get("codebase_version", ""))
-    match = _VERSION.match(version)
+    match = VERSION.match(version)
     if not match:
         raise SourceError(f"{info_path} has no readable codebase_version ({version!r})")
     if int(match[1]) > 3:
@@ -53,120 +50,6 @@ def _check_layout(root: Path) -> tuple[dict[str, Any], int]:
             "of the dataset)"
         )
     return info, int(match[1])
-
-
-def _hub_cache() -> Path:
-    """Where lerobot keeps hub datasets: ``$HF_LEROBOT_HOME/hub``, a Hugging Face cache of its own."""
-    from lerobot.utils import constants
-
-    return constants.HF_LEROBOT_HUB_CACHE
-
-
-def _has_local_copy(repo_id: str) -> bool:
-    """Whether lerobot reads ``repo_id`` from ``$HF_LEROBOT_HOME/<repo_id>`` (a dataset recorded or converted there)
-    instead of the hub: then there is no hub revision to pin."""
-    from lerobot.datasets.utils import has_legacy_hub_download_metadata
-    from lerobot.utils import constants
-
-    local = constants.HF_LEROBOT_HOME / repo_id
-    return (local / "meta" / "info.json").is_file() and not has_legacy_hub_download_metadata(local)
-
-
-def _pin_revision(repo_id: str, revision: str | None) -> str:
-    """The commit that ``revision`` of a hub dataset names now. Without one, lerobot's own choice: the newest
-    ``v3.x`` version tag. Where the hub cannot be asked (``HF_HUB_OFFLINE=1``), the commit the cache recorded for
-    that name; lerobot's tag lookup needs the hub, so offline the default is the ``v3.0`` tag itself."""
-    from huggingface_hub import HfApi, constants
-    from lerobot.datasets.utils import is_valid_version
-
-    from featcache.hub import route_hub_logs
-
-    route_hub_logs()
-    wanted = revision or SUPPORTED_VERSION
-    if is_valid_version(wanted) and not constants.is_offline_mode():
-        wanted = _version_tag(repo_id, wanted)
-    try:
-        return HfApi().resolve_revision(repo_id, repo_type="dataset", revision=wanted, cache_dir=_hub_cache()).resolved
-    except Exception as err:  # the hub's errors are many; the user needs one line
-        raise _failure(err, repo_id, wanted) from err
-
-
-def _hub_metadata(repo_id: str, revision: str | None) -> Path:
-    """The folder of a hub dataset's metadata at ``revision``, downloaded into lerobot's cache (once): by lerobot
-    for a v3.0 dataset, by huggingface_hub for a v2.x one (which lerobot refuses once it has read its info.json)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.datasets.utils import BackwardCompatibilityError
-
-    try:
-        return Path(LeRobotDatasetMetadata(repo_id, revision=revision).root)
-    except (BackwardCompatibilityError, NotImplementedError):  # lerobot's answers to v2.1 and to v2.0
-        if _has_local_copy(repo_id):  # recorded or converted into $HF_LEROBOT_HOME/<repo_id>: read it there
-            from lerobot.utils import constants
-
-            return constants.HF_LEROBOT_HOME / repo_id
-        return _hub_download(repo_id, revision, ["meta/*"])
-    except Exception as err:  # lerobot and the hub raise many kinds; the user needs one line
-        raise _failure(err, repo_id, revision) from err
-
-
-def _hub_download(repo_id: str, revision: str | None, patterns: list[str]) -> Path:
-    """The files of a hub dataset matching ``patterns`` at ``revision``, into lerobot's cache: what is there is not
-    fetched again, and a download cut short resumes."""
-    from huggingface_hub import snapshot_download
-
-    try:
-        return Path(snapshot_download(repo_id, repo_type="dataset", revision=revision, cache_dir=_hub_cache(),
-                                      allow_patterns=patterns))  # fmt: skip
-    except Exception as err:  # the hub's errors are many; the user needs one line
-        raise _failure(err, repo_id, revision) from err
-
-
-def _patterns(template: str, **known: str) -> str:
-    """A path template of info.json as a download pattern: the fields given filled in, every other one ``*``."""
-    return re.sub(r"\{[^}]*\}", lambda m: known.get(m[0][1:-1].split(":")[0], "*"), template)
-
-
-def _version_tag(repo_id: str, version: str) -> str:
-    """The repo's tag for codebase ``version``, as lerobot picks it (the newest compatible one)."""
-    from lerobot.datasets.utils import BackwardCompatibilityError, get_safe_version
-
-    try:
-        return get_safe_version(repo_id, version)
-    except (BackwardCompatibilityError, NotImplementedError) as err:  # only older tags: lerobot's v2.1, v2.0 answers
-        legacy = _newest_v2_tag(repo_id)
-        if legacy is None:
-            raise _failure(err, repo_id, version) from err
-        return legacy
-    except RuntimeError:  # lerobot's "no version tag at all"; hub failures are other kinds
-        raise SourceError(
-            f"dataset {repo_id} has no codebase-version tag (such as {SUPPORTED_VERSION}) on the hub, so lerobot "
-            "cannot tell which commit holds a v3.0 dataset: give one with --revision (a branch such as main, a tag "
-            "or a commit)"
-        ) from None
-    except Exception as err:  # the hub's errors are many; the user needs one line
-        raise _failure(err, repo_id, version) from err
-
-
-def _newest_v2_tag(repo_id: str) -> str | None:
-    """The repo's newest ``v2.x`` tag: featcache reads v2.0 and v2.1 itself."""
-    from huggingface_hub import HfApi
-
-    tags = [tag.name for tag in HfApi().list_repo_refs(repo_id, repo_type="dataset").tags]
-    legacy = [(int(m[1]), int(m[2]), name) for name in tags if (m := _VERSION.match(name)) and int(m[1]) == 2]
-    return max(legacy)[2] if legacy else None
-
-
-def _failure(err: Exception, where: str | Path, revision: str | None) -> SourceError:
-    """One line for a dataset that cannot be opened or fetched: what to do where the hub failed."""
-    from featcache.hub import download_command, explain, one_line
-
-    if isinstance(where, str):  # a hub repo id
-        label = f"dataset {where}" + (f" at revision {revision}" if revision else "")
-        command = download_command(where, "dataset", revision, cache_dir=_hub_cache())
-        message = explain(err, where, "dataset", label, command)
-        if message is not None:
-            return SourceError(message)
-    return SourceError(f"cannot read LeRobot dataset {where}: {one_line(err)}")
 
 
 def _height_width(feature: dict[str, Any]) -> tuple[int, int]:
@@ -189,7 +72,7 @@ def episode_fingerprint(row: dict[str, Any], cameras: tuple[str, ...]) -> str:
     return fingerprint({k: row.get(k) for k in keys} | {"tasks": list(row.get("tasks") or [])})
 
 
-class LeRobotSource:
+class LeRobotSource(FrameSource):
     """Frames of a LeRobot v3.0 dataset, decoded sequentially per episode and camera.
 
     A hub dataset is pinned first: its revision is resolved to the commit it names now, and everything (metadata,
@@ -202,9 +85,9 @@ class LeRobotSource:
         root = Path(spec.root).expanduser().resolve() if spec.root else None
         repo_id = spec.repo_id or f"local/{root.name}"
         if root is None:
-            if not _has_local_copy(repo_id):
-                spec = replace(spec, revision=_pin_revision(repo_id, spec.revision))
-            root = _hub_metadata(repo_id, spec.revision)
+            if not has_local_copy(repo_id):
+                spec = replace(spec, revision=pin_revision(repo_id, spec.revision))
+            root = hub_metadata(repo_id, spec.revision)
         self.meta = read_metadata(root, *_check_layout(root))
         self.root = root
         self.spec = spec
@@ -273,16 +156,17 @@ class LeRobotSource:
             return
         if not self.meta.lerobot_reads:  # v2.x: its metadata, data files and the chosen cameras' videos only
             info = self.meta.info
-            patterns = ["meta/*", _patterns(info["data_path"])]
-            patterns += [_patterns(info["video_path"], video_key=c) for c in self.info.cameras if c in self.meta.video_keys]
-            _hub_download(self.info.repo_id, self.spec.revision, patterns)
+            patterns = ["meta/*", download_pattern(info["data_path"])]
+            patterns += [download_pattern(info["video_path"], video_key=c)
+                         for c in self.info.cameras if c in self.meta.video_keys]  # fmt: skip
+            hub_download(self.info.repo_id, self.spec.revision, patterns)
             return
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         try:
             LeRobotDataset(self.info.repo_id, revision=self.spec.revision, video_backend="pyav")
         except Exception as err:  # the hub's errors are many; the user needs one line
-            raise _failure(err, self.info.repo_id, self.spec.revision) from err
+            raise failure(err, self.info.repo_id, self.spec.revision) from err
 
     def _file_of(self, camera: str, episode: int) -> Path:
         """The file (relative to the root) holding ``camera``'s frames of ``episode``."""
@@ -295,9 +179,6 @@ class LeRobotSource:
         or the camera's column of its data file."""
         relative = str(self._file_of(camera, episode))
         return relative if camera in self.meta.video_keys else column_unit(relative, camera)
-
-    def frame_shape(self, camera: str) -> tuple[int, int]:
-        return _height_width(self.meta.features[camera])
 
     def column(self, name: str) -> np.ndarray:
         """Data column ``name`` of every frame, ``[num_frames, D]`` float64 by global index."""
@@ -327,39 +208,29 @@ class LeRobotSource:
         """Refuse an episode whose rows are not what the metadata says (``SourceError`` naming it)."""
         self.meta.check_episode(episode)
 
-    def frames(self, camera: str, episode: Episode, first: int, stop: int) -> np.ndarray:
-        """Frames at positions ``[first, stop)`` of ``episode`` for ``camera``: ``[n, H, W, 3]`` uint8 RGB."""
-        if not 0 <= first < stop <= episode.length:
-            raise SourceError(f"episode {episode.index} has {episode.length} frames; asked for [{first}, {stop})")
-        what = f"episode {episode.index}, camera {camera}"
-        self.check_episode(episode.index)
+    @property
+    def lerobot_reads(self) -> bool:
+        return self.meta.lerobot_reads
+
+    def _decode(self, camera: str, episode: Episode, first: int, stop: int, what: str) -> np.ndarray:
         if self.info.camera_storage[camera] == "video":
             path = self.root / self._file_of(camera, episode.index)
             row = self.meta.episodes[episode.index]
             start_time = float(row[f"videos/{camera}/from_timestamp"]) + first / self.info.fps
-            frames = decode_video_run(path, start_time, self.info.fps, stop - first, what, first, episode.length)
-        else:
-            frames = self._image_frames(camera, episode, first, stop, what)
-        expected = self.frame_shape(camera)
-        if frames.shape[1:3] != expected:
-            raise SourceError(
-                f"{what}: frames are {frames.shape[1]}x{frames.shape[2]}, the dataset declares "
-                f"{expected[0]}x{expected[1]}"
-            )
-        return frames
+            return decode_video_run(path, start_time, self.info.fps, stop - first, what, first, episode.length)
+        return self._image_frames(camera, episode, first, stop, what)
 
-    def row(self, index: int, camera: str) -> dict[str, Any]:
-        """Global frame ``index`` as a training item reads it: every column of its data row, its ``task``, and
-        ``camera``'s frame (``[H, W, 3]`` uint8 RGB)."""
-        if not 0 <= index < self.info.num_frames:
-            raise SourceError(f"{self.root}: no frame {index} (the dataset has {self.info.num_frames})")
-        episode = self.info.episode_of(index)
-        position = index - episode.start
+    def _row_values(self, episode: Episode, position: int) -> dict[str, Any]:
+        """Every column of the frame's data row, and its ``task``."""
         table = self._episode_rows(episode.index)
         values = {name: table.column(name)[position].as_py() for name in table.column_names}
         values["task"] = self._tasks.get(values.get("task_index"), episode.tasks[0] if episode.tasks else "")
-        values[camera] = self.frames(camera, episode, position, position + 1)[0]
         return values
+
+    def stats(self, column: str) -> dict[str, np.ndarray] | None:
+        """The column's entry of the statistics lerobot writes (``meta/stats.json``; v2.1: per episode, merged)."""
+        found = self.meta.stats().get(column)
+        return {name: np.asarray(value, dtype=np.float64) for name, value in found.items()} if found else None
 
     @cached_property
     def _tasks(self) -> dict[int, str]:
@@ -397,12 +268,9 @@ class LeRobotSource:
         return np.stack([decode_png(image["bytes"], f"{path}: {what}") for image in images])
 
 
-def open_source(spec: SourceSpec) -> FrameSource:
-    """The source of ``spec``: an RLDS folder (TFDS's ``dataset_info.json`` beside TFRecord shards), or a LeRobot
-    dataset (local or from the hub, any version it reads)."""
-    if spec.root is not None:
-        from featcache.sources.rlds import RLDSSource, is_rlds
+def _is_lerobot(root: Path) -> bool:
+    return (root / "meta" / "info.json").is_file()
 
-        if spec.format == "rlds" or is_rlds(Path(spec.root).expanduser()):
-            return RLDSSource(spec)
-    return LeRobotSource(spec)
+
+# The default format: it also opens a hub dataset, and words the refusal of a folder no format claims.
+register_source_format("lerobot", _is_lerobot, LeRobotSource)
