@@ -17,6 +17,7 @@ datasets are still downloaded by lerobot; their cached copy is then read here.
 from __future__ import annotations
 
 import json
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +36,22 @@ VERSION = re.compile(r"^v?(\d+)\.(\d+)")  # a codebase version (v3.0) or a hub t
 STATS = Path("meta") / "stats.json"
 
 EPISODES_DIR = Path("meta") / "episodes"
+INFO = Path("meta") / "info.json"
 REQUIRED_INFO = ("codebase_version", "fps", "features", "data_path", "video_path")
+
+
+def _refuse(where: Path | str, key: str, value: Any, wanted: str) -> SourceError:
+    return SourceError(f"{where}: field {key!r} is {value!r}, not {wanted}")
+
+
+def _whole(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _check_fps(root: Path, info: dict[str, Any]) -> None:
+    fps = info["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, int | float) or not 0 < fps < float("inf"):
+        raise _refuse(root / INFO, "fps", fps, "a positive number of frames per second")
 
 
 @dataclass(frozen=True)
@@ -50,6 +66,7 @@ class DatasetMetadata:
         missing = [key for key in REQUIRED_INFO if key not in info]
         if missing:
             raise SourceError(f"{root / 'meta' / 'info.json'} lacks {', '.join(missing)}: not a LeRobot v3.0 dataset's")
+        _check_fps(root, info)
         paths = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
         if not paths:
             return cls(root, info, ())
@@ -61,7 +78,16 @@ class DatasetMetadata:
             raise SourceError(f"cannot read LeRobot dataset {root}: its episode metadata: {detail}") from None
         kept = [name for name in table.column_names if not name.startswith("stats/")]
         rows = table.select(kept).to_pandas().sort_values("episode_index").to_dict("records")
-        return cls(root, info, tuple(rows))
+        return cls(root, info, tuple(rows)).checked_templates()
+
+    def checked_templates(self) -> DatasetMetadata:
+        """Itself, once every path its templates yield (every episode's data file and videos) is known to be in the
+        dataset's folder."""
+        for episode in range(len(self.episodes)):
+            self.data_file(episode)
+            for camera in self.video_keys:
+                self.video_file(episode, camera)
+        return self
 
     lerobot_reads = True  # lerobot 0.6.1 reads this layout itself (training reads rows through it)
 
@@ -90,21 +116,31 @@ class DatasetMetadata:
             raise SourceError(f"{self.root}: no episode {index} (the dataset has {len(self.episodes)})")
         return self.episodes[index]
 
+    def _fill(self, key: str, **fields: Any) -> Path:
+        """Path template ``key`` of info.json filled in: a path inside the dataset's folder, or refused. Checked by
+        its words, not by resolving links: a hub cache's files are links to blobs outside the snapshot folder."""
+        template = self.info[key]
+        if not isinstance(template, str):
+            raise _refuse(self.root / INFO, key, template, "a path template")
+        try:
+            relative = Path(template.format(**fields))
+        except (KeyError, IndexError, ValueError, AttributeError) as err:
+            raise SourceError(f"{self.root / INFO}: cannot fill the path template {template!r} ({err})") from None
+        if relative.is_absolute() or os.path.normpath(relative).split(os.sep)[0] == os.pardir:
+            raise SourceError(f"{self.root / INFO}: its {key} template {template!r} yields {relative}, outside the "
+                              f"dataset folder {self.root}: refused (a dataset's files are its own)")  # fmt: skip
+        return relative
+
     def data_file(self, episode: int) -> Path:
         """The parquet file holding ``episode``'s rows, relative to the root."""
         row = self._episode(episode)
-        return Path(self.info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"]))
+        return self._fill("data_path", chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
 
     def video_file(self, episode: int, camera: str) -> Path:
         """The video file holding ``episode``'s frames of ``camera``, relative to the root."""
         row = self._episode(episode)
-        return Path(
-            self.info["video_path"].format(
-                video_key=camera,
-                chunk_index=row[f"videos/{camera}/chunk_index"],
-                file_index=row[f"videos/{camera}/file_index"],
-            )
-        )
+        return self._fill("video_path", video_key=camera, chunk_index=row[f"videos/{camera}/chunk_index"],
+                          file_index=row[f"videos/{camera}/file_index"])  # fmt: skip
 
     def check_files(self, cameras: tuple[str, ...]) -> None:
         """Refuse, naming it, a missing file of ``cameras`` (v3.0: a few large files, named when decoded)."""
@@ -135,7 +171,8 @@ EPISODES_JSONL = Path("meta") / "episodes.jsonl"
 DEFAULT_CHUNKS_SIZE = 1000
 
 
-def _jsonl(path: Path) -> list[dict[str, Any]]:
+def _numbered_jsonl(path: Path) -> list[tuple[int, Any]]:
+    """The rows of a JSON-lines file with their line numbers."""
     try:
         lines = path.read_text().splitlines()
     except FileNotFoundError:
@@ -145,10 +182,42 @@ def _jsonl(path: Path) -> list[dict[str, Any]]:
         if not line.strip():
             continue
         try:
-            rows.append(json.loads(line))
+            rows.append((number, json.loads(line)))
         except json.JSONDecodeError as err:
             raise SourceError(f"{path}, line {number}: not JSON ({err.msg})") from None
     return rows
+
+
+def _jsonl(path: Path) -> list[Any]:
+    return [row for _, row in _numbered_jsonl(path)]
+
+
+def _chunks_size(root: Path, info: dict[str, Any]) -> int:
+    """Episodes per chunk folder: ``chunks_size``, lerobot's default where it is unset (or 0)."""
+    chunks = info.get("chunks_size") or DEFAULT_CHUNKS_SIZE
+    if not _whole(chunks) or chunks < 1:
+        raise _refuse(root / INFO, "chunks_size", chunks, "a positive whole number of episodes")
+    return chunks
+
+
+def _episode_entries(path: Path) -> list[dict[str, Any]]:
+    """``episodes.jsonl``'s entries, each checked for what is read of it, in episode order."""
+    entries = []
+    for number, entry in _numbered_jsonl(path):
+        where = f"{path}, line {number}"
+        if not isinstance(entry, dict):
+            raise SourceError(f"{where}: {entry!r} is not an episode's entry (a JSON object)")
+        for key in ("episode_index", "length"):
+            if key not in entry:
+                raise SourceError(f"{where}: field {key!r} is missing")
+            if not _whole(entry[key]) or entry[key] < 0:
+                raise _refuse(where, key, entry[key], f"a whole number{' of frames' if key == 'length' else ''} "
+                                                      "(0 or more)")  # fmt: skip
+        tasks = entry.get("tasks")
+        if tasks is not None and not (isinstance(tasks, list) and all(isinstance(t, str) for t in tasks)):
+            raise _refuse(where, "tasks", tasks, "a list of strings")
+        entries.append(entry)
+    return sorted(entries, key=lambda entry: entry["episode_index"])
 
 
 @dataclass(frozen=True)
@@ -163,15 +232,15 @@ class DatasetMetadataV2(DatasetMetadata):
         missing = [key for key in REQUIRED_INFO_V2 if key not in info]
         if missing:
             raise SourceError(f"{root / 'meta' / 'info.json'} lacks {', '.join(missing)}: not a LeRobot v2.x dataset's")
-        chunks = int(info.get("chunks_size") or DEFAULT_CHUNKS_SIZE)
-        fps = float(info["fps"])
-        listed = sorted(_jsonl(root / EPISODES_JSONL), key=lambda row: int(row["episode_index"]))
+        _check_fps(root, info)
+        chunks, fps = _chunks_size(root, info), float(info["fps"])
+        listed = _episode_entries(root / EPISODES_JSONL)
         video_keys = [key for key, feature in info["features"].items() if feature.get("dtype") == "video"]
         if video_keys and not info.get("video_path"):
             raise SourceError(f"{root / 'meta' / 'info.json'} declares video features but no video_path")
         rows, start = [], 0
         for position, entry in enumerate(listed):
-            index, length = int(entry["episode_index"]), int(entry["length"])
+            index, length = entry["episode_index"], entry["length"]
             if index != position:
                 raise SourceError(f"{root / EPISODES_JSONL}: episode indices are not 0..N-1 (found {index} where "
                                   f"{position} belongs); lerobot's converter refuses such a dataset too")  # fmt: skip
@@ -183,26 +252,16 @@ class DatasetMetadataV2(DatasetMetadata):
                         f"videos/{camera}/from_timestamp": 0.0, f"videos/{camera}/to_timestamp": length / fps}
             rows.append(row)
             start += length
-        return cls(root, info, tuple(rows))
-
-    def _path(self, template: str, episode: int, camera: str | None = None) -> Path:
-        chunks = int(self.info.get("chunks_size") or DEFAULT_CHUNKS_SIZE)
-        fields = {"episode_chunk": episode // chunks, "episode_index": episode}
-        if camera is not None:
-            fields["video_key"] = camera
-        try:
-            return Path(template.format(**fields))
-        except (KeyError, IndexError, ValueError) as err:
-            raise SourceError(f"{self.root / 'meta' / 'info.json'}: cannot fill the path template {template!r} "
-                              f"({err})") from None  # fmt: skip
+        return cls(root, info, tuple(rows)).checked_templates()
 
     def data_file(self, episode: int) -> Path:
         self._episode(episode)
-        return self._path(self.info["data_path"], episode)
+        return self._fill("data_path", episode_chunk=episode // _chunks_size(self.root, self.info), episode_index=episode)
 
     def video_file(self, episode: int, camera: str) -> Path:
         self._episode(episode)
-        return self._path(self.info["video_path"], episode, camera)
+        return self._fill("video_path", episode_chunk=episode // _chunks_size(self.root, self.info),
+                          episode_index=episode, video_key=camera)  # fmt: skip
 
     def tasks(self) -> dict[int, str]:
         return {int(row["task_index"]): str(row["task"]) for row in _jsonl(self.root / "meta" / "tasks.jsonl")}

@@ -57,6 +57,10 @@ def _shards(root: Path, split: str) -> list[Path]:
                     if (m := _SHARD.match(p.name)) and m["split"] == split), key=lambda entry: entry[0])  # fmt: skip
     if not found:
         raise SourceError(f"{root} holds no TFRecord shards of split {split!r}")
+    names = sorted({_SHARD.match(path.name)["name"] for _, _, path in found})
+    if len(names) > 1:  # one dataset's shards, counted as one: another's would be served as its episodes
+        raise SourceError(f"{root} holds {split} shards of {len(names)} datasets ({', '.join(names)}); an RLDS "
+                          "folder holds one dataset's shards")  # fmt: skip
     counts = {count for _, count, _ in found}
     if len(counts) != 1 or [index for index, _, _ in found] != list(range(counts.pop())):
         raise SourceError(f"{root}: the {split} shards are not 00000..N-1 of N, once each (a shard is missing)")

@@ -3,14 +3,18 @@ of one ``Example`` per episode).
 
 A record is framed as ``uint64 length``, ``uint32 masked CRC32C(length)``, ``length`` bytes of data and ``uint32
 masked CRC32C(data)``, all little-endian; both checksums are checked, so a damaged record is refused, never skipped.
-Records are read one at a time: an episode's bytes are in memory, never a whole shard. ``Example`` is parsed from
+Records are read one at a time: an episode's bytes are in memory, never a whole shard, and a length is compared with
+what the file holds before anything is read (a damaged length with a matching checksum would ask for terabytes). ``Example`` is parsed from
 the protobuf wire format (``example.proto``, ``feature.proto``): a map from feature name to a list of bytes,
-floats or int64s, every value kept (a step's images are one bytes list).
+floats or int64s, every value kept (a step's images are one bytes list). Every value is checked for the wire type
+its field has and for staying inside its message, and varints for fitting 64 bits, so that whatever the bytes, they
+are an Example or one line saying they are not.
 """
 
 from __future__ import annotations
 
 import itertools
+import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -75,6 +79,9 @@ def _read_framed(path: Path, handle, header: bytes, start: int, which: str) -> t
     length, length_crc = _HEADER.unpack(header)
     if masked_crc(header[:8]) != length_crc:
         raise SourceError(f"{where}: the length's checksum does not match (a damaged record)")
+    held = os.fstat(handle.fileno()).st_size - (start + _HEADER.size)
+    if length + _FOOTER.size > held:
+        raise SourceError(f"{where}: truncated ({max(min(held, length), 0)} of {length} bytes)")
     data = handle.read(length)
     footer = handle.read(_FOOTER.size)
     if len(data) < length or len(footer) < _FOOTER.size:
@@ -92,6 +99,8 @@ def _varint(data: memoryview, position: int) -> tuple[int, int]:
         byte = data[position]
         position += 1
         value |= (byte & 0x7F) << shift
+        if value >> 64:
+            raise ValueError("a varint is longer than 64 bits")
         if byte < 0x80:
             return value, position
         shift += 7
@@ -112,29 +121,40 @@ def _fields(data: memoryview) -> Iterator[tuple[int, int, memoryview | int]]:
                 raise ValueError("a field runs past the end")
             yield number, wire, data[position : position + size]
             position += size
-        elif wire == 5:
-            yield number, wire, data[position : position + 4]
-            position += 4
-        elif wire == 1:
-            yield number, wire, data[position : position + 8]
-            position += 8
+        elif wire in (5, 1):
+            size = 4 if wire == 5 else 8
+            if position + size > len(data):
+                raise ValueError("a field runs past the end")
+            yield number, wire, data[position : position + size]
+            position += size
         else:
             raise ValueError(f"wire type {wire} is not in an Example")
 
 
+def _as(wires: tuple[int, ...], wire: int, value: memoryview | int, what: str) -> memoryview | int:
+    """``value``, where its wire type is one ``what`` is written with."""
+    if wire not in wires:
+        raise ValueError(f"{what} has wire type {wire}")
+    return value
+
+
 def _feature(data: memoryview) -> list[bytes] | np.ndarray:
     """A ``Feature``: its bytes list, float list (float32) or int64 list, every value."""
-    for kind, _, value in _fields(data):
+    for kind, wire, value in _fields(data):
+        if kind in (1, 2, 3):
+            value = _as((2,), wire, value, "a feature's list")
         if kind == 1:  # BytesList: repeated bytes value = 1
-            return [bytes(v) for n, _, v in _fields(value) if n == 1]
+            return [bytes(_as((2,), w, v, "a bytes value")) for n, w, v in _fields(value) if n == 1]
         if kind == 2:  # FloatList: repeated float value = 1 (packed, or one float per field)
-            parts = [np.frombuffer(v, dtype="<f4") for n, _, v in _fields(value) if n == 1]
+            parts = [np.frombuffer(_as((2, 5), w, v, "a float value"), dtype="<f4") for n, w, v in _fields(value)
+                     if n == 1]  # fmt: skip
             return np.concatenate(parts) if parts else np.zeros(0, np.float32)
         if kind == 3:  # Int64List: repeated int64 value = 1 (packed varints, or one per field)
             values: list[int] = []
             for n, wire, v in _fields(value):
                 if n != 1:
                     continue
+                _as((0, 2), wire, v, "an int64 value")
                 if wire == 0:
                     values.append(v)
                     continue
@@ -150,18 +170,18 @@ def parse_example(data: bytes, where: str = "record") -> dict[str, list[bytes] |
     """A serialized ``tf.train.Example`` as ``{feature name: values}``."""
     try:
         features: dict[str, list[bytes] | np.ndarray] = {}
-        for number, _, value in _fields(memoryview(data)):
+        for number, wire, value in _fields(memoryview(data)):
             if number != 1:  # Example.features
                 continue
-            for entry_number, _, entry in _fields(value):
+            for entry_number, entry_wire, entry in _fields(_as((2,), wire, value, "Example.features")):
                 if entry_number != 1:  # Features.feature: map<string, Feature>
                     continue
                 key, feature = "", memoryview(b"")
-                for part, _, item in _fields(entry):
+                for part, part_wire, item in _fields(_as((2,), entry_wire, entry, "a feature map entry")):
                     if part == 1:
-                        key = bytes(item).decode()
+                        key = bytes(_as((2,), part_wire, item, "a feature's name")).decode()
                     elif part == 2:
-                        feature = item
+                        feature = _as((2,), part_wire, item, "a Feature")
                 features[key] = _feature(feature)
         return features
     except (ValueError, UnicodeDecodeError) as err:
