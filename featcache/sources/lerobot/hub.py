@@ -10,7 +10,8 @@ from pathlib import Path
 from featcache.errors import SourceError
 from featcache.sources.lerobot.metadata import SUPPORTED_VERSION, VERSION
 
-__all__ = ["download_pattern", "failure", "has_local_copy", "hub_download", "hub_metadata", "pin_revision"]
+__all__ = ["download_pattern", "failure", "fetch_with_lerobot", "has_local_copy", "hub_download", "hub_metadata",
+           "pin_revision"]
 
 
 def hub_cache() -> Path:
@@ -75,6 +76,16 @@ def hub_download(repo_id: str, revision: str | None, patterns: list[str]) -> Pat
     try:
         return Path(snapshot_download(repo_id, repo_type="dataset", revision=revision, cache_dir=hub_cache(),
                                       allow_patterns=patterns))  # fmt: skip
+    except Exception as err:  # the hub's errors are many; the user needs one line
+        raise failure(err, repo_id, revision) from err
+
+
+def fetch_with_lerobot(repo_id: str, revision: str | None) -> None:
+    """A v3.0 hub dataset's data and videos, into lerobot's cache at ``revision``, by lerobot's own code."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    try:
+        LeRobotDataset(repo_id, revision=revision, video_backend="pyav")
     except Exception as err:  # the hub's errors are many; the user needs one line
         raise failure(err, repo_id, revision) from err
 

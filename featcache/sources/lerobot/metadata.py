@@ -48,7 +48,11 @@ def _whole(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def _check_fps(root: Path, info: dict[str, Any]) -> None:
+def _check_info(root: Path, info: dict[str, Any], required: tuple[str, ...], layout: str) -> None:
+    """The fields of ``info.json`` every read needs, and its ``fps`` a rate."""
+    missing = [key for key in required if key not in info]
+    if missing:
+        raise SourceError(f"{root / INFO} lacks {', '.join(missing)}: not a LeRobot {layout} dataset's")
     fps = info["fps"]
     if isinstance(fps, bool) or not isinstance(fps, int | float) or not 0 < fps < float("inf"):
         raise _refuse(root / INFO, "fps", fps, "a positive number of frames per second")
@@ -63,10 +67,7 @@ class DatasetMetadata:
     @classmethod
     def read(cls, root: Path, info: dict[str, Any]) -> DatasetMetadata:
         """``info`` is ``meta/info.json``, already checked to be a v3.0 dataset's."""
-        missing = [key for key in REQUIRED_INFO if key not in info]
-        if missing:
-            raise SourceError(f"{root / 'meta' / 'info.json'} lacks {', '.join(missing)}: not a LeRobot v3.0 dataset's")
-        _check_fps(root, info)
+        _check_info(root, info, REQUIRED_INFO, "v3.0")
         paths = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
         if not paths:
             return cls(root, info, ())
@@ -229,10 +230,7 @@ class DatasetMetadataV2(DatasetMetadata):
 
     @classmethod
     def read(cls, root: Path, info: dict[str, Any]) -> DatasetMetadataV2:
-        missing = [key for key in REQUIRED_INFO_V2 if key not in info]
-        if missing:
-            raise SourceError(f"{root / 'meta' / 'info.json'} lacks {', '.join(missing)}: not a LeRobot v2.x dataset's")
-        _check_fps(root, info)
+        _check_info(root, info, REQUIRED_INFO_V2, "v2.x")
         chunks, fps = _chunks_size(root, info), float(info["fps"])
         listed = _episode_entries(root / EPISODES_JSONL)
         video_keys = [key for key, feature in info["features"].items() if feature.get("dtype") == "video"]

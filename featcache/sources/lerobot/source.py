@@ -18,7 +18,8 @@ from featcache.sources.base import DatasetInfo, Episode, FrameSource, SourceSpec
 from featcache.sources.content import column_unit
 from featcache.sources.decode import decode_png, decode_video_run
 from featcache.sources.formats import register_source_format
-from featcache.sources.lerobot.hub import download_pattern, failure, has_local_copy, hub_download, hub_metadata, pin_revision
+from featcache.sources.lerobot.hub import (download_pattern, fetch_with_lerobot, has_local_copy, hub_download,
+                                           hub_metadata, pin_revision)  # fmt: skip
 from featcache.sources.lerobot.metadata import SUPPORTED_VERSION, VERSION, read_metadata
 from featcache.spec import fingerprint
 
@@ -161,12 +162,7 @@ class LeRobotSource(FrameSource):
                          for c in self.info.cameras if c in self.meta.video_keys]  # fmt: skip
             hub_download(self.info.repo_id, self.spec.revision, patterns)
             return
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-        try:
-            LeRobotDataset(self.info.repo_id, revision=self.spec.revision, video_backend="pyav")
-        except Exception as err:  # the hub's errors are many; the user needs one line
-            raise failure(err, self.info.repo_id, self.spec.revision) from err
+        fetch_with_lerobot(self.info.repo_id, self.spec.revision)
 
     def _file_of(self, camera: str, episode: int) -> Path:
         """The file (relative to the root) holding ``camera``'s frames of ``episode``."""
