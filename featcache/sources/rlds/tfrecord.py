@@ -115,14 +115,8 @@ def _fields(data: memoryview) -> Iterator[tuple[int, int, memoryview | int]]:
         if wire == 0:
             value, position = _varint(data, position)
             yield number, wire, value
-        elif wire == 2:
-            size, position = _varint(data, position)
-            if position + size > len(data):
-                raise ValueError("a field runs past the end")
-            yield number, wire, data[position : position + size]
-            position += size
-        elif wire in (5, 1):
-            size = 4 if wire == 5 else 8
+        elif wire in (1, 2, 5):  # 64-bit, length-delimited, 32-bit
+            size, position = _varint(data, position) if wire == 2 else ({1: 8, 5: 4}[wire], position)
             if position + size > len(data):
                 raise ValueError("a field runs past the end")
             yield number, wire, data[position : position + size]
