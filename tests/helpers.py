@@ -13,6 +13,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from featcache.sample.rlds import write_tfrecord
+
 
 def tiny_lam_config():
     """A small latent action model's configuration."""
@@ -119,84 +121,23 @@ def v2_frame(episode: int, frame: int, size: tuple[int, int], camera: int = 0) -
 def write_v2_dataset(root: Path, version: str, lengths: list[int], cameras: dict[str, str],
                      size: tuple[int, int] = (48, 64), fps: int = 10, chunks_size: int = 1000,
                      frame_of=None) -> Path:  # fmt: skip
-    """A LeRobot v2.0 or v2.1 dataset as lerobot 0.3 writes it (no lerobot 0.6 can): ``meta/info.json``,
-    ``episodes.jsonl``, ``tasks.jsonl`` and ``episodes_stats.jsonl`` (v2.1) or ``stats.json`` (v2.0), one parquet per
-    episode and one AV1 mp4 per episode and video camera, image cameras as PNG bytes in the parquet. ``frame_of``:
-    ``(episode, frame, camera number) → [H, W, 3]`` uint8, default ``v2_frame``'s."""
-    import json
+    """A LeRobot v2.0 or v2.1 dataset as lerobot 0.3 writes it (``featcache.sample.lerobot_v2``) of ``lengths``
+    episodes: frames ``frame_of(episode, frame, camera number) → [H, W, 3]`` uint8 (default ``v2_frame``'s), random
+    actions and states, two tasks taken in turn."""
+    from featcache.sample.episodes import SampleEpisode
+    from featcache.sample.lerobot_v2 import write_v2_episodes
 
-    import av
-    import cv2
-
-    from featcache.sample import scheduling_kept
-
-    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1's settings banner, forty lines per video otherwise
-    height, width = size
-    camera_feature = {"shape": [height, width, 3], "names": ["height", "width", "channels"]}
-    features = {key: {"dtype": storage} | camera_feature for key, storage in cameras.items()}
-    features |= {"action": {"dtype": "float32", "shape": [7], "names": None},
-                 "observation.state": {"dtype": "float32", "shape": [8], "names": None}}
-    for name, dtype in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
-                        ("index", "int64"), ("task_index", "int64")):
-        features[name] = {"dtype": dtype, "shape": [1], "names": None}
+    make = frame_of or (lambda e, f, n: v2_frame(e, f, size, n))
     tasks = ["pick up the red block", "put the cube in the bowl"]
-    data_path = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
-    video_path = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
     rng = np.random.default_rng(0)
-    episodes, stats, start = [], [], 0
+    episodes = []
     for episode, length in enumerate(lengths):
-        chunk = episode // chunks_size
         actions = rng.uniform(-1, 1, (length, 7)).astype(np.float32)
         states = rng.uniform(-1, 1, (length, 8)).astype(np.float32)
-        columns = {"action": pa.array(list(actions), pa.list_(pa.float32(), 7)),
-                   "observation.state": pa.array(list(states), pa.list_(pa.float32(), 8)),
-                   "timestamp": pa.array(np.arange(length, dtype=np.float32) / fps),
-                   "frame_index": pa.array(np.arange(length)), "episode_index": pa.array(np.full(length, episode)),
-                   "index": pa.array(np.arange(start, start + length)),
-                   "task_index": pa.array(np.full(length, episode % len(tasks)))}
-        for number, (camera, storage) in enumerate(cameras.items()):
-            make = frame_of or (lambda e, f, n: v2_frame(e, f, size, n))
-            frames = [make(episode, f, number) for f in range(length)]
-            if storage == "image":
-                png = [cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes() for f in frames]
-                columns[camera] = pa.array([{"bytes": b, "path": f"frame_{i:06d}.png"} for i, b in enumerate(png)],
-                                           pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
-                continue
-            path = root / video_path.format(episode_chunk=chunk, video_key=camera, episode_index=episode)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with scheduling_kept(), av.open(str(path), "w") as container:
-                stream = container.add_stream("libsvtav1", rate=fps, options={"g": "2"})
-                stream.height, stream.width, stream.pix_fmt = height, width, "yuv420p"
-                for frame in frames:
-                    for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
-                        container.mux(packet)
-                for packet in stream.encode():
-                    container.mux(packet)
-        path = root / data_path.format(episode_chunk=chunk, episode_index=episode)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.table(columns), path)
-        episodes.append({"episode_index": episode, "tasks": [tasks[episode % len(tasks)]], "length": length})
-        stats.append({"episode_index": episode, "stats": {
-            name: {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
-                   "std": v.std(0).tolist(), "count": [length]} for name, v in (("action", actions),
-                                                                                ("observation.state", states))}})
-        start += length
-    meta = root / "meta"
-    meta.mkdir(parents=True, exist_ok=True)
-    info = {"codebase_version": version, "robot_type": "sample", "total_episodes": len(lengths),
-            "total_frames": start, "total_tasks": len(tasks), "total_videos": len(lengths) * list(cameras.values()).count("video"),
-            "total_chunks": (len(lengths) - 1) // chunks_size + 1, "chunks_size": chunks_size, "fps": fps,
-            "splits": {"train": f"0:{len(lengths)}"}, "data_path": data_path,
-            "video_path": video_path if "video" in cameras.values() else None, "features": features}
-    (meta / "info.json").write_text(json.dumps(info, indent=4))
-    (meta / "episodes.jsonl").write_text("".join(json.dumps(e) + "\n" for e in episodes))
-    (meta / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n"
-                                              for i, t in enumerate(tasks)))
-    if version == "v2.1":
-        (meta / "episodes_stats.jsonl").write_text("".join(json.dumps(s) + "\n" for s in stats))
-    else:
-        (meta / "stats.json").write_text(json.dumps({k: v for k, v in stats[0]["stats"].items()}))
-    return root
+        frames = {camera: np.stack([make(episode, f, number) for f in range(length)])
+                  for number, camera in enumerate(cameras)}  # fmt: skip
+        episodes.append(SampleEpisode(episode, tasks[episode % len(tasks)], frames, states, actions))
+    return write_v2_episodes(root, version, episodes, cameras, fps=fps, chunks_size=chunks_size)
 
 
 def example_classes():
@@ -245,18 +186,6 @@ def an_example(values: dict) -> bytes:
         else:
             feature.int64_list.value.extend(value.tolist())
     return example.SerializeToString()
-
-
-def write_tfrecord(path: Path, records: list[bytes]) -> None:
-    """A TFRecord file of ``records``, framed as TensorFlow frames them."""
-    import struct
-
-    from featcache.sources.rlds.tfrecord import masked_crc
-
-    with open(path, "wb") as f:
-        for data in records:
-            length = struct.pack("<Q", len(data))
-            f.write(length + struct.pack("<I", masked_crc(length)) + data + struct.pack("<I", masked_crc(data)))
 
 
 def write_rlds_dataset(root: Path, shards: list[list[int]], cameras: tuple[str, ...] = ("image", "wrist_image"),

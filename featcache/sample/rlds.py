@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from featcache.sample.episodes import SampleEpisode
-from featcache.sources.tfrecord import masked_crc
+from featcache.sources.rlds.tfrecord import masked_crc
 
 __all__ = ["encode_example", "write_rlds_episodes", "write_tfrecord"]
 
