@@ -136,7 +136,7 @@ def sweep(preset: str, device: torch.device, precisions: list[str], batches: lis
     for precision in precisions:
         teacher = random_teacher(preset, device, precision, compile)
         # The memory plan is VGGT's (featcache.teachers.vggt.memory); Pi3's is not estimated.
-        per_frame = float("nan") if _is_pi3(preset) else activation_bytes_per_frame(teacher.aggregator.config,
+        per_frame = float("nan") if _is_pi3(preset) else activation_bytes_per_frame(teacher.trunk.config,
                                                                                     FRAME_HW, teacher.precision)
         for batch in batches:
             estimate = batch * per_frame / 2**30

@@ -44,7 +44,7 @@ def main() -> None:
         began = time.perf_counter()
         teacher = build()
         built = time.perf_counter() - began
-        params = sum(p.numel() for p in teacher.aggregator.parameters())
+        params = sum(p.numel() for p in teacher.trunk.parameters())
         prepared = [teacher.prepare(frames[i : i + 1]) for i in range(args.frames)]
         with torch.inference_mode():
             teacher.encode(prepared[0])  # warm-up: allocator, kernels

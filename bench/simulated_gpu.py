@@ -69,7 +69,7 @@ def stage_costs(root: Path, spec, frames: int = 64) -> dict[str, float]:
     from featcache.runner.run import store_layout, wanted_provenance
     from featcache.sources import SourceSpec, open_source
     from featcache.store import create_store
-    from featcache.teachers.vggt.frames import frame_windows
+    from featcache.teachers.common.frames import frame_windows
 
     source = open_source(SourceSpec(root=str(root)))
     teacher = SimulatedTeacher(spec, 0.0)

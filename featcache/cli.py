@@ -24,6 +24,7 @@ from featcache.options import (
     click_options,
     parse_grid,
 )
+from featcache.teachers.kinds import TEACHER_KINDS
 
 
 def _reported(command: Callable[..., Any]) -> Callable[..., Any]:
@@ -51,7 +52,8 @@ def _grid(value: str) -> tuple[int, int]:
         raise click.BadParameter(str(err)) from None
 
 
-@click.group()
+@click.group(help="Offline teacher targets for GLaD distillation, each teacher's in its own array: "
+             + ", ".join(f"{kind.name} ({kind.array})" for kind in TEACHER_KINDS.values()) + ".")
 @click.version_option(__version__, prog_name="featcache")
 @click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
 @click.option(
@@ -59,7 +61,6 @@ def _grid(value: str) -> tuple[int, int]:
     help="Log lines on stderr: auto is text on a terminal, JSON lines otherwise.",
 )  # fmt: skip
 def main(debug: bool, log_format: str) -> None:
-    """Offline teacher targets for GLaD distillation: VGGT's and Pi3's features, UniVLA's latent-action codes."""
     configure_logging(log_format)
 
 

@@ -1,26 +1,23 @@
-"""The extraction options, defined once: ``ExtractOptions`` and its companions are the Python API, and the
-``featcache extract`` options and the job spec's sections are built from their fields (name, default, help).
-
-A field's metadata says where else it appears: ``flag`` (its command-line option), ``section`` and ``key`` (its
-place in a job spec, docs/operations.md), ``path`` (a spec value relative to the spec's folder).
+"""The extraction options, defined once: ``ExtractOptions`` and its companions (``TeacherOptions``, the teachers')
+are the Python API, and the ``featcache extract`` options and the job spec's sections are built from their fields
+(name, default, help; featcache.option_fields says how a field is declared).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import MISSING, Field, dataclass, field, fields, replace
-from typing import Any
+from dataclasses import MISSING, Field, dataclass, fields, replace
 
 import click
 
 from featcache.arrays import COMPRESSORS
 from featcache.errors import BadInputError
+from featcache.option_fields import Options as _Options
+from featcache.option_fields import option as _option
 from featcache.store.layout import StoreLayout
 from featcache.store.records import VERIFY_LEVELS
-from featcache.teachers.lam.config import PRESETS as LAM_PRESETS
-from featcache.teachers.pi3.config import PRESETS as PI3_PRESETS
-from featcache.teachers.vggt.config import PRECISIONS
-from featcache.teachers.vggt.config import PRESETS as VGGT_PRESETS
+from featcache.teachers.kinds import teacher_kind
+from featcache.teachers.options import Grid, TeacherOptions, parse_grid
 
 __all__ = [
     "ON_ERROR",
@@ -38,44 +35,6 @@ ON_ERROR = ("fail", "skip-episode")
 TARGET_DTYPES = ("float16", "int8")
 DEFAULT_WORKER_FAILURES = 3
 _LAYOUT_DEFAULTS = {f.name: f.default for f in fields(StoreLayout)}
-
-
-def parse_grid(value: str | tuple[int, int] | list[int]) -> tuple[int, int]:
-    """``"16x16"``, ``"16"`` or ``[16, 16]`` → ``(16, 16)``."""
-    try:
-        parts = [int(p) for p in value.lower().split("x")] if isinstance(value, str) else [int(v) for v in value]
-    except (ValueError, TypeError):
-        parts = []
-    if len(parts) == 1:
-        parts *= 2
-    if len(parts) != 2 or min(parts) < 1:
-        raise BadInputError(f"--grid {value!r}: expected ROWSxCOLS or N, e.g. 16x16")
-    return parts[0], parts[1]
-
-
-class _Grid(click.ParamType):
-    name = "ROWSxCOLS"
-
-    def convert(self, value: Any, param: Any, ctx: Any) -> tuple[int, int]:
-        try:
-            return parse_grid(value)
-        except BadInputError as err:
-            self.fail(str(err), param, ctx)
-
-
-def _option(default: Any, help: str, flag: str | None = None, section: str | None = None, **extra: Any) -> Any:
-    """A dataclass field with where it appears on the command line and in a job spec."""
-    metadata = {"help": help, "flag": flag, "section": section} | extra
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: type(default)(default), metadata=metadata)
-    return field(default=default, metadata=metadata)
-
-
-class _Options:
-    @classmethod
-    def from_params(cls, params: dict[str, Any]):
-        """Build from command-line parameters (or any mapping with these fields' names)."""
-        return cls(**{f.name: params[f.name] for f in fields(cls) if f.name in params})
 
 
 @dataclass(frozen=True)
@@ -100,56 +59,14 @@ class SourceOptions(_Options):
     def teacher_defaults(self, teacher: TeacherOptions) -> TeacherOptions:
         """``teacher`` with what the dataset preset sets where it is not given: the latent-action window UniVLA
         uses for that data."""
-        if self.dataset is None or teacher.lam_window is not None or teacher.name not in LAM_PRESETS:
+        kind = teacher_kind(teacher.name)
+        takes = kind is not None and "lam_window" in kind.options and teacher.name in kind.presets
+        if self.dataset is None or teacher.lam_window is not None or not takes:
             return teacher
         from featcache.sources.registry import dataset_preset
 
         window = dataset_preset(self.dataset).lam_window
         return teacher if window is None else replace(teacher, lam_window=window)
-
-
-@dataclass(frozen=True)
-class TeacherOptions(_Options):
-    name: str = _option(
-        "vggt-1b",
-        f"Teacher preset: a VGGT ({', '.join(VGGT_PRESETS)}: features), Pi3 ({', '.join(PI3_PRESETS)}: "
-        f"pi3_features), or UniVLA's latent action model ({', '.join(LAM_PRESETS)}: four codes per frame). Each "
-        "fills its own array of the store; the tiny ones are for demos and tests, with --random-init.",
-        "--teacher", "teacher",
-    )  # fmt: skip
-    config: str | None = _option(None, "A config JSON of the teacher's kind (any size).", "--teacher-config", "teacher",
-                                 path=True)  # fmt: skip
-    weights: str | None = _option(
-        None,
-        "Checkpoint: local .safetensors/.pt or a hub id (facebook/VGGT-1B); for univla-lam, lam-stage-2.ckpt or "
-        "qwbu/univla-latent-action-model.",
-        "--teacher-weights", "teacher",
-    )  # fmt: skip
-    random_init: bool = _option(False, "Random weights (demos only; recorded as not a real teacher).", "--random-init",
-                                "teacher", is_flag=True)  # fmt: skip
-    seed: int = _option(0, "Seed of --random-init.", "--seed", "teacher")
-    grid: tuple[int, int] = _option((16, 16), "Student patch grid the features are pooled to.", "--grid", "teacher",
-                                    type=_Grid())  # fmt: skip
-    layer: int = _option(-1, "Aggregator layer (-1 = last).", "--layer", "teacher")
-    window: int = _option(1, "Frames per window, ending at the target frame.", "--window", "teacher")
-    precision: str | None = _option(
-        None,
-        "fp32, bf16-autocast or bf16 (bf16 weights). Default: fp32 on the CPU, bf16-autocast on CUDA (docs/teacher.md "
-        "gives each one's error).",
-        "--precision", "teacher", choices=PRECISIONS,
-    )  # fmt: skip
-    compile: bool = _option(False, "torch.compile the teacher's blocks (faster after a slow first batch).",
-                            "--compile", "teacher", is_flag=True)  # fmt: skip
-    lam_window: int | None = _option(
-        None,
-        "univla-lam: frame t is paired with frame t + window - 1 (the episode's last, near its end). Default: the "
-        "--dataset preset's window (12 for LIBERO, UniVLA's post-training), else 10, UniVLA's pretraining window; it "
-        "uses 3 for low-frequency datasets, 15 for high-frequency ones.",
-        "--lam-window", "teacher",
-    )  # fmt: skip
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "grid", parse_grid(self.grid))
 
 
 @dataclass(frozen=True)
@@ -262,7 +179,7 @@ def _click_option(f: Field) -> Callable:
     kind = click.Choice(md["choices"]) if "choices" in md else md.get("type")
     if md.get("required"):
         return click.option(md["flag"], f.name, required=True, type=kind, help=md["help"])
-    if isinstance(default, tuple) and isinstance(kind, _Grid):
+    if isinstance(default, tuple) and isinstance(kind, Grid):
         default = "x".join(str(d) for d in default)
     if kind is None and default is None:
         kind = int if f.type in ("int | None", "int") else str

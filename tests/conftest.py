@@ -19,8 +19,8 @@ def reference_dir() -> Path:
 
 @pytest.fixture(scope="session", autouse=True)
 def _checkpoint_digests_kept_apart(tmp_path_factory):
-    """The suite's memo of checkpoint digests (featcache.teachers.checkpoints) in a folder of its own, inherited by
-    the commands the tests start."""
+    """The suite's memo of checkpoint digests (featcache.teachers.common.checkpoints) in a folder of its own,
+    inherited by the commands the tests start."""
     os.environ["FEATCACHE_CACHE_DIR"] = str(tmp_path_factory.mktemp("featcache-cache"))
 
 

@@ -88,4 +88,4 @@ def test_every_precision_the_cli_offers_builds_a_teacher(tiny_teacher):
     choices = [c.strip(" '") for c in offered.split(",")]
     assert result.exit_code == 2 and choices == ["fp32", "bf16-autocast", "bf16"]
     for precision in choices:
-        assert VGGTTeacher(tiny_teacher.build().aggregator, tiny_teacher.target, precision=precision).precision == precision
+        assert VGGTTeacher(tiny_teacher.build().trunk, tiny_teacher.target, precision=precision).precision == precision

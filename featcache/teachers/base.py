@@ -1,21 +1,79 @@
-"""What the runner needs of a teacher: its recipe (``TeacherRecipe``, picklable, sent with every task) and, for
-VGGT, the loaded model's two steps (``Teacher``)."""
+"""What a kind of teacher is (``TeacherKind``, one record each: featcache.teachers.kinds registers them) and what the
+runner needs of a teacher: its recipe (``TeacherRecipe``, picklable, sent with every task) and, for a geometry
+teacher, the loaded model's two steps (``Teacher``)."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Mapping
 from contextlib import AbstractContextManager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from featcache.crop import PREPROCESSINGS, Preprocessing
 from featcache.errors import NonFiniteTargetsError, TeacherError
 
 if TYPE_CHECKING:  # recipes are resolved and checked without torch
     import torch
 
-__all__ = ["Teacher", "TeacherRecipe", "pinned_provenance", "read_config_json", "refuse_non_finite"]
+__all__ = [
+    "OPTION_FLAGS",
+    "Teacher",
+    "TeacherKind",
+    "TeacherRecipe",
+    "pinned_provenance",
+    "read_config_json",
+    "refuse_non_finite",
+]
+
+# The teacher options that only some kinds take (``TeacherKind.options``), with their flags; every kind takes the
+# others (name, config, weights, random_init, seed).
+OPTION_FLAGS = {"layer": "--layer", "grid": "--grid", "window": "--window", "compile": "--compile",
+                "precision": "--precision", "lam_window": "--lam-window"}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TeacherKind:
+    """A kind of teacher: everything the rest of featcache asks of one, so that adding a kind is one record and one
+    ``register_teacher`` call.
+
+    ``spec``: its ``TeacherRecipe`` class, with ``from_options(name, config, options)`` (the spec of
+    ``TeacherOptions``, weights not pinned yet, its settings checked), ``from_provenance`` and the class attributes
+    ``array`` (the store array it fills), ``config_kind`` (its config class: ``from_json``, ``from_dict``) and
+    ``preprocessing`` (its id, as provenance records it).
+    """
+
+    name: str  # in messages: "{name} config fields"
+    help: str  # in --teacher's help: what it is and fills, with its {presets}
+    presets: Mapping[str, Any]  # preset name → config
+    custom: str  # the name of a teacher made from a --teacher-config file
+    spec: type
+    check_weights: Callable[[Path, Any], None]  # refuses a checkpoint file that does not fit a config; torch-free
+    checkpoint_file: str  # the file of a hub repository that holds the weights
+    weights_hint: str  # what --teacher-weights takes, for "give --teacher-weights {weights_hint}, or --random-init"
+    options: frozenset[str]  # the OPTION_FLAGS fields it takes
+    fixed: Mapping[str, Any]  # of the others, the value it runs with, which may be asked for (the LAM's fp32)
+    refusal: str  # why it takes no other: "{flags} …", with the teacher's {name}
+
+    @property
+    def array(self) -> str:
+        return self.spec.array
+
+    @property
+    def config(self) -> type:
+        return self.spec.config_kind
+
+    @property
+    def region(self) -> Preprocessing | None:
+        """Its preprocessing as featcache.crop declares it (the part of a frame its rows describe, which the
+        student is shown); ``None`` for rows that describe no image region (codes)."""
+        return PREPROCESSINGS.get(self.spec.preprocessing)
+
+    def owns(self, name: str) -> bool:
+        return name in self.presets or name == self.custom
 
 
 def read_config_json(path: str | Path) -> dict[str, Any]:
@@ -47,7 +105,8 @@ def pinned_provenance(spec: Any) -> dict[str, Any]:
 
 
 class TeacherRecipe(Protocol):
-    """A teacher pinned by its settings and weights (``TeacherSpec``: VGGT features; ``LAMSpec``: latent actions)."""
+    """A teacher pinned by its settings and weights (a ``PooledPatchSpec``: VGGT's or Pi3's features; ``LAMSpec``:
+    latent actions)."""
 
     array: str  # the store array it fills (a kind of featcache.arrays, which decides the rows' dtype)
     precision: str | None

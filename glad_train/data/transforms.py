@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from featcache.crop import PI3_PREPROCESSING, PREPROCESSING, seen_rows_of
+from featcache.crop import PREPROCESSINGS, seen_rows_of
+from featcache.errors import listed
 from glad_train.errors import DataMismatchError
 from glad_train.model.univla import resize_frame
 
@@ -32,8 +33,8 @@ def teacher_crop(height: int, width: int, preprocessing: str) -> Crop:
     seen = seen_rows_of(preprocessing, height, width)
     if seen is None:
         raise DataMismatchError(
-            f"the store's teacher preprocessing is {preprocessing!r}; glad_train knows only {PREPROCESSING!r} and "
-            f"{PI3_PREPROCESSING!r}, so it cannot tell which part of the frame the targets describe"
+            f"the store's teacher preprocessing is {preprocessing!r}; glad_train knows only "
+            f"{listed(map(repr, PREPROCESSINGS))}, so it cannot tell which part of the frame the targets describe"
         )
     return Crop(seen[0], 0, seen[1], width)
 

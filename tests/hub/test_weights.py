@@ -12,7 +12,7 @@ from featcache.errors import TeacherError
 from featcache.runner import ExtractOptions, extract
 from featcache.sources import SourceSpec
 from featcache.store import open_store
-from featcache.teachers.checkpoints import file_sha256
+from featcache.teachers.common.checkpoints import file_sha256
 from featcache.teachers.registry import build_teacher, resolve_teacher
 from featcache.teachers.vggt import weights as vggt_weights
 from tests.hub.helpers import DATASET, WEIGHTS

@@ -85,7 +85,7 @@ def test_codes_equal_univlas_own_on_the_reference(reference_dir):
     config = LAMConfig.from_dict(json.loads((tiny / "lam_tiny_ref_a.json").read_text())["config"])
     from safetensors.torch import load_file
 
-    from featcache.teachers.checkpoints import file_sha256
+    from featcache.teachers.common.checkpoints import file_sha256
 
     weights = tiny / "lam_tiny_ref_a.ckpt"
     spec = LAMSpec("lam-custom", config, weights=str(weights), weights_sha256=file_sha256(weights))

@@ -7,8 +7,8 @@ import os
 
 import pytest
 
-import featcache.teachers.checkpoints as checkpoints
-from featcache.teachers.checkpoints import pinned_sha256
+import featcache.teachers.common.checkpoints as checkpoints
+from featcache.teachers.common.checkpoints import pinned_sha256
 
 
 @pytest.fixture

@@ -17,8 +17,9 @@ from featcache.errors import TeacherError, WeightsMismatchError
 from featcache.teachers.pi3.config import PRESETS, Pi3Config
 from featcache.teachers.pi3.preprocess import preprocess_frame, target_size
 from featcache.teachers.pi3.weights import check_pi3_weights, load_pi3
-from featcache.teachers.registry import Pi3Spec, resolve_teacher, spec_from_provenance
-from featcache.teachers.vggt.teacher import pool_patch_tokens
+from featcache.teachers.pi3.spec import Pi3Spec
+from featcache.teachers.registry import resolve_teacher, spec_from_provenance
+from featcache.teachers.common.pooled import pool_patch_tokens
 
 FIXTURE = "pi3_tiny_ref_a"
 

@@ -15,7 +15,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from featcache.crop import crop_size
 from featcache.errors import TeacherError, WeightsMismatchError
-from featcache.teachers.checkpoints import file_sha256
+from featcache.teachers.common.checkpoints import file_sha256
 from featcache.teachers.vggt import (
     PRESETS,
     Aggregator,
@@ -30,7 +30,7 @@ from featcache.teachers.vggt import (
     random_aggregator,
     window_positions,
 )
-from featcache.teachers.vggt.layers import RotaryPositionEmbedding2D, token_positions
+from featcache.teachers.common.rope import RotaryPositionEmbedding2D, token_positions
 
 
 @pytest.fixture(scope="module")
@@ -178,7 +178,7 @@ def test_window_target_is_the_last_frame_of_the_sequence(tiny_config):
     frames = _frames(2)
     target = teacher.targets(frames[None])
     images = torch.stack([preprocess_frame(f) for f in frames])[None]
-    outputs, start = teacher.aggregator(images)
+    outputs, start = teacher.trunk(images)
     tokens = outputs[-1][0, 1, start:]
     rows, cols = images.shape[-2] // 14, images.shape[-1] // 14
     expected = F.adaptive_avg_pool2d(tokens.T.reshape(1, -1, rows, cols), (16, 16)).flatten(2).transpose(1, 2)
@@ -249,7 +249,7 @@ def test_bf16_error_against_the_fp32_reference_is_within_the_published_bound(
     teacher = VGGTTeacher(load_aggregator(tiny_weights, tiny_config), TargetSpec(window=2), precision=precision)
     images = tiny_io["images_uint8"].float() / 255
     with torch.inference_mode(), teacher._autocast():
-        tokens = teacher.aggregator.layer_output(images, -1)
+        tokens = teacher.trunk.layer_output(images, -1)
     assert tokens.dtype == (torch.bfloat16 if precision == "bf16" else torch.float32)
     pooled = teacher.encode(images)
     assert pooled.dtype == torch.float32
@@ -278,7 +278,7 @@ def test_bf16_tokens_are_rotated_by_float32_angles():
 def test_precision_defaults_to_fp32_on_the_cpu_and_compile_to_off(tiny_config):
     teacher = _small_teacher(tiny_config)
     assert teacher.precision == "fp32" and not teacher.compiled
-    assert next(teacher.aggregator.parameters()).dtype == torch.float32
+    assert next(teacher.trunk.parameters()).dtype == torch.float32
     with pytest.raises(TeacherError, match="unknown teacher precision 'fp16'"):
         VGGTTeacher(random_aggregator(tiny_config), precision="fp16")
 

@@ -232,7 +232,7 @@ def test_a_crop_of_the_teachers_own_patch_grid_pooled_is_matched(teacher_patches
     token >= 0.9 (measured with this teacher and seed: 0.993 / 0.997, worst token 0.96 / 0.98), and an error
     (1 - cosine) under half that of the same box shifted by 1/64 of the frame (a quarter of a 16x16 cell; measured
     0.25 / 0.10 of it), so the tolerance does resolve a misregistered box."""
-    from featcache.teachers.vggt.teacher import pool_patch_tokens
+    from featcache.teachers.common.pooled import pool_patch_tokens
 
     truth = _pooled_patches_in_box(teacher_patches)
     exact = crop_targets(teacher_patches, PATCHES, PATCH_BOX, out_grid=(8, 8))

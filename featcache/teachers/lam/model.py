@@ -19,7 +19,8 @@ import torch
 from torch import nn
 
 from featcache.errors import TeacherError
-from featcache.teachers.dinov2 import DinoV2ViT, imagenet_normalize
+from featcache.teachers.common.dinov2 import DinoV2ViT, imagenet_normalize
+from featcache.teachers.common.frozen import frozen_random
 from featcache.teachers.lam.config import FRAME_SIZE, NUM_CODES, LAMConfig
 
 __all__ = ["FRAME_SIZE", "LatentActionModel", "LatentActions", "NUM_CODES", "random_lam"]
@@ -192,17 +193,17 @@ class LatentActionModel(nn.Module):
         return LatentActions(patches=patches, emb=emb, indices=indices)
 
 
+def _redraw(model: LatentActionModel, generator: torch.Generator) -> None:
+    for name, parameter in model.named_parameters():
+        if "norm" in name and name.endswith("weight"):
+            parameter.fill_(1.0)
+        elif name == "vq_action.codebook.weight":  # spread like the vectors it quantises
+            parameter.normal_(0.0, 0.05, generator=generator)
+        else:
+            parameter.normal_(0.0, 0.02, generator=generator)
+
+
 def random_lam(config: LAMConfig, seed: int) -> LatentActionModel:
     """A latent action model of random weights (demos and tests: recorded as not a real teacher), the same for a
     seed in every process; eval mode and frozen like a loaded one."""
-    generator = torch.Generator().manual_seed(seed)
-    model = LatentActionModel(config)
-    with torch.no_grad():
-        for name, parameter in model.named_parameters():
-            if "norm" in name and name.endswith("weight"):
-                parameter.fill_(1.0)
-            elif name == "vq_action.codebook.weight":  # spread like the vectors it quantises
-                parameter.normal_(0.0, 0.05, generator=generator)
-            else:
-                parameter.normal_(0.0, 0.02, generator=generator)
-    return model.eval().requires_grad_(False)
+    return frozen_random(lambda: LatentActionModel(config), seed, _redraw)

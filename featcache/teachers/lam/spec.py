@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -18,14 +19,14 @@ from featcache.arrays import LATENT_ACTIONS
 from featcache.errors import TeacherError
 from featcache.images import resize_lanczos
 from featcache.sources.base import FrameSource, segments
-from featcache.teachers.base import pinned_provenance, refuse_non_finite
-from featcache.teachers.checkpoints import file_sha256
-from featcache.teachers.lam.config import FRAME_SIZE, NUM_CODES, LAMConfig
+from featcache.teachers.base import TeacherKind, pinned_provenance, refuse_non_finite
+from featcache.teachers.lam.config import FRAME_SIZE, HUB_CHECKPOINT_FILE, NUM_CODES, PRESETS, LAMConfig
 
 if TYPE_CHECKING:  # the spec is resolved and sent to workers without torch; the model is built there
     from featcache.teachers.lam.model import LatentActionModel
+    from featcache.teachers.options import TeacherOptions
 
-__all__ = ["CUSTOM", "DEFAULT_WINDOW", "PREPROCESSING", "FramePairs", "LAMSpec", "frame_pairs"]
+__all__ = ["CUSTOM", "DEFAULT_WINDOW", "LAM", "PREPROCESSING", "FramePairs", "LAMSpec", "frame_pairs"]
 
 CUSTOM = "lam-custom"
 DEFAULT_WINDOW = 10  # UniVLA pretrains with window 10; 3 for low-frequency datasets, 15 for high-frequency ones
@@ -78,6 +79,8 @@ class LAMSpec:
     random_init_seed: int | None = None
 
     array: ClassVar[str] = LATENT_ACTIONS
+    config_kind: ClassVar[type] = LAMConfig
+    preprocessing: ClassVar[str] = PREPROCESSING
     row_shape: ClassVar[tuple[int, ...]] = (NUM_CODES,)
     # The codes are nearest-codebook choices: arithmetic that moves the vectors can flip them, so the model runs in
     # float32 on every device.
@@ -89,12 +92,16 @@ class LAMSpec:
         if self.config.num_latents > 255:
             raise TeacherError(f"a LAM of {self.config.num_latents} codes does not fit uint8 (255 marks rows unwritten)")
 
+    @classmethod
+    def from_options(cls, name: str, config: LAMConfig, options: TeacherOptions) -> LAMSpec:
+        return cls(name, config, DEFAULT_WINDOW if options.lam_window is None else options.lam_window)
+
     def for_device(self, device: str) -> LAMSpec:
         return self
 
     def provenance(self) -> dict[str, Any]:
         return pinned_provenance(self) | {
-            "preprocessing": PREPROCESSING,
+            "preprocessing": self.preprocessing,
             "window": self.window,
             "precision": self.precision,
         }
@@ -103,7 +110,7 @@ class LAMSpec:
     def from_provenance(cls, data: dict[str, Any]) -> LAMSpec:
         return cls(
             name=data["name"],
-            config=LAMConfig.from_dict(data["config"]),
+            config=cls.config_kind.from_dict(data["config"]),
             window=data["window"],
             weights=data["weights"],
             weights_sha256=data["weights_sha256"],
@@ -120,16 +127,11 @@ class LAMSpec:
         return FramePairs.join(parts)
 
     def build(self, device: str = "cpu") -> LatentActionModel:
+        from featcache.teachers.common.frozen import frozen_pinned
         from featcache.teachers.lam.model import random_lam
         from featcache.teachers.lam.weights import load_lam
 
-        if self.random_init_seed is not None:
-            model = random_lam(self.config, self.random_init_seed)
-        else:
-            if self.weights_sha256 and file_sha256(self.weights) != self.weights_sha256:
-                raise TeacherError(f"LAM weights {self.weights} changed since the run started (sha256 differs)")
-            model = load_lam(self.weights, self.config)
-        return model.to(device)
+        return frozen_pinned(self, random_lam, load_lam).to(device)
 
     def compute(
         self,
@@ -162,3 +164,25 @@ class LAMSpec:
                 codes.append(indices.to(torch.uint8).cpu().numpy())
         refuse_non_finite(finite, frames, f"latent action model output for camera {camera} is not finite")
         return np.concatenate(codes)
+
+
+def _check_weights(path: Path, config: LAMConfig) -> None:
+    from featcache.teachers.lam.weights import check_lam_weights  # torch: the checkpoint is a pickle
+
+    check_lam_weights(path, config)
+
+
+LAM = TeacherKind(
+    name="LAM",
+    help="UniVLA's latent action model ({presets}: four codes per frame)",
+    presets=PRESETS,
+    custom=CUSTOM,
+    spec=LAMSpec,
+    check_weights=_check_weights,
+    checkpoint_file=HUB_CHECKPOINT_FILE,
+    weights_hint="lam-stage-2.ckpt (a local file, or a hub id such as qwbu/univla-latent-action-model)",
+    options=frozenset({"lam_window"}),
+    fixed={"precision": LAMSpec.precision},
+    refusal="{flags} apply to VGGT teachers; the latent action model pairs frames by --lam-window and runs in fp32 "
+    "(its codes are nearest-codebook choices)",
+)

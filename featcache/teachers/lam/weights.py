@@ -8,7 +8,9 @@ from pathlib import Path
 import torch
 
 from featcache.errors import TeacherError, WeightsMismatchError
-from featcache.teachers.fit import refuse_misfit
+from featcache.teachers.common.checkpoints import file_sha256
+from featcache.teachers.common.fit import refuse_misfit
+from featcache.teachers.common.frozen import frozen_from
 from featcache.teachers.lam.config import HUB_CHECKPOINT_FILE, LAMConfig
 from featcache.teachers.lam.model import LatentActionModel
 
@@ -66,13 +68,13 @@ def load_lam(checkpoint: str | Path | Mapping[str, torch.Tensor], config: LAMCon
 
     ``checkpoint``: a Lightning ``.ckpt`` file, or its ``state_dict`` (keys ``lam.…``). Every tensor the model
     needs must be there with its shape; the ones under ``DROPPED_PREFIXES`` are ignored; any other is refused.
+    The returned module's ``weights_sha256`` records the checksum of the file (``None`` for a state dict).
     """
     if isinstance(checkpoint, Mapping):
-        state, source = checkpoint, "the state dict"
+        state, source, sha256 = checkpoint, "the state dict", None
     else:
-        state, source = read_checkpoint(checkpoint), str(checkpoint)
+        state, source, sha256 = read_checkpoint(checkpoint), str(checkpoint), file_sha256(checkpoint)
     with torch.device("meta"):
         model = LatentActionModel(config)
     tensors = _check_fits(model, state, source)
-    model.load_state_dict({k: v.float() for k, v in tensors.items()}, strict=True, assign=True)
-    return model.eval().requires_grad_(False)
+    return frozen_from(lambda: LatentActionModel(config), {k: v.float() for k, v in tensors.items()}, sha256)

@@ -9,9 +9,10 @@ from typing import Any
 
 from featcache.errors import TeacherError
 from featcache.teachers.base import read_config_json
-from featcache.teachers.vggt.config import block_shapes
+from featcache.teachers.common.fit import TrunkKeys
+from featcache.teachers.common.shapes import block_shapes
 
-__all__ = ["PRESETS", "Pi3Config", "Pi3DecoderConfig", "Pi3EncoderConfig"]
+__all__ = ["CHECKPOINT_KEYS", "HEADS", "PRESETS", "Pi3Config", "Pi3DecoderConfig", "Pi3EncoderConfig"]
 
 
 @dataclass(frozen=True)
@@ -129,3 +130,8 @@ PRESETS: dict[str, Pi3Config] = {
     "pi3-tiny": Pi3Config(Pi3EncoderConfig(embed_dim=64, depth=2, num_heads=4),
                           Pi3DecoderConfig(embed_dim=64, depth=4, num_heads=4)),  # fmt: skip
 }
+
+# What the released checkpoint holds beyond the trunk: never needed for features.
+HEADS = ("point_decoder.", "point_head.", "conf_decoder.", "conf_head.", "camera_decoder.", "camera_head.",
+         "image_mean", "image_std")  # fmt: skip
+CHECKPOINT_KEYS = TrunkKeys("Pi3", "decoder.", lambda key: not key.startswith(HEADS), config_name="Pi3")

@@ -10,10 +10,11 @@ import numpy as np
 import torch
 from PIL import Image
 
-from featcache.crop import PI3_PREPROCESSING as PREPROCESSING  # recorded in a store's provenance
+from featcache.crop import RESIZE_255000PX
 
 __all__ = ["PIXEL_LIMIT", "PREPROCESSING", "preprocess_frame", "resize_frames", "target_size"]
 
+PREPROCESSING = RESIZE_255000PX.id  # recorded in a store's provenance
 PIXEL_LIMIT = 255_000
 PATCH = 14
 

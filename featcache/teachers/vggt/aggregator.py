@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from itertools import islice
 
 import torch
 from torch import nn
 
-from featcache.errors import TeacherError
-from featcache.teachers.dinov2 import IMAGENET_MEAN, IMAGENET_STD, Block, DinoV2ViT, imagenet_normalize
+from featcache.teachers.common.dinov2 import IMAGENET_MEAN, IMAGENET_STD, Block, DinoV2ViT, imagenet_normalize
+from featcache.teachers.common.rope import (
+    RotaryPositionEmbedding2D,
+    alternating_pairs,
+    check_images,
+    pair_output,
+    rope_tables,
+)
 from featcache.teachers.vggt.config import VGGTConfig
-from featcache.teachers.vggt.layers import RopeTables, RotaryPositionEmbedding2D, token_positions
 
 __all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD"]
 
@@ -69,20 +73,13 @@ class Aggregator(nn.Module):
 
         ``layer`` counts from 0, or from the end when negative (-1 = last).
         """
-        depth = self.config.depth
-        if not -depth <= layer < depth:
-            raise TeacherError(f"layer {layer} out of range for a teacher of depth {depth}")
-        frame_out, global_out = next(islice(self._layers(images), layer % depth, None))
-        return torch.cat((frame_out, global_out), dim=-1)
+        return pair_output(self._layers(images), layer, self.config.depth)
 
     def _layers(self, images: torch.Tensor) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
         """Each layer's (frame-attention, global-attention) tokens ``[B, S, 5 + h*w, C]``, computed as consumed."""
-        if images.ndim != 5 or images.shape[2] != 3:
-            raise TeacherError(f"expected images [B, S, 3, H, W], got {list(images.shape)}")
+        check_images(images, self.config.patch_size)
         batch, frames, _, height, width = images.shape
         patch = self.config.patch_size
-        if height % patch or width % patch:
-            raise TeacherError(f"image height and width must be multiples of {patch}, got {height}x{width}")
         # Normalised in the input's precision, then given to the network in its weights' (bf16 weights take bf16).
         # Neither the normalised images nor the patch embedding's output (of which the patch tokens are a view) is
         # bound to a name: each is freed once used, rather than held through all the blocks.
@@ -96,19 +93,12 @@ class Aggregator(nn.Module):
             ),
             dim=1,
         )
-        n_tokens, dim = tokens.shape[1], tokens.shape[2]
-        frame_rope: RopeTables | None = None
-        global_rope: RopeTables | None = None
+        frame_rope = global_rope = None
         if self.rope is not None:
-            positions = token_positions(height // patch, width // patch, self.patch_start_idx, tokens.device)
-            frame_rope = self.rope.tables(positions, dim // self.config.num_heads).to(tokens.dtype)
-            # A global block sees the S frames of a sequence one after another, each with the same positions.
-            global_rope = RopeTables(*(table.repeat(frames, 1) for table in frame_rope))
-
-        for frame_block, global_block in zip(self.frame_blocks, self.global_blocks, strict=True):
-            tokens = frame_block(tokens.reshape(batch * frames, n_tokens, dim), pos=frame_rope)
-            frame_out = tokens.reshape(batch, frames, n_tokens, dim)
-            tokens = global_block(tokens.reshape(batch, frames * n_tokens, dim), pos=global_rope)
-            yield frame_out, tokens.reshape(batch, frames, n_tokens, dim)
-            # Whoever wanted this layer has it now: not kept alive through the next layer's frame block.
-            del frame_out
+            grid = (height // patch, width // patch)
+            head_dim = tokens.shape[-1] // self.config.num_heads
+            frame_rope, global_rope = rope_tables(self.rope, tokens, grid, self.patch_start_idx, head_dim, frames)
+        pairs = alternating_pairs(tokens, zip(self.frame_blocks, self.global_blocks, strict=True), batch, frames,
+                                  frame_rope, global_rope)  # fmt: skip
+        del tokens  # each block's output replaces its input: the embedding's is not held through all the blocks
+        yield from pairs

@@ -4,20 +4,15 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any
 
+from featcache.crop import crop_size
 from featcache.errors import TeacherError
 from featcache.teachers.base import read_config_json
+from featcache.teachers.common.fit import TrunkKeys
+from featcache.teachers.common.shapes import block_shapes
 
-__all__ = ["PRECISIONS", "PRESETS", "PatchEmbedConfig", "Precision", "TargetSpec", "VGGTConfig"]
-
-# fp32: float32 weights and arithmetic (the CPU default; equal to the official model on the reference).
-# bf16-autocast: float32 weights under torch.autocast(bfloat16), as the official README runs VGGT (the CUDA default).
-# bf16: bfloat16 weights and activations, RoPE angles in float32 (half the weight memory, no per-pass weight casts).
-# Part of a store's identity.
-Precision = Literal["fp32", "bf16-autocast", "bf16"]
-PRECISIONS: tuple[Precision, ...] = get_args(Precision)
-
+__all__ = ["CHECKPOINT_KEYS", "PRESETS", "PatchEmbedConfig", "VGGTConfig", "check_weights", "patch_grid"]
 
 @dataclass(frozen=True)
 class PatchEmbedConfig:
@@ -125,25 +120,6 @@ class VGGTConfig:
             raise TeacherError(f"teacher config {path}: {err}") from None
 
 
-def block_shapes(prefix: str, dim: int, mlp_ratio: float, qk_norm_dim: int | None) -> dict[str, tuple[int, ...]]:
-    """A pre-norm transformer block with layer scale (``featcache.teachers.dinov2.Block``)."""
-    hidden = int(dim * mlp_ratio)
-    shapes = {
-        "norm1.weight": (dim,), "norm1.bias": (dim,),
-        "attn.qkv.weight": (3 * dim, dim), "attn.qkv.bias": (3 * dim,),
-        "attn.proj.weight": (dim, dim), "attn.proj.bias": (dim,),
-        "ls1.gamma": (dim,),
-        "norm2.weight": (dim,), "norm2.bias": (dim,),
-        "mlp.fc1.weight": (hidden, dim), "mlp.fc1.bias": (hidden,),
-        "mlp.fc2.weight": (dim, hidden), "mlp.fc2.bias": (dim,),
-        "ls2.gamma": (dim,),
-    }  # fmt: skip
-    if qk_norm_dim is not None:
-        for norm in ("q_norm", "k_norm"):
-            shapes |= {f"attn.{norm}.weight": (qk_norm_dim,), f"attn.{norm}.bias": (qk_norm_dim,)}
-    return {prefix + key: shape for key, shape in shapes.items()}
-
-
 PRESETS: dict[str, VGGTConfig] = {
     "vggt-1b": VGGTConfig(),
     # The reference's small shape: for demos and tests with --random-init, fast on a CPU.
@@ -151,24 +127,18 @@ PRESETS: dict[str, VGGTConfig] = {
 }
 
 
-@dataclass(frozen=True)
-class TargetSpec:
-    """Which features make a frame's target.
+# The published checkpoint holds the aggregator under "aggregator."; its heads (camera, depth, points, tracks) are
+# ignored.
+CHECKPOINT_KEYS = TrunkKeys("VGGT", "aggregator.", lambda key: key.startswith("aggregator."), strip="aggregator.")
+check_weights = CHECKPOINT_KEYS.check_file
 
-    ``layer``: index into the aggregator's per-layer outputs (-1 = last). ``grid``: the student's patch grid
-    (rows, cols); Np = rows*cols. ``window``: frames fed together, ending at the target frame.
-    """
 
-    layer: int = -1
-    grid: tuple[int, int] = (16, 16)
-    window: int = 1
-
-    def __post_init__(self) -> None:
-        if self.window < 1:
-            raise TeacherError(f"window must be >= 1, got {self.window}")
-        if len(self.grid) != 2 or min(self.grid) < 1:
-            raise TeacherError(f"grid must be two positive sizes, got {self.grid}")
-
-    @property
-    def num_patches(self) -> int:
-        return self.grid[0] * self.grid[1]
+def patch_grid(config: VGGTConfig, frame_hw: tuple[int, int]) -> tuple[int, int]:
+    """(rows, cols) of patches the teacher sees in a ``frame_hw`` (height, width) frame, after VGGT's crop to
+    518 wide (``crop_size``): 37x37 for a square frame, 28x37 for 480x640."""
+    height, width = crop_size(*frame_hw)
+    patch = config.patch_size
+    if height % patch or width % patch:
+        raise TeacherError(f"the {height}x{width} crop of a {frame_hw[0]}x{frame_hw[1]} frame is not a whole number "
+                           f"of the teacher's {patch}-pixel patches")
+    return height // patch, width // patch

@@ -12,8 +12,8 @@ matmuls and attention in bf16). Workspaces, allocator fragmentation and the CUDA
 
 from __future__ import annotations
 
-from featcache.teachers.vggt.config import Precision, VGGTConfig
-from featcache.teachers.vggt.frames import patch_grid
+from featcache.teachers.common.target import Precision
+from featcache.teachers.vggt.config import VGGTConfig, patch_grid
 
 __all__ = ["activation_bytes_per_frame"]
 

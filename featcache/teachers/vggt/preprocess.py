@@ -6,9 +6,12 @@ import numpy as np
 import torch
 from PIL import Image
 
-from featcache.crop import PREPROCESSING, TARGET_WIDTH, crop_size, resized_height
+from featcache.crop import CROP_518, TARGET_WIDTH, resized_height
+from featcache.teachers.common.pooled import to_unit_range
 
-__all__ = ["crop_size", "preprocess_frame", "preprocess_frames", "resize_frames", "to_unit_range", "PREPROCESSING"]
+__all__ = ["PREPROCESSING", "preprocess_frame", "preprocess_frames", "resize_frames"]
+
+PREPROCESSING = CROP_518.id  # recorded in a store's provenance
 
 
 def resize_frame(frame: np.ndarray) -> torch.Tensor:
@@ -26,11 +29,6 @@ def resize_frame(frame: np.ndarray) -> torch.Tensor:
         top = (new_height - TARGET_WIDTH) // 2
         pixels = pixels[:, top : top + TARGET_WIDTH]
     return pixels
-
-
-def to_unit_range(pixels: torch.Tensor) -> torch.Tensor:
-    """uint8 pixels → float32 in [0, 1], as the official preprocessing makes them."""
-    return pixels.float().div_(255.0)
 
 
 def preprocess_frame(frame: np.ndarray) -> torch.Tensor:

@@ -7,16 +7,12 @@ from pathlib import Path
 
 import torch
 
-from featcache.teachers.frozen import checkpoint_state, frozen_from, frozen_random
+from featcache.teachers.common.checkpoints import read_state_dict
+from featcache.teachers.common.frozen import checkpoint_state, frozen_from, frozen_random
 from featcache.teachers.vggt.aggregator import Aggregator
-from featcache.teachers.vggt.config import VGGTConfig
-from featcache.teachers.vggt.fit import PREFIX, check_fits, read_state_dict
+from featcache.teachers.vggt.config import CHECKPOINT_KEYS, VGGTConfig
 
-__all__ = [
-    "load_aggregator",
-    "random_aggregator",
-    "read_state_dict",
-]
+__all__ = ["load_aggregator", "random_aggregator"]
 
 
 def load_aggregator(weights: str | Path | Mapping[str, torch.Tensor], config: VGGTConfig) -> Aggregator:
@@ -27,9 +23,8 @@ def load_aggregator(weights: str | Path | Mapping[str, torch.Tensor], config: VG
     state dict).
     """
     state, source, sha256 = checkpoint_state(weights, read_state_dict)
-    check_fits({k: tuple(v.shape) for k, v in state.items()}, config, source)
-    tensors = {k[len(PREFIX) :]: v.float() for k, v in state.items() if k.startswith(PREFIX)}
-    return frozen_from(lambda: Aggregator(config), tensors, sha256)
+    CHECKPOINT_KEYS.check(state, config.tensor_shapes(), source)
+    return frozen_from(lambda: Aggregator(config), CHECKPOINT_KEYS.tensors(state), sha256)
 
 
 def random_aggregator(config: VGGTConfig, seed: int = 0) -> Aggregator:

@@ -1,5 +1,5 @@
-"""Which frames a VGGT target sees, and the patch grid it sees them as: torch-free, so options and teachers are
-checked before torch is imported."""
+"""Which frames a pooled target sees (a window ending at each frame), and the grid it may be pooled to: torch-free,
+so options and teachers are checked before torch is imported."""
 
 from __future__ import annotations
 
@@ -7,12 +7,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from featcache.crop import crop_size
 from featcache.errors import TeacherError
 from featcache.sources.base import FrameSource, segments
-from featcache.teachers.vggt.config import VGGTConfig
 
-__all__ = ["check_grid", "frame_windows", "patch_grid", "window_positions"]
+__all__ = ["check_grid", "frame_windows", "window_positions"]
 
 
 def window_positions(positions: Sequence[int], window: int) -> np.ndarray:
@@ -33,17 +31,6 @@ def frame_windows(source: FrameSource, camera: str, start: int, stop: int, windo
         positions = window_positions(range(segment.first, segment.stop), window)
         windows.append(frames[positions - first_needed])
     return np.concatenate(windows)
-
-
-def patch_grid(config: VGGTConfig, frame_hw: tuple[int, int]) -> tuple[int, int]:
-    """(rows, cols) of patches the teacher sees in a ``frame_hw`` (height, width) frame, after VGGT's crop to
-    518 wide (``crop_size``): 37x37 for a square frame, 28x37 for 480x640."""
-    height, width = crop_size(*frame_hw)
-    patch = config.patch_size
-    if height % patch or width % patch:
-        raise TeacherError(f"the {height}x{width} crop of a {frame_hw[0]}x{frame_hw[1]} frame is not a whole number "
-                           f"of the teacher's {patch}-pixel patches")
-    return height // patch, width // patch
 
 
 def check_grid(grid: tuple[int, int], patches: tuple[int, int]) -> None:

@@ -1,6 +1,8 @@
-"""Checkpoint files, pinned by their bytes: a local path, or a hub id's file downloaded once into the hub cache.
+"""Checkpoint files, pinned by their bytes: a local path, or a hub id's file downloaded once into the hub cache; and
+their tensors read (``read_state_dict``) or only their names and shapes (``checkpoint_shapes``: a ``.safetensors``
+header alone, no tensor data, so a run refuses a wrong checkpoint in well under a second).
 
-Torch-free, so options are checked and teachers resolved before torch is imported.
+Torch-free at import, so options are checked and teachers resolved before torch is imported.
 """
 
 from __future__ import annotations
@@ -10,14 +12,27 @@ import json
 import os
 import re
 import threading
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from featcache.cache import cache_dir
 from featcache.errors import TeacherError
 
-__all__ = ["HUB_CHECKPOINT_FILE", "checkpoint_path", "file_sha256", "hub_checkpoint", "pinned_sha256"]
+if TYPE_CHECKING:  # a .pt checkpoint is read with torch; a .safetensors header without it
+    import torch
 
-HUB_CHECKPOINT_FILE = "model.safetensors"  # VGGT's (facebook/VGGT-1B)
+__all__ = [
+    "HUB_CHECKPOINT_FILE",
+    "checkpoint_path",
+    "checkpoint_shapes",
+    "file_sha256",
+    "hub_checkpoint",
+    "pinned_sha256",
+    "read_state_dict",
+]
+
+HUB_CHECKPOINT_FILE = "model.safetensors"  # the weights file of a hub repository (VGGT's, Pi3's)
 _HUB_ID = re.compile(r"^[\w.-]+/[\w.-]+$")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 CHECKPOINT_SUFFIXES = (".safetensors", ".pt", ".pth", ".ckpt", ".bin")
@@ -102,3 +117,38 @@ def checkpoint_path(weights: str | Path, hub_filename: str = HUB_CHECKPOINT_FILE
     if isinstance(weights, str) and _HUB_ID.match(weights) and path.suffix not in CHECKPOINT_SUFFIXES:
         return hub_checkpoint(weights, hub_filename)
     raise TeacherError(f"teacher weights not found: {weights} (no such file)")
+
+
+def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    """A ``.safetensors`` file or a pickled ``.pt``/``.pth`` state dict (a ``{"model": ...}`` wrapper too), on the
+    CPU."""
+    import torch
+
+    path = Path(path)
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            return load_file(path)
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as err:
+        raise TeacherError(f"cannot read teacher weights {path}: {err}") from err
+    if isinstance(state, Mapping) and isinstance(state.get("model"), Mapping):
+        state = state["model"]
+    if not isinstance(state, Mapping):
+        raise TeacherError(f"teacher weights {path} do not hold a state dict")
+    return dict(state)
+
+
+def checkpoint_shapes(path: str | Path) -> dict[str, tuple[int, ...]]:
+    """Each tensor's name and shape: a safetensors header, or (``.pt``/``.pth``) the memory-mapped state dict."""
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        return {k: tuple(v.shape) for k, v in read_state_dict(path).items()}
+    from safetensors import safe_open
+
+    try:
+        with safe_open(path, framework="numpy") as f:
+            return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except Exception as err:  # safetensors reports a bad header in several ways
+        raise TeacherError(f"cannot read teacher weights {path}: {err}") from err

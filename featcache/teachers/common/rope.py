@@ -1,13 +1,28 @@
-"""VGGT's 2D rotary position embedding; its transformer blocks are DINOv2's (``featcache.teachers.dinov2``)."""
+"""The 2D rotary position embedding of VGGT's and Pi3's blocks (CroCo's rotation), and the frame-wise and global
+attention blocks they alternate (``alternating_pairs``); the blocks themselves are DINOv2's
+(``featcache.teachers.common.dinov2``)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
+from itertools import islice
 from typing import NamedTuple
 
 import torch
 from torch import nn
 
-__all__ = ["RopeTables", "RotaryPositionEmbedding2D", "token_positions"]
+from featcache.errors import TeacherError
+from featcache.teachers.common.target import check_layer
+
+__all__ = [
+    "RopeTables",
+    "RotaryPositionEmbedding2D",
+    "alternating_pairs",
+    "check_images",
+    "pair_output",
+    "rope_tables",
+    "token_positions",
+]
 
 
 class RopeTables(NamedTuple):
@@ -61,3 +76,49 @@ def token_positions(rows: int, cols: int, special: int, device: torch.device) ->
     at (r, c), row-major, sits at (r+1, c+1)."""
     grid = torch.cartesian_prod(torch.arange(rows, device=device), torch.arange(cols, device=device)) + 1
     return torch.cat((torch.zeros(special, 2, dtype=grid.dtype, device=device), grid))
+
+
+def check_images(images: torch.Tensor, patch: int) -> None:
+    """Refuse what is not ``[B, S, 3, H, W]`` with H and W multiples of ``patch``."""
+    if images.ndim != 5 or images.shape[2] != 3:
+        raise TeacherError(f"expected images [B, S, 3, H, W], got {list(images.shape)}")
+    height, width = images.shape[-2:]
+    if height % patch or width % patch:
+        raise TeacherError(f"image height and width must be multiples of {patch}, got {height}x{width}")
+
+
+def rope_tables(rope: RotaryPositionEmbedding2D, tokens: torch.Tensor, grid: tuple[int, int], special: int,
+                head_dim: int, frames: int) -> tuple[RopeTables, RopeTables]:  # fmt: skip
+    """(frame-wise, global) tables for ``tokens`` ``[B*S, special + rows*cols, C]`` in their dtype: a global block sees
+    the S frames of a sequence one after another, each with the same positions."""
+    positions = token_positions(*grid, special, tokens.device)
+    frame_rope = rope.tables(positions, head_dim).to(tokens.dtype)
+    return frame_rope, RopeTables(*(table.repeat(frames, 1) for table in frame_rope))
+
+
+def alternating_pairs(
+    tokens: torch.Tensor,
+    blocks: Iterable[tuple[nn.Module, nn.Module]],
+    batch: int,
+    frames: int,
+    frame_rope: RopeTables | None,
+    global_rope: RopeTables | None,
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """Each (frame-wise, global) block pair's outputs ``[B, S, T, C]`` for ``tokens`` ``[B*S, T, C]``, computed as
+    consumed: a frame-wise block attends within each frame, the global block after it across the S frames."""
+    n_tokens, dim = tokens.shape[1:]
+    for frame_block, global_block in blocks:
+        tokens = frame_block(tokens.reshape(batch * frames, n_tokens, dim), pos=frame_rope)
+        frame_out = tokens.reshape(batch, frames, n_tokens, dim)
+        tokens = global_block(tokens.reshape(batch, frames * n_tokens, dim), pos=global_rope)
+        yield frame_out, tokens.reshape(batch, frames, n_tokens, dim)
+        # Whoever wanted this layer has it now: not kept alive through the next layer's frame block.
+        del frame_out
+
+
+def pair_output(pairs: Iterator[tuple[torch.Tensor, torch.Tensor]], layer: int, depth: int) -> torch.Tensor:
+    """The ``layer``-th of ``depth`` pairs (from the end when negative), its two outputs side by side, without
+    computing the pairs after it."""
+    check_layer(layer, depth)
+    frame_out, global_out = next(islice(pairs, layer % depth, None))
+    return torch.cat((frame_out, global_out), dim=-1)
