@@ -24,6 +24,7 @@ __all__ = [
     "Teacher",
     "TeacherKind",
     "TeacherRecipe",
+    "TeacherSettings",
     "pinned_provenance",
     "read_config_json",
     "refuse_non_finite",
@@ -33,6 +34,17 @@ __all__ = [
 # others (name, config, weights, random_init, seed).
 OPTION_FLAGS = {"layer": "--layer", "grid": "--grid", "window": "--window", "compile": "--compile",
                 "precision": "--precision", "lam_window": "--lam-window"}  # fmt: skip
+
+
+class TeacherSettings(Protocol):
+    """What a kind's spec reads of the options it takes (``featcache.teachers.options.TeacherOptions``)."""
+
+    layer: int
+    grid: tuple[int, int]
+    window: int
+    precision: str | None
+    compile: bool
+    lam_window: int | None
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ import click
 
 from featcache.errors import BadInputError
 from featcache.option_fields import Options, option
-from featcache.teachers.common.target import PRECISIONS
+from featcache.teachers.common.settings import PRECISIONS
 from featcache.teachers.kinds import TEACHER_KINDS
 
 __all__ = ["Grid", "TeacherOptions", "parse_grid"]

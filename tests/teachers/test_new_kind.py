@@ -17,7 +17,8 @@ from featcache.arrays import ARRAY_KINDS, FEATURES, register_array_kind
 from featcache.crop import PREPROCESSINGS, Preprocessing, register_preprocessing, whole_frame
 from featcache.teachers.base import read_config_json
 from featcache.teachers.common.frozen import frozen_random
-from featcache.teachers.common.target import PooledPatchSpec, check_layer, pooled_kind
+from featcache.teachers.common.settings import check_layer
+from featcache.teachers.common.spec import PooledPatchSpec, pooled_kind
 from featcache.teachers.kinds import TEACHER_KINDS, register_teacher
 
 SIDE = 56  # every frame resized to 56x56: 4x4 patches

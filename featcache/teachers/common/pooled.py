@@ -16,7 +16,7 @@ from featcache.errors import TeacherError, listed
 from featcache.teachers.base import refuse_non_finite
 from featcache.teachers.common.dinov2 import Block
 from featcache.teachers.common.frames import check_grid
-from featcache.teachers.common.target import PRECISIONS, Precision, TargetSpec, check_layer, default_precision
+from featcache.teachers.common.settings import PRECISIONS, Precision, TargetSpec, check_layer, default_precision
 
 __all__ = ["PooledPatchTeacher", "pool_patch_tokens", "teacher_targets", "to_unit_range"]
 

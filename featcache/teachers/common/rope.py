@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from featcache.errors import TeacherError
-from featcache.teachers.common.target import check_layer
+from featcache.teachers.common.settings import check_layer
 
 __all__ = [
     "RopeTables",

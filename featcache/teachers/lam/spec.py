@@ -19,12 +19,11 @@ from featcache.arrays import LATENT_ACTIONS
 from featcache.errors import TeacherError
 from featcache.images import resize_lanczos
 from featcache.sources.base import FrameSource, segments
-from featcache.teachers.base import TeacherKind, pinned_provenance, refuse_non_finite
+from featcache.teachers.base import TeacherKind, TeacherSettings, pinned_provenance, refuse_non_finite
 from featcache.teachers.lam.config import FRAME_SIZE, HUB_CHECKPOINT_FILE, NUM_CODES, PRESETS, LAMConfig
 
 if TYPE_CHECKING:  # the spec is resolved and sent to workers without torch; the model is built there
     from featcache.teachers.lam.model import LatentActionModel
-    from featcache.teachers.options import TeacherOptions
 
 __all__ = ["CUSTOM", "DEFAULT_WINDOW", "LAM", "PREPROCESSING", "FramePairs", "LAMSpec", "frame_pairs"]
 
@@ -93,7 +92,7 @@ class LAMSpec:
             raise TeacherError(f"a LAM of {self.config.num_latents} codes does not fit uint8 (255 marks rows unwritten)")
 
     @classmethod
-    def from_options(cls, name: str, config: LAMConfig, options: TeacherOptions) -> LAMSpec:
+    def from_options(cls, name: str, config: LAMConfig, options: TeacherSettings) -> LAMSpec:
         return cls(name, config, DEFAULT_WINDOW if options.lam_window is None else options.lam_window)
 
     def for_device(self, device: str) -> LAMSpec:

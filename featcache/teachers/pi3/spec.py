@@ -9,7 +9,7 @@ from typing import Any, ClassVar
 
 from featcache.arrays import PI3_FEATURES
 from featcache.crop import RESIZE_255000PX
-from featcache.teachers.common.target import PooledPatchSpec, pooled_kind
+from featcache.teachers.common.spec import PooledPatchSpec, pooled_kind
 from featcache.teachers.pi3.config import CHECKPOINT_KEYS, PRESETS, Pi3Config
 
 __all__ = ["PI3", "Pi3Spec"]

@@ -3,7 +3,7 @@ its kind (``VGGT``: the pooled target of featcache.teachers.common after VGGT's 
 
 from featcache.lazy import lazy_exports
 from featcache.teachers.common.frames import check_grid, frame_windows, window_positions
-from featcache.teachers.common.target import PRECISIONS, Precision, TargetSpec, default_precision
+from featcache.teachers.common.settings import PRECISIONS, Precision, TargetSpec, default_precision
 
 # Each name from its submodule, on first use: the torch-free ones (configs, the kind) import no torch. The target's
 # torch-free pieces are featcache.teachers.common's, named here too.

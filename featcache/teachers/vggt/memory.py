@@ -12,7 +12,7 @@ matmuls and attention in bf16). Workspaces, allocator fragmentation and the CUDA
 
 from __future__ import annotations
 
-from featcache.teachers.common.target import Precision
+from featcache.teachers.common.settings import Precision
 from featcache.teachers.vggt.config import VGGTConfig, patch_grid
 
 __all__ = ["activation_bytes_per_frame"]

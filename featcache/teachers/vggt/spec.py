@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 
 from featcache.arrays import FEATURES
 from featcache.crop import CROP_518
-from featcache.teachers.common.target import PooledPatchSpec, pooled_kind
+from featcache.teachers.common.spec import PooledPatchSpec, pooled_kind
 from featcache.teachers.vggt.config import CHECKPOINT_KEYS, PRESETS, VGGTConfig, patch_grid
 
 __all__ = ["VGGT", "VGGTSpec"]

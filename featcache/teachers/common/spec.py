@@ -1,76 +1,26 @@
-"""The pooled patch target of a geometry teacher (VGGT, Pi3): one layer's patch tokens of the last frame of a
-window, pooled to the student's grid. Its settings (``TargetSpec``, the precision) and the picklable spec every such
-teacher is (``PooledPatchSpec``), torch-free: options are checked and teachers resolved before torch is imported."""
+"""The picklable spec every geometry teacher (VGGT, Pi3) is (``PooledPatchSpec``: the pooled last-frame target of
+featcache.teachers.common.settings from a kind's trunk), and the record of such a kind (``pooled_kind``). Torch-free:
+options are checked and teachers resolved before torch is imported."""
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any, ClassVar, Literal, get_args
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from featcache.errors import TeacherError, listed
-from featcache.teachers.base import TeacherKind, pinned_provenance
+from featcache.teachers.base import TeacherKind, TeacherSettings, pinned_provenance
 from featcache.teachers.common.checkpoints import HUB_CHECKPOINT_FILE
 from featcache.teachers.common.frames import check_grid, frame_windows
+from featcache.teachers.common.settings import PRECISIONS, TargetSpec, check_layer, default_precision
 
 if TYPE_CHECKING:  # built only where a teacher is
     from featcache.teachers.common.pooled import PooledPatchTeacher
-    from featcache.teachers.options import TeacherOptions
 
-__all__ = [
-    "PRECISIONS",
-    "Precision",
-    "PooledPatchSpec",
-    "TargetSpec",
-    "check_layer",
-    "default_precision",
-    "pooled_kind",
-]
-
-# fp32: float32 weights and arithmetic (the CPU default; equal to the official model on the reference).
-# bf16-autocast: float32 weights under torch.autocast(bfloat16), as the official README runs VGGT (the CUDA default).
-# bf16: bfloat16 weights and activations, RoPE angles in float32 (half the weight memory, no per-pass weight casts).
-# Part of a store's identity.
-Precision = Literal["fp32", "bf16-autocast", "bf16"]
-PRECISIONS: tuple[Precision, ...] = get_args(Precision)
-
-
-def default_precision(device: Any) -> Precision:
-    """The precision on ``device`` (a name or a ``torch.device``) where none is asked for."""
-    return "bf16-autocast" if str(device).startswith("cuda") else "fp32"
-
-
-def check_layer(layer: int, depth: int, what: str = "layer") -> None:
-    """Refuse a layer index outside ``[-depth, depth)`` (negative ones count from the end)."""
-    if not -depth <= layer < depth:
-        raise TeacherError(f"{what} {layer} out of range for a teacher of depth {depth}")
-
-
-@dataclass(frozen=True)
-class TargetSpec:
-    """Which features make a frame's target.
-
-    ``layer``: index into the trunk's per-layer outputs (-1 = last). ``grid``: the student's patch grid
-    (rows, cols); Np = rows*cols. ``window``: frames fed together, ending at the target frame.
-    """
-
-    layer: int = -1
-    grid: tuple[int, int] = (16, 16)
-    window: int = 1
-
-    def __post_init__(self) -> None:
-        if self.window < 1:
-            raise TeacherError(f"window must be >= 1, got {self.window}")
-        if len(self.grid) != 2 or min(self.grid) < 1:
-            raise TeacherError(f"grid must be two positive sizes, got {self.grid}")
-
-    @property
-    def num_patches(self) -> int:
-        return self.grid[0] * self.grid[1]
-
+__all__ = ["PooledPatchSpec", "pooled_kind"]
 
 @dataclass(frozen=True)
 class PooledPatchSpec(ABC):
@@ -103,7 +53,7 @@ class PooledPatchSpec(ABC):
         where a teacher is built."""
 
     @classmethod
-    def from_options(cls, name: str, config: Any, options: TeacherOptions) -> PooledPatchSpec:
+    def from_options(cls, name: str, config: Any, options: TeacherSettings) -> PooledPatchSpec:
         """The spec of ``options`` (its weights not pinned yet), its settings checked."""
         if options.precision is not None and options.precision not in PRECISIONS:
             raise TeacherError(f"--precision must be one of {listed(PRECISIONS)}, got {options.precision!r}")
