@@ -1,11 +1,11 @@
 """The DINOv2 ViT with registers (facebookresearch/dinov2), shared by the teachers that embed pixels with it.
 
-VGGT turns pixels into patch tokens with a ViT-L/14 of this design, and UniVLA's latent action model reads frames
-through ``dinov2_vitb14_reg``; both are built here, under the parameter names of the published checkpoints. The
-transformer block is DINOv2's; VGGT reuses it for its own frame and global blocks, with the query/key norms and
-the rotary embedding it adds.
+VGGT and Pi3 turn pixels into patch tokens with a ViT-L/14 of this design, and UniVLA's latent action model reads
+frames through ``dinov2_vitb14_reg``; all are built here, under the parameter names of the published checkpoints.
+The transformer block is DINOv2's; VGGT and Pi3 reuse it for their own frame-wise and global blocks, with the
+query/key norms and the rotary embedding they add.
 
-Both models resize the 518-px position embedding the same way when the input is another size (bicubic, with
+All of them resize the 518-px position embedding the same way when the input is another size (bicubic, with
 antialias, to exactly the new grid: DINOv2's ``interpolate_antialias=True, interpolate_offset=0``), so that is the
 one interpolation implemented; the original DINOv2 models without registers (offset 0.1, no antialias) are not.
 """

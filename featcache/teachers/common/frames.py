@@ -4,11 +4,14 @@ so options and teachers are checked before torch is imported."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from featcache.errors import TeacherError
-from featcache.sources.base import FrameSource, segments
+
+if TYPE_CHECKING:  # the sources are imported where frames are decoded: resolving a teacher (the CLI) needs none
+    from featcache.sources.base import FrameSource
 
 __all__ = ["check_grid", "frame_windows", "window_positions"]
 
@@ -24,6 +27,8 @@ def window_positions(positions: Sequence[int], window: int) -> np.ndarray:
 
 def frame_windows(source: FrameSource, camera: str, start: int, stop: int, window: int) -> np.ndarray:
     """``[stop - start, window, H, W, 3]`` uint8: frames ``[start, stop)`` each with those before it in its episode."""
+    from featcache.sources.base import segments
+
     windows = []
     for segment in segments(source.info.episodes, start, stop):
         first_needed = max(segment.first - window + 1, 0)

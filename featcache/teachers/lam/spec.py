@@ -17,12 +17,11 @@ import numpy as np
 
 from featcache.arrays import LATENT_ACTIONS
 from featcache.errors import TeacherError
-from featcache.images import resize_lanczos
-from featcache.sources.base import FrameSource, segments
 from featcache.teachers.base import TeacherKind, TeacherSettings, pinned_provenance, refuse_non_finite
 from featcache.teachers.lam.config import FRAME_SIZE, HUB_CHECKPOINT_FILE, NUM_CODES, PRESETS, LAMConfig
 
-if TYPE_CHECKING:  # the spec is resolved and sent to workers without torch; the model is built there
+if TYPE_CHECKING:  # the spec is resolved and sent to workers without torch (or the sources); the model is built there
+    from featcache.sources.base import FrameSource
     from featcache.teachers.lam.model import LatentActionModel
 
 __all__ = ["CUSTOM", "DEFAULT_WINDOW", "LAM", "PREPROCESSING", "FramePairs", "LAMSpec", "frame_pairs"]
@@ -53,6 +52,9 @@ class FramePairs:
 
 def frame_pairs(source: FrameSource, camera: str, start: int, stop: int, window: int) -> FramePairs:
     """The pairs of global frames ``[start, stop)``: (t, min(t + window - 1, last frame of t's episode))."""
+    from featcache.images import resize_lanczos
+    from featcache.sources.base import segments
+
     step = window - 1
     parts = []
     for segment in segments(source.info.episodes, start, stop):
