@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import functools
 import json
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +10,7 @@ import click
 
 from featcache import __version__
 from featcache.arrays import ARRAY_KINDS, FEATURES
+from featcache.cli_options import click_options, log_format_option, reported
 from featcache.errors import BadInputError, FeatcacheError
 from featcache.logs import configure_logging
 from featcache.options import (
@@ -21,27 +20,8 @@ from featcache.options import (
     SourceOptions,
     TeacherOptions,
     VerifyOptions,
-    click_options,
     parse_grid,
 )
-
-
-def _reported(command: Callable[..., Any]) -> Callable[..., Any]:
-    """Library errors become one-line messages and their exit codes (``--debug`` shows the traceback)."""
-
-    @functools.wraps(command)
-    def run(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return command(*args, **kwargs)
-        except (FeatcacheError, OSError) as err:
-            if click.get_current_context().find_root().params.get("debug"):
-                raise
-            message = str(err) if isinstance(err, FeatcacheError) else f"{err.filename or ''}: {err.strerror or err}"
-            failure = click.ClickException(message)
-            failure.exit_code = getattr(err, "exit_code", 1)
-            raise failure from err
-
-    return run
 
 
 def _grid(value: str) -> tuple[int, int]:
@@ -54,10 +34,7 @@ def _grid(value: str) -> tuple[int, int]:
 @click.group()
 @click.version_option(__version__, prog_name="featcache")
 @click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
-@click.option(
-    "--log-format", type=click.Choice(["auto", "text", "json"]), default="auto", show_default=True,
-    help="Log lines on stderr: auto is text on a terminal, JSON lines otherwise.",
-)  # fmt: skip
+@log_format_option()
 def main(debug: bool, log_format: str) -> None:
     """Offline teacher targets for GLaD distillation: VGGT's and Pi3's features, UniVLA's latent-action codes."""
     configure_logging(log_format)
@@ -65,7 +42,7 @@ def main(debug: bool, log_format: str) -> None:
 
 @main.command()
 @click_options(SourceOptions, TeacherOptions, ExtractOptions)
-@_reported
+@reported()
 def extract(**params: Any) -> None:
     """Compute teacher targets for every frame of a dataset into a Zarr store; a rerun resumes.
 
@@ -125,7 +102,7 @@ _ARRAY_OPTION = click.option("--array", type=click.Choice(list(ARRAY_KINDS)),
 @click.option("--camera", help="Camera for --png (default: the first).")
 @click.option("--json", "as_json", is_flag=True, help="Print the provenance and status of each array as one JSON "
               "object (for jq and scripts) instead of a summary.")  # fmt: skip
-@_reported
+@reported()
 def inspect(store: str, array: str | None, png: str | None, frames: int, camera: str | None, as_json: bool) -> None:
     """Provenance, completeness and sizes of each array of a store."""
     from featcache.store import open_store
@@ -189,7 +166,7 @@ def _summary_text(name: str, store: Any) -> str:
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--root", type=click.Path(file_okay=False), help="The dataset's folder for --recompute, if it moved.")
 @click.pass_context
-@_reported
+@reported()
 def verify(ctx: click.Context, store: str, array: str | None, level: str, recompute: int, seed: int, device: str,
            root: str | None) -> None:  # fmt: skip
     """Check every shard of each array: recorded complete, bytes matching the checksum, rows valid (no NaN/Inf)."""
@@ -217,7 +194,7 @@ def verify(ctx: click.Context, store: str, array: str | None, level: str, recomp
               help="The new store (resumed where a conversion was cut short).")  # fmt: skip
 @click.option("--array", type=click.Choice(list(ARRAY_KINDS)), default=FEATURES, show_default=True,
               help="The array re-encoded; the store's others are carried as they are.")  # fmt: skip
-@_reported
+@reported()
 def convert(store: str, target_dtype: str, out: str, array: str) -> None:
     """Re-encode a finished store's array into a new store, without the teacher (locked, resumable, published only
     when whole)."""
@@ -240,7 +217,7 @@ def _repair(report) -> str:
 @click.option("--image-size", default="96x128", show_default=True, help="HEIGHTxWIDTH of each camera.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--image-camera", is_flag=True, help="Store the wrist camera as PNG images instead of video.")
-@_reported
+@reported()
 def sample_dataset(out: str, episodes: int, image_size: str, seed: int, image_camera: bool) -> None:
     """Write a small LeRobot v3.0 dataset of rendered tabletop scenes (two cameras)."""
     from featcache.sample import write_sample_dataset
@@ -258,7 +235,7 @@ def sample_dataset(out: str, episodes: int, image_size: str, seed: int, image_ca
     "swapped in once verified.",
 )  # fmt: skip
 @click.option("--summary", "summary_path", type=click.Path(dir_okay=False), help="Also write the JSON result here.")
-@_reported
+@reported()
 def run(spec: str, rebuild: bool, summary_path: str | None) -> None:
     """Bring a store up to date with its dataset: extract → verify → publish, under the store's lock.
 

@@ -1,14 +1,14 @@
 """The extraction options, defined once: ``ExtractOptions`` and its companions are the Python API, and the
 ``featcache extract`` options and the job spec's sections are built from their fields (name, default, help).
 
-A field's metadata says where else it appears: ``flag`` (its command-line option), ``section`` and ``key`` (its
-place in a job spec, docs/operations.md), ``path`` (a spec value relative to the spec's folder).
+A field's metadata says where else it appears: ``flag`` (its command-line option, which ``featcache.cli_options``
+builds), ``section`` and ``key`` (its place in a job spec, docs/operations.md), ``path`` (a spec value relative to
+the spec's folder).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import MISSING, Field, dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import click
@@ -30,7 +30,6 @@ __all__ = [
     "SourceOptions",
     "TeacherOptions",
     "VerifyOptions",
-    "click_options",
     "parse_grid",
 ]
 
@@ -61,6 +60,9 @@ class _Grid(click.ParamType):
             return parse_grid(value)
         except BadInputError as err:
             self.fail(str(err), param, ctx)
+
+    def unparse(self, value: tuple[int, int]) -> str:
+        return "x".join(str(v) for v in value)
 
 
 def _option(default: Any, help: str, flag: str | None = None, section: str | None = None, **extra: Any) -> Any:
@@ -250,32 +252,3 @@ class VerifyOptions(_Options):
     def recompute_frames(self) -> int:
         """Frames to recompute: ``recompute`` at level recompute, none below it."""
         return self.recompute if self.level == "recompute" else 0
-
-
-def _click_option(f: Field) -> Callable:
-    md = f.metadata
-    default = None if f.default is MISSING else f.default
-    if md.get("is_flag"):
-        return click.option(md["flag"], f.name, is_flag=True, default=default, help=md["help"])
-    if md.get("multiple"):
-        return click.option(md["flag"], f.name, multiple=True, default=default, help=md["help"])
-    kind = click.Choice(md["choices"]) if "choices" in md else md.get("type")
-    if md.get("required"):
-        return click.option(md["flag"], f.name, required=True, type=kind, help=md["help"])
-    if isinstance(default, tuple) and isinstance(kind, _Grid):
-        default = "x".join(str(d) for d in default)
-    if kind is None and default is None:
-        kind = int if f.type in ("int | None", "int") else str
-    return click.option(md["flag"], f.name, default=default, type=kind, show_default=default is not None, help=md["help"])
-
-
-def click_options(*option_classes: type) -> Callable[[Callable], Callable]:
-    """Add a command-line option for every field of ``option_classes`` that has a ``flag``."""
-
-    def decorate(command: Callable) -> Callable:
-        flagged = [f for cls in option_classes for f in fields(cls) if f.metadata.get("flag")]
-        for f in reversed(flagged):
-            command = _click_option(f)(command)
-        return command
-
-    return decorate

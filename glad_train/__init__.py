@@ -7,7 +7,7 @@ Each name is loaded from its submodule on first use: the command line parses and
 is imported.
 """
 
-from featcache.lazy import lazy_exports
+from featcache import lazy_exports
 
 _EXPORTS = {
     "OPTIM_PRESETS": "config",

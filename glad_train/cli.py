@@ -7,38 +7,31 @@ from typing import Any
 
 import click
 
-from featcache import __version__
-from featcache.errors import BadInputError, FeatcacheError
-from featcache.logs import configure_logging
-from glad_train.config import PosttrainConfig, PretrainConfig, click_options
-from glad_train.errors import ConfigError
+from featcache import FeatcacheError, __version__, click_options, configure_logging, log_format_option, reported
+from glad_train.config import PosttrainConfig, PretrainConfig
 
 __all__ = ["main"]
 
 
 @click.group()
 @click.version_option(__version__, prog_name="glad-train")
-@click.option(
-    "--log-format", type=click.Choice(["auto", "text", "json"]), default="auto", show_default=True,
-    help="Log lines on stderr: auto is text on a terminal, JSON lines otherwise (featcache's format).",
-)  # fmt: skip
+@log_format_option(" (featcache's format)")
 def main(log_format: str) -> None:
     """Train a student VLA with the GLaD objective from cached teacher targets."""
     configure_logging(log_format)
 
 
-def _run(config_class: type, recipe: str, options: dict[str, Any]) -> None:
-    """Check the options, run the recipe, print its one JSON result (rank 0); featcache's exit codes."""
-    try:
-        config = config_class(**options)
-        config.check_paths()
-        import glad_train.train as train  # torch: only once the options are known to be good
+# glad_train's own errors are FeatcacheErrors too, with featcache's exit codes (2: bad input).
+_reported = reported((FeatcacheError,))
 
-        result = getattr(train, recipe)(config)
-    except FeatcacheError as err:  # glad_train's own errors are FeatcacheErrors too
-        failure = click.ClickException(str(err))
-        failure.exit_code = 2 if isinstance(err, ConfigError | BadInputError) else 1  # 2: bad input, as featcache
-        raise failure from err
+
+def _run(config_class: type, recipe: str, options: dict[str, Any]) -> None:
+    """Check the options, run the recipe, print its one JSON result (rank 0)."""
+    config = config_class(**options)
+    config.check_paths()
+    import glad_train.train as train  # torch: only once the options are known to be good
+
+    result = getattr(train, recipe)(config)
     if result.rank != 0:  # one result per run, not one per process
         return
     # stdout holds the result alone, one JSON object (for jq and schedulers); the progress is on stderr, in logs.
@@ -47,6 +40,7 @@ def _run(config_class: type, recipe: str, options: dict[str, Any]) -> None:
 
 @main.command()
 @click_options(PretrainConfig)
+@_reported
 def pretrain(**options: Any) -> None:
     """GLaD pretraining: action CE plus distillation of cached teacher features; the teacher never runs.
 
@@ -62,6 +56,7 @@ def pretrain(**options: Any) -> None:
 
 @main.command()
 @click_options(PosttrainConfig)
+@_reported
 def posttrain(**options: Any) -> None:
     """GLaD post-training (LIBERO): LoRA on the student, UniVLA's action decoder and the alignment head trained in
     full, on the store's features and latent actions (window 12) beside the dataset's images and actions.

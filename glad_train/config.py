@@ -9,16 +9,12 @@ switch), its ``help`` and any further ``click.option`` keywords; its type and ch
 
 from __future__ import annotations
 
-import functools
 import math
-import types
-from collections.abc import Callable
-from dataclasses import MISSING, Field, asdict, dataclass, field, fields, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+from typing import Any, Literal
 
-import click
-
+from featcache import choices_of, click_options, type_hints
 from glad_train.errors import ConfigError
 
 __all__ = ["IMAGE_AUG_DEFAULT", "OPTIM_PRESETS", "RESUME_CHECKED_FIELDS", "RESUME_SAFE_FIELDS", "OptimPreset",
@@ -182,9 +178,9 @@ class RunConfig:
         if self.image_aug is None and self.preset in IMAGE_AUG_DEFAULT:
             # Resolved here, so that a checkpoint's config names the augmentation its run trained with.
             object.__setattr__(self, "image_aug", IMAGE_AUG_DEFAULT[self.preset])
-        hints = _hints(type(self))
+        hints = type_hints(type(self))
         for f in fields(self):
-            choices = _choices(hints[f.name])
+            choices = choices_of(f, hints[f.name])
             value = getattr(self, f.name)
             if choices and value is not None and value not in choices:
                 raise ConfigError(f"{f.metadata['flag']} must be one of {', '.join(choices)}, got {value!r}")
@@ -352,50 +348,3 @@ def _check_tokenizer_folder(path: Path) -> None:
                           f"{' or '.join(_TOKENIZER_FILES)})")  # fmt: skip
     if not any((path / name).is_file() for name in _TOKENIZER_FILES):
         raise ConfigError(f"--tokenizer {path} holds no {' or '.join(_TOKENIZER_FILES)}: not a tokenizer folder")
-
-
-@functools.cache
-def _hints(cls: type) -> dict[str, Any]:
-    return get_type_hints(cls)
-
-
-def _optional_of(hint: Any) -> Any:
-    """``X`` for ``X | None``; ``hint`` itself otherwise."""
-    if get_origin(hint) in (Union, types.UnionType):
-        rest = [arg for arg in get_args(hint) if arg is not type(None)]
-        if len(rest) == 1:
-            return rest[0]
-    return hint
-
-
-def _choices(hint: Any) -> tuple[Any, ...]:
-    inner = _optional_of(hint)
-    return get_args(inner) if get_origin(inner) is Literal else ()
-
-
-def _click_option(f: Field, hint: Any) -> Callable[[Callable], Callable]:
-    md = f.metadata
-    kind = _optional_of(hint)
-    kwargs: dict[str, Any] = {"help": md["help"]}
-    if f.default is MISSING:
-        kwargs["required"] = True
-    else:
-        kwargs |= {"default": f.default, "show_default": f.default is not None and f.default is not False}
-    if kind is bool:
-        if "/" not in md["flag"]:  # a "--x/--no-x" pair is a boolean switch of its own accord
-            kwargs["is_flag"] = True
-    else:
-        kwargs["type"] = click.Choice(_choices(hint)) if _choices(hint) else kind
-    return click.option(md["flag"], f.name, **(kwargs | md["click"]))
-
-
-def click_options(cls: type) -> Callable[[Callable], Callable]:
-    """Add a command-line option for every field of dataclass ``cls`` that has a ``flag``, in field order."""
-
-    def decorate(command: Callable) -> Callable:
-        hints = _hints(cls)
-        for f in reversed([f for f in fields(cls) if f.metadata.get("flag")]):
-            command = _click_option(f, hints[f.name])(command)
-        return command
-
-    return decorate

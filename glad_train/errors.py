@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from featcache.errors import FeatcacheError
+from featcache import FeatcacheError
 
 __all__ = ["GladTrainError", "ConfigError", "DataMismatchError", "CheckpointError", "TrainingDivergedError"]
 
@@ -13,6 +13,8 @@ class GladTrainError(FeatcacheError):
 
 class ConfigError(GladTrainError):
     """Options that cannot work together, or a value out of range."""
+
+    exit_code = 2  # bad input, as featcache's
 
 
 class DataMismatchError(GladTrainError):

@@ -17,8 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from featcache.arrays import LATENT_ACTIONS
-from featcache.store import FeatureStore, open_store
+from featcache import LATENT_ACTIONS, FeatureStore, open_store
 from glad_train.data.tokens import NUM_BINS
 from glad_train.errors import ConfigError
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from featcache.sources import DatasetInfo, SourceSpec, open_source
+from featcache import DatasetInfo, SourceSpec, open_source
 from glad_train.data.actions import CODES_PER_FRAME, CodeSource
 from glad_train.data.tokens import NUM_CODES
 from glad_train.errors import ConfigError, DataMismatchError

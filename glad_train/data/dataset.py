@@ -15,10 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from featcache.arrays import FEATURES
-from featcache.images import to_rgb
-from featcache.sources import SourceSpec, open_source
-from featcache.store import FeatureStore, open_store
+from featcache import FEATURES, FeatureStore, SourceSpec, open_source, open_store, to_rgb
 from glad_train.data.actions import ActionTokens
 from glad_train.data.augment import UniVLAAugment, crop_targets
 from glad_train.data.chunks import PosttrainSamples

@@ -8,11 +8,18 @@ from pathlib import Path
 
 import numpy as np
 
-from featcache.arrays import FEATURES, LATENT_ACTIONS
-from featcache.errors import MissingArrayError, MissingRowsError
-from featcache.sources import DatasetInfo, SourceSpec, open_source
-from featcache.sources.content import content_check
-from featcache.store import FeatureStore, open_store
+from featcache import (
+    FEATURES,
+    LATENT_ACTIONS,
+    DatasetInfo,
+    FeatureStore,
+    MissingArrayError,
+    MissingRowsError,
+    SourceSpec,
+    content_check,
+    open_source,
+    open_store,
+)
 from glad_train.errors import ConfigError, DataMismatchError
 
 log = logging.getLogger("glad_train")

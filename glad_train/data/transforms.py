@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from featcache.crop import PI3_PREPROCESSING, PREPROCESSING, seen_rows_of
+from featcache import PI3_PREPROCESSING, PREPROCESSING, seen_rows_of
 from glad_train.errors import DataMismatchError
 from glad_train.model.univla import resize_frame
 

@@ -38,7 +38,7 @@ from transformers import LlamaConfig, LlamaForCausalLM
 from transformers.modeling_outputs import ModelOutput
 from transformers.models.llama.modeling_llama import LlamaRotaryEmbedding
 
-from featcache.images import resize_lanczos
+from featcache import resize_lanczos
 from glad_train.errors import CheckpointError, ConfigError
 
 __all__ = [

@@ -39,7 +39,7 @@ from torch.distributed.checkpoint.state_dict import (
     set_state_dict,
 )
 
-from featcache.fsutil import checksum_file, fsync_path
+from featcache import checksum_file, fsync_path
 from glad_train.config import IMAGE_AUG_DEFAULT, RESUME_CHECKED_FIELDS, RESUME_SAFE_FIELDS, RunConfig
 from glad_train.errors import CheckpointError
 from glad_train.model import save_univla_state

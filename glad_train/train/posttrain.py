@@ -22,8 +22,7 @@ import numpy as np
 import torch
 from safetensors.torch import save_file
 
-from featcache.arrays import LATENT_ACTIONS
-from featcache.store import FeatureStore
+from featcache import LATENT_ACTIONS, FeatureStore
 from glad_train.config import PosttrainConfig
 from glad_train.data import (
     ACTION_DIM,

@@ -15,8 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from featcache.arrays import LATENT_ACTIONS
-from featcache.store import FeatureStore
+from featcache import LATENT_ACTIONS, FeatureStore
 from glad_train.config import PretrainConfig
 from glad_train.data import (
     ActionTokens,

@@ -3,11 +3,14 @@ bad paths before anything heavy is imported."""
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import pytest
 from click.testing import CliRunner
 
 from glad_train.cli import pretrain
-from glad_train.config import PretrainConfig, _choices, _hints
+from featcache.cli_options import choices_of, type_hints
+from glad_train.config import PretrainConfig
 from glad_train.errors import ConfigError
 
 
@@ -17,7 +20,8 @@ def test_parsing_nothing_gives_the_dataclass_defaults():
 
 
 def test_choices_come_from_the_annotations_and_bind_the_python_api_too():
-    assert _choices(_hints(PretrainConfig)["schedule"]) == ("cosine", "constant", "step")  # `Schedule | None`
+    schedule = next(f for f in fields(PretrainConfig) if f.name == "schedule")
+    assert choices_of(schedule, type_hints(PretrainConfig)["schedule"]) == ("cosine", "constant", "step")  # `Schedule | None`
     result = CliRunner().invoke(pretrain, ["--cache", "x", "--preset", "huge"])
     assert result.exit_code == 2 and "'huge' is not one of 'tiny', 'univla-7b'" in result.output
     with pytest.raises(ConfigError, match="--preset must be one of tiny, univla-7b, got 'huge'"):
