@@ -10,8 +10,8 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from glad_train.constants import IGNORE_INDEX
 from glad_train.errors import ConfigError
-from glad_train.model.univla import IGNORE_INDEX
 
 __all__ = ["EpochBatchSampler", "Collate", "make_loader"]
 

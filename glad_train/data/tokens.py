@@ -17,8 +17,8 @@ import hashlib
 import json
 from typing import Any
 
+from glad_train.constants import IGNORE_INDEX
 from glad_train.errors import ConfigError
-from glad_train.model.univla import IGNORE_INDEX
 
 __all__ = ["ACT_TOKENS", "NUM_BINS", "NUM_CODES", "PAD_TOKEN", "PROMPT", "UniVLATokenizer", "byte_tokenizer",
            "load_tokenizer", "prompt_for", "sample_ids"]

@@ -14,7 +14,7 @@ import torch
 
 from featcache import PI3_PREPROCESSING, PREPROCESSING, seen_rows_of
 from glad_train.errors import DataMismatchError
-from glad_train.model.univla import resize_frame
+from glad_train.model.preprocess import resize_frame
 
 __all__ = ["Crop", "teacher_crop", "StudentView"]
 

@@ -1,59 +1,39 @@
-"""The student VLA (UniVLA) and the GLaD objective."""
+"""The student VLA (UniVLA) and the GLaD objective.
 
-from glad_train.model.action_decoder import ActionDecoder, load_action_decoder
-from glad_train.model.losses import AlignmentHead, GladModel, GladOutput, distill_loss
-from glad_train.model.student import (
-    LLAMA2_7B_TEXT,
-    TINY_TEXT,
-    TINY_TOWERS,
-    make_student,
-    tiny_config,
-    univla_config,
-)
-from glad_train.model.univla import (
-    IGNORE_INDEX,
-    IMAGE_SIZE,
-    IMAGE_START,
-    PATCH_GRID,
-    UniVLA,
-    UniVLAOutput,
-    apply_lora,
-    build_univla,
-    load_univla,
-    lora_targets,
-    pixel_values,
-    rebuild_buffers,
-    resize_frame,
-    save_univla,
-    save_univla_state,
-)
+Each name is loaded from its submodule on first use: ``glad_train.model.preprocess`` (what the data layer uses)
+imports neither timm nor transformers.
+"""
 
-__all__ = [
-    "IGNORE_INDEX",
-    "IMAGE_SIZE",
-    "IMAGE_START",
-    "LLAMA2_7B_TEXT",
-    "PATCH_GRID",
-    "TINY_TEXT",
-    "TINY_TOWERS",
-    "ActionDecoder",
-    "AlignmentHead",
-    "GladModel",
-    "GladOutput",
-    "UniVLA",
-    "UniVLAOutput",
-    "apply_lora",
-    "build_univla",
-    "distill_loss",
-    "load_action_decoder",
-    "load_univla",
-    "lora_targets",
-    "make_student",
-    "pixel_values",
-    "rebuild_buffers",
-    "resize_frame",
-    "save_univla",
-    "save_univla_state",
-    "tiny_config",
-    "univla_config",
-]
+from featcache import lazy_exports
+
+_EXPORTS = {
+    "IGNORE_INDEX": "univla",
+    "IMAGE_SIZE": "univla",
+    "IMAGE_START": "univla",
+    "LLAMA2_7B_TEXT": "student",
+    "PATCH_GRID": "univla",
+    "TINY_TEXT": "student",
+    "TINY_TOWERS": "student",
+    "ActionDecoder": "action_decoder",
+    "AlignmentHead": "losses",
+    "GladModel": "losses",
+    "GladOutput": "losses",
+    "UniVLA": "univla",
+    "UniVLAOutput": "univla",
+    "apply_lora": "univla",
+    "build_univla": "univla",
+    "distill_loss": "losses",
+    "load_action_decoder": "action_decoder",
+    "load_univla": "univla",
+    "lora_targets": "univla",
+    "make_student": "student",
+    "pixel_values": "preprocess",
+    "rebuild_buffers": "univla",
+    "resize_frame": "preprocess",
+    "save_univla": "univla",
+    "save_univla_state": "univla",
+    "tiny_config": "student",
+    "univla_config": "student",
+}
+
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -17,8 +17,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from glad_train.constants import IGNORE_INDEX
 from glad_train.errors import ConfigError
-from glad_train.model.univla import IGNORE_INDEX, UniVLA, pixel_values
+from glad_train.model.preprocess import pixel_values
+from glad_train.model.univla import UniVLA
 
 __all__ = ["AlignmentHead", "EarlyFusion", "GladModel", "GladOutput", "ObjectiveTerms", "distill_loss", "term"]
 

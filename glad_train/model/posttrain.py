@@ -21,7 +21,7 @@ from torch import nn
 from glad_train.errors import DataMismatchError
 from glad_train.model.action_decoder import ActionDecoder
 from glad_train.model.losses import AlignmentHead, ObjectiveTerms, distill_loss, term
-from glad_train.model.univla import pixel_values
+from glad_train.model.preprocess import pixel_values
 
 __all__ = ["ActionLosses", "PosttrainModel", "PosttrainOutput", "action_losses"]
 
