@@ -40,7 +40,8 @@ from torch.distributed.checkpoint.state_dict import (
 )
 
 from featcache import checksum_file, fsync_path
-from glad_train.config import IMAGE_AUG_DEFAULT, RESUME_CHECKED_FIELDS, RESUME_SAFE_FIELDS, RunConfig
+from glad_train.config import RunConfig
+from glad_train.config.fields import backfilled, resume_fields
 from glad_train.errors import CheckpointError
 from glad_train.model import save_univla_state
 from glad_train.model.univla import write_univla_config
@@ -260,13 +261,10 @@ def check_resumable(saved: dict[str, Any], config: RunConfig, world_size: int, t
     this run's episodes and frames; ``inputs``: the identity of each store array the run reads (``None`` for one it
     does not read), by array name.
     """
-    was, wanted = saved["config"], config.to_dict()
-    if was.get("image_aug") is None:  # a checkpoint from before --image-aug trained with its preset's default
-        was = was | {"image_aug": IMAGE_AUG_DEFAULT.get(was.get("preset", "tiny"))}
-    # A checkpoint from before --target-array and --fusion trained on VGGT's features, fused late.
-    was = {"target_array": "features", "fusion": "late"} | was
+    was, wanted = backfilled(type(config), saved["config"]), config.to_dict()
+    may_change = resume_fields(type(config), "safe") | resume_fields(type(config), "checked")
     differences = [f"{k}: checkpoint {was.get(k)!r}, now {wanted[k]!r}" for k in wanted
-                   if k not in RESUME_SAFE_FIELDS | RESUME_CHECKED_FIELDS and was.get(k) != wanted[k]]
+                   if k not in may_change and was.get(k) != wanted[k]]
     batch_then, batch_now = was["batch_size"] * saved["world_size"], config.batch_size * world_size
     if batch_then != batch_now:
         differences.append(f"samples per micro-batch (processes x --batch-size): checkpoint {saved['world_size']} x "

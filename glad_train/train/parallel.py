@@ -33,7 +33,7 @@ from torch.distributed.tensor import DTensor
 from torch.nn.parallel import DistributedDataParallel
 from transformers.models.llama.modeling_llama import LlamaDecoderLayer
 
-from glad_train.config import Strategy
+from glad_train.config.base import Strategy
 from glad_train.errors import ConfigError
 from glad_train.model import ActionDecoder, GladModel
 from glad_train.train.distributed import DistEnv
