@@ -20,7 +20,7 @@ _EXPORTS = {
     "DataMismatchError": "errors",
     "GladTrainError": "errors",
     "TrainingDivergedError": "errors",
-    "PretrainResult": "train",
+    "RunResult": "train",
     "posttrain": "train",
     "pretrain": "train",
 }

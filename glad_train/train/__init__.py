@@ -1,5 +1,5 @@
-"""The training skeleton, the pretraining and post-training recipes on it, and their parts: state, checkpoints, schedule, metrics,
-distributed setup, parallelism."""
+"""The training skeleton, the pretraining and post-training recipes on it, and their parts: state, checkpoints,
+schedule, metrics, distributed setup, parallelism."""
 
 from glad_train.train.checkpoint import (
     checkpoint_dir,
@@ -12,20 +12,21 @@ from glad_train.train.checkpoint import (
 from glad_train.train.distributed import DistEnv, init_distributed
 from glad_train.train.metrics import MetricsLog, plot_loss_curve, read_metrics
 from glad_train.train.parallel import Parallel
-from glad_train.train.posttrain import PosttrainRecipe, posttrain
-from glad_train.train.pretrain import PretrainRecipe, PretrainResult, pretrain
+from glad_train.train.recipes import POSTTRAIN, PRETRAIN, posttrain, pretrain
 from glad_train.train.schedule import LRSchedule
 from glad_train.train.state import TrainState
-from glad_train.train.trainer import RunResult, Trainer
+from glad_train.train.trainer import DataParts, ModelParts, Recipe, RunResult, Trainer
 
 __all__ = [
+    "POSTTRAIN",
+    "PRETRAIN",
+    "DataParts",
     "DistEnv",
     "LRSchedule",
     "MetricsLog",
+    "ModelParts",
     "Parallel",
-    "PosttrainRecipe",
-    "PretrainRecipe",
-    "PretrainResult",
+    "Recipe",
     "RunResult",
     "TrainState",
     "Trainer",

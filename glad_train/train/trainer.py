@@ -1,30 +1,35 @@
 """The training skeleton every recipe shares: setup → (load checkpoint) → train → save → cleanup.
 
-A recipe (``glad_train.train.pretrain``) supplies its data (``setup_data``), its model (``setup_model``: an
-objective whose forward returns named terms, ``.loss`` the one minimised) and what its checkpoints carry besides the
-tensors (``checkpoint_contents``). The skeleton does the rest the same way for all of them: micro-batches and
-gradient accumulation, clipping, the guard against non-finite numbers, logging, evaluation, checkpoints and resume.
+A recipe (``glad_train.train.recipes``) is a ``Recipe`` record of what the skeleton asks of it, each a function of
+the run that returns its parts: its data (``build_data`` → ``DataParts``: the samplers and loaders, how a batch goes
+onto the device, what its checkpoints carry), its model (``build_model`` → ``ModelParts``: an objective whose
+forward returns named terms, ``.loss`` the one minimised, placed on the processes) and what its exports write
+(``exporter``). Nothing of a recipe is a subclass: the skeleton does the rest the same way for all of them:
+micro-batches and gradient accumulation, clipping, the guard against non-finite numbers, logging, evaluation,
+checkpoints and resume.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import shutil
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+from torch import nn
 from tqdm import tqdm
 
 from glad_train.config import RunConfig
 from glad_train.errors import ConfigError, TrainingDivergedError
 from glad_train.train.checkpoint import (
-    export_student,
+    Exporter,
     load_checkpoint,
     load_training_state,
     resolve_resume,
@@ -33,16 +38,20 @@ from glad_train.train.checkpoint import (
 )
 from glad_train.train.distributed import DistEnv, barrier, close_distributed, init_distributed, mean_across
 from glad_train.train.metrics import TENSORBOARD_DIR, MetricsLog, plot_loss_curve, read_metrics, tensorboard_writer
+from glad_train.train.parallel import Parallel
 from glad_train.train.schedule import LRSchedule
 from glad_train.train.state import TrainState, capture_rng, restore_rng
 
-__all__ = ["CHECKPOINTS_DIR", "CURVE_FILE", "METRICS_FILE", "RunResult", "Trainer"]
+__all__ = ["CHECKPOINTS_DIR", "CURVE_FILE", "METRICS_FILE", "DataParts", "ModelParts", "Recipe", "RunResult",
+           "Trainer"]
 
 log = logging.getLogger("glad_train")
 
 METRICS_FILE = "metrics.jsonl"
 CURVE_FILE = "loss_curve.png"
 CHECKPOINTS_DIR = "checkpoints"
+
+Batch = dict[str, torch.Tensor]
 
 
 @dataclass
@@ -69,42 +78,58 @@ class RunResult:
                 "metrics": self.metrics_path, "loss_curve": self.curve_path}  # fmt: skip
 
 
+@dataclass(kw_only=True)
+class DataParts:
+    """What a recipe's data setup returns; all the skeleton reads of its data. A recipe's own data parts extend it
+    with what its model and exporter read."""
+
+    sampler: Any  # an EpochBatchSampler: set_position(epoch, batch) before each pass over ``loader``
+    loader: torch.utils.data.DataLoader
+    val_loader: torch.utils.data.DataLoader | None
+    on_device: Callable[[Batch], Batch]  # a loader's batch as the objective's keyword arguments, on the device
+    batch_size_of: Callable[[Batch], int]  # the samples of a loader's batch
+    checkpoint_contents: dict[str, Any]  # what a checkpoint carries besides the tensors and the skeleton's state
+
+
+@dataclass
+class ModelParts:
+    """What a recipe's model setup returns: the objective (the student as ``.student``), placed on the processes."""
+
+    model: nn.Module
+    parallel: Parallel
+    autocast: Callable[[], contextlib.AbstractContextManager]
+
+
+def _never(config: Any) -> int:
+    return 0
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A recipe, as the skeleton asks for it: functions of the run that return its parts."""
+
+    title: str
+    loss_terms: tuple[str, ...]  # the reported terms that are losses (plotted)
+    build_data: Callable[[Any, DistEnv, dict[str, Any] | None], DataParts]  # (config, env, checkpoint or None)
+    build_model: Callable[[Any, DistEnv, DataParts, Path | None], ModelParts]  # (…, checkpoint folder or None)
+    # (config, data, model) → what an export writes into a checkpoint folder from the whole model state dict
+    exporter: Callable[[Any, DataParts, nn.Module], Exporter]
+    export_every: Callable[[Any], int] = _never  # steps between exports besides the last (0: only at the end)
+
+
 class Trainer:
-    """One run of a recipe. Subclasses set, in ``setup_data``: ``sampler``, ``loader`` and ``val_loader`` (or None);
-    in ``setup_model``: ``model`` (the objective), ``parallel`` and ``autocast``; and ``loss_terms``, the names of
-    the reported terms that are losses (plotted)."""
+    """One run of ``recipe`` as ``config`` describes it."""
 
-    title = "training"
-    loss_terms: tuple[str, ...] = ("loss",)
-
-    def __init__(self, config: RunConfig) -> None:
+    def __init__(self, config: RunConfig, recipe: Recipe) -> None:
         self.config = config
+        self.recipe = recipe
         self.state = TrainState()
         self.result = RunResult(out=config.out, steps=0)
         self.checkpoint_path: Path | None = None  # the checkpoint this run resumes from
         self.metrics: MetricsLog | None = None
 
-    # ── what a recipe supplies ─────────────────────────────────────────────────────────────────────────────────
-    def setup_data(self, checkpoint: dict[str, Any] | None) -> None:
-        raise NotImplementedError
-
-    def setup_model(self) -> None:
-        raise NotImplementedError
-
-    def on_device(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """A loader's batch as the objective's keyword arguments, on the device."""
-        raise NotImplementedError
-
-    def checkpoint_contents(self) -> dict[str, Any]:
-        """What a checkpoint of this recipe carries besides the tensors and the skeleton's own state."""
-        return {}
-
-    def export_files(self, whole: dict[str, torch.Tensor], folder: Path) -> None:
-        """Write the run's product into checkpoint ``folder`` from the whole model state dict (rank 0): by default
-        the student in UniVLA's Hugging Face layout, for UniVLA's code and ``--init-from``."""
-        export_student(whole, self.model.student.config, folder)
-
-    export_every = 0  # steps between exports besides the last (0: only at the end)
+    def on_device(self, batch: Batch) -> Batch:
+        return self.data.on_device(batch)
 
     # ── setup ──────────────────────────────────────────────────────────────────────────────────────────────────
     def setup(self) -> None:
@@ -117,8 +142,10 @@ class Trainer:
             tensorboard_writer()  # on every rank, so that all stop here, not rank 0 alone at its first record
         torch.manual_seed(cfg.seed)
         checkpoint = self._load_checkpoint()
-        self.setup_data(checkpoint)
-        self.setup_model()
+        self.data = self.recipe.build_data(cfg, self.env, checkpoint)
+        placed = self.recipe.build_model(cfg, self.env, self.data, self.checkpoint_path)
+        self.model, self.parallel, self.autocast = placed.model, placed.parallel, placed.autocast
+        self.exporter = self.recipe.exporter(cfg, self.data, self.model)
         self._setup_optimizer(checkpoint)
         if checkpoint is not None:
             self.state = TrainState(**checkpoint["state"])
@@ -164,8 +191,7 @@ class Trainer:
         )
         schedule = LRSchedule(self.config.steps, optim.warmup_steps, optim.schedule, optim.min_lr_ratio)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, schedule)
-        if checkpoint is not None:
-            assert self.checkpoint_path is not None  # _load_checkpoint sets both
+        if checkpoint is not None and self.checkpoint_path is not None:  # _load_checkpoint sets both
             load_training_state(self.checkpoint_path, self.model, self.optimizer)
             # The position in the schedule is the checkpoint's, the schedule this run's (--steps may change):
             # LambdaLR would otherwise copy the old schedule's fields into this one.
@@ -175,11 +201,11 @@ class Trainer:
             self.scheduler._last_lr = [group["lr"] for group in self.optimizer.param_groups]
 
     # ── train ──────────────────────────────────────────────────────────────────────────────────────────────────
-    def _batches(self) -> Iterator[dict[str, torch.Tensor]]:
+    def _batches(self) -> Iterator[Batch]:
         """Micro-batches forever, epoch after epoch, starting where the state says the last run stopped."""
         while True:
-            self.sampler.set_position(self.state.epoch, self.state.batch_in_epoch)
-            for batch in self.loader:
+            self.data.sampler.set_position(self.state.epoch, self.state.batch_in_epoch)
+            for batch in self.data.loader:
                 self.state.batch_in_epoch += 1
                 yield self.on_device(batch)
             self.state.epoch, self.state.batch_in_epoch = self.state.epoch + 1, 0
@@ -197,7 +223,7 @@ class Trainer:
                                       tensorboard=cfg.report_to == "tensorboard")  # fmt: skip
         module = self.train_module
         show = env.is_main and (cfg.progress if cfg.progress is not None else sys.stderr.isatty())
-        bar = tqdm(total=last, initial=self.state.step, desc=self.title, disable=not show, dynamic_ncols=True)
+        bar = tqdm(total=last, initial=self.state.step, desc=self.recipe.title, disable=not show, dynamic_ncols=True)
         print_every = max(1, (last - self.state.step) // 10)
         batches = self._batches()
         samples_per_step = cfg.batch_size * cfg.grad_accum * env.world_size
@@ -234,20 +260,21 @@ class Trainer:
                 self.result.history.append(record)
                 if self.metrics:
                     self.metrics.write(record)
-                bar.set_postfix({name: f"{terms[name]:.4f}" for name in self.loss_terms})
+                bar.set_postfix({name: f"{terms[name]:.4f}" for name in self.recipe.loss_terms})
                 if env.is_main and not show and (self.state.step % print_every == 0 or self.state.step == last):
                     log.info("step %d/%d  %s  %.1f samples/s", self.state.step, cfg.steps, _terms_text(terms),
                              record["samples_per_s"])
             if cfg.eval_every and self.state.step % cfg.eval_every == 0 and self.state.step < last:
                 self.evaluate()
-            export = bool(self.export_every) and self.state.step % self.export_every == 0
+            export_every = self.recipe.export_every(cfg)
+            export = bool(export_every) and self.state.step % export_every == 0
             checkpoint = bool(cfg.checkpoint_every) and self.state.step % cfg.checkpoint_every == 0
             if (checkpoint or export) and self.state.step < last:
                 self.save(export=export)
         bar.close()
         elapsed = time.perf_counter() - started
         self.result.samples_per_s = (self.state.step - first_step) * samples_per_step / max(elapsed, 1e-9)
-        if self.val_loader is not None:
+        if self.data.val_loader is not None:
             self.evaluate()
         self.save(export=True)
         self.result.steps = self.state.step
@@ -271,13 +298,15 @@ class Trainer:
     @torch.no_grad()
     def evaluate(self) -> dict[str, Any]:
         """Mean terms over the validation split (all ranks' shares together)."""
-        assert self.val_loader is not None
+        val_loader = self.data.val_loader
+        if val_loader is None:
+            raise ConfigError("evaluate: this run has no validation split (--val-episodes 0)")
         self.model.eval()
         sums: dict[str, float] = {}
         count = forwards = 0
-        for batch in self.val_loader:
+        for batch in val_loader:
             out = self._validation_forward(batch)
-            n = batch["pixels"].shape[0]
+            n = self.data.batch_size_of(batch)
             for name, value in out.terms().items():
                 sums[name] = sums.get(name, 0.0) + float(value) * n
             count, forwards = count + n, forwards + 1
@@ -285,8 +314,8 @@ class Trainer:
             # A sharded forward is collective (each unit's parameters are gathered from every rank): a rank whose
             # share ran out first (the validation split is not padded to the world size) runs, uncounted, as many
             # forwards as the rank with the most batches.
-            for _ in range(len(self.val_loader.batch_sampler) - forwards):
-                self._validation_forward(self.val_loader.collate_fn([self.val_loader.dataset[0]]))
+            for _ in range(len(val_loader.batch_sampler) - forwards):
+                self._validation_forward(val_loader.collate_fn([val_loader.dataset[0]]))
         totals = mean_across(sums | {"count": float(count)}, self.env)
         record = {"step": self.state.step, "split": "val",
                   **{k: totals[k] / max(totals["count"], 1e-9) for k in sums}}  # fmt: skip
@@ -296,15 +325,15 @@ class Trainer:
         self.model.train()
         return record
 
-    def _validation_forward(self, batch: dict[str, torch.Tensor]) -> Any:
+    def _validation_forward(self, batch: Batch) -> Any:
         with self.autocast():
             return self.model(**self.on_device(batch))
 
     # ── save / cleanup ─────────────────────────────────────────────────────────────────────────────────────────
     def save(self, export: bool = False) -> Path:
-        """A checkpoint to continue exactly from (every rank writes its shards); with ``export``, the student also
-        in UniVLA's layout, for UniVLA's code and ``--init-from``."""
-        contents = self.checkpoint_contents() | {
+        """A checkpoint to continue exactly from (every rank writes its shards); with ``export``, also what the
+        recipe's exporter writes (the student in UniVLA's layout, for UniVLA's code and ``--init-from``)."""
+        contents = self.data.checkpoint_contents | {
             "config": self.config.to_dict(),
             "world_size": self.env.world_size,
             "scheduler": self.scheduler.state_dict(),
@@ -312,7 +341,7 @@ class Trainer:
             "rng": capture_rng(),
         }
         path = save_checkpoint(self.config.out, self.state.step, self.model, self.optimizer, contents, self.env,
-                               self.export_files if export else None, keep=self.config.keep_checkpoints)  # fmt: skip
+                               self.exporter if export else None, keep=self.config.keep_checkpoints)  # fmt: skip
         self.result.checkpoint = str(path)
         return path
 
@@ -325,7 +354,7 @@ class Trainer:
             self.result.metrics_path = str(metrics_path)
             if self.config.plot:
                 curve = plot_loss_curve(read_metrics(metrics_path), Path(self.config.out) / CURVE_FILE,
-                                        self.loss_terms, title=self.title)  # fmt: skip
+                                        self.recipe.loss_terms, title=self.recipe.title)  # fmt: skip
                 self.result.curve_path = None if curve is None else str(curve)
         if env is not None:
             close_distributed(env)

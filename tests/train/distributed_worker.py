@@ -21,7 +21,7 @@ def run_rank(rank: int, world_size: int, port: int, store: str, base: str) -> No
     torch.set_num_threads(1)
     import glad_train.train.checkpoint as checkpoints
     from glad_train import pretrain
-    from glad_train.train import PretrainRecipe
+    from glad_train.train import PRETRAIN, Trainer
     from tests.train.conftest import tiny_config
 
     hashed: list[str] = []  # the checkpoint files this rank checksums when it saves
@@ -39,7 +39,7 @@ def run_rank(rank: int, world_size: int, port: int, store: str, base: str) -> No
     results.mkdir(exist_ok=True)
     try:
         # ddp: 3 steps, then validation over 11 frames: rank 1's share (5) runs out a batch before rank 0's (6).
-        recipe = PretrainRecipe(tiny_config(store, out / "ddp", stop_after=3, **COMMON))
+        recipe = Trainer(tiny_config(store, out / "ddp", stop_after=3, **COMMON), PRETRAIN)
         try:
             recipe.setup()
             result = recipe.train()

@@ -22,7 +22,7 @@ from glad_train.cli import main
 from glad_train.data import ActionStatistics, chunk_frames, load_tokenizer, read_actions, univla_gripper
 from glad_train.errors import ConfigError
 from glad_train.model import build_univla, load_action_decoder, load_univla, pixel_values, save_univla, tiny_config
-from glad_train.train import PosttrainRecipe, posttrain
+from glad_train.train import POSTTRAIN, Trainer, posttrain
 from tests.train.conftest import TOP
 
 LENGTHS = [16, 14, 18]
@@ -70,23 +70,23 @@ def config(store: Path, out: Path, **overrides) -> PosttrainConfig:
 
 def test_items_are_univlas_samples_never_across_an_episode(libero_like, tmp_path):
     dataset, store = libero_like
-    recipe = PosttrainRecipe(config(store, tmp_path / "run"))
+    recipe = Trainer(config(store, tmp_path / "run"), POSTTRAIN)
     recipe.setup()
     try:
         info = open_source(SourceSpec(root=str(dataset))).info
-        frames = recipe.train_data.frames
+        frames = recipe.data.train_data.frames
         assert frames.tolist() == chunk_frames(info, [0, 1, 2], WINDOW).tolist()
         assert frames.tolist() == [*range(0, 5), *range(16, 19), *range(30, 37)]  # t + 11 in t's episode
         codes = open_store(store, array="latent_actions")
         raw = univla_gripper(read_actions(dataset, "action", info.num_frames))
         statistics = ActionStatistics.of(raw, len(info.episodes))
-        act = recipe.tokenizer.act_ids
+        act = recipe.data.tokenizer.act_ids
         with_history = 0
         for position, frame in enumerate(frames):
-            item = recipe.train_data[position]
+            item = recipe.data.train_data[position]
             assert item["index"] == frame
             target = [act[c] for c in codes.targets(TOP, [frame])[0]]
-            assert item["labels"][-5:].tolist() == [*target, recipe.tokenizer.eos_id] == item["input_ids"][-5:].tolist()
+            assert item["labels"][-5:].tolist() == [*target, recipe.data.tokenizer.eos_id] == item["input_ids"][-5:].tolist()
             assert (item["labels"][:-5] == -100).all()
             prompt = item["input_ids"][:-5].tolist()
             history = [act[c] for c in codes.targets(TOP, [frame - 1])[0]] if frame - 1 >= 0 else []
@@ -98,8 +98,8 @@ def test_items_are_univlas_samples_never_across_an_episode(libero_like, tmp_path
             assert np.allclose(item["actions"].numpy(), expected, atol=1e-6)
             assert item["actions"].shape == (WINDOW, 7) and float(item["actions"][:, :6].abs().max()) <= 1.0
         assert 0 < with_history < len(frames)  # drawn with probability 1/2
-        assert recipe.sampler.with_epoch  # ... and anew each epoch, as UniVLA draws it per sample
-        drawn = [[len(recipe.train_data[(epoch, i)]["input_ids"]) for i in range(len(frames))] for epoch in (0, 1)]
+        assert recipe.data.sampler.with_epoch  # ... and anew each epoch, as UniVLA draws it per sample
+        drawn = [[len(recipe.data.train_data[(epoch, i)]["input_ids"]) for i in range(len(frames))] for epoch in (0, 1)]
         assert drawn[0] != drawn[1]
     finally:
         recipe.cleanup()
@@ -107,7 +107,7 @@ def test_items_are_univlas_samples_never_across_an_episode(libero_like, tmp_path
 
 def test_the_export_is_what_univla_and_load_univla_load(libero_like, pretrained, tmp_path):
     _, store = libero_like
-    recipe = PosttrainRecipe(config(store, tmp_path / "run", init_from=str(pretrained), save_every=2, steps=3))
+    recipe = Trainer(config(store, tmp_path / "run", init_from=str(pretrained), save_every=2, steps=3), POSTTRAIN)
     recipe.run()
     exported = tmp_path / "run" / "checkpoints" / "step_00000003"
     assert {"config.json", "model.safetensors", "action_decoder.pt", "alignment_head.pt", "dataset_statistics.json",
@@ -116,7 +116,7 @@ def test_the_export_is_what_univla_and_load_univla_load(libero_like, pretrained,
     statistics = json.loads((exported / "dataset_statistics.json").read_text())
     assert list(statistics) == ["dataset"] and statistics["dataset"]["action"]["mask"] == [True] * 6 + [False]
     model = recipe.model.eval()
-    batch = next(iter(recipe.loader))
+    batch = next(iter(recipe.data.loader))
     inputs = dict(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
                   pixel_values=pixel_values(batch["pixels"]))  # fmt: skip
     with torch.no_grad():
@@ -148,12 +148,12 @@ def test_resume_continues_exactly_as_an_uninterrupted_run(libero_like, tmp_path)
 
 def test_a_gripper_already_open_is_one_is_left_as_it_is(libero_like, tmp_path):
     dataset, store = libero_like
-    recipe = PosttrainRecipe(config(store, tmp_path / "run", gripper="open-is-one"))
+    recipe = Trainer(config(store, tmp_path / "run", gripper="open-is-one"), POSTTRAIN)
     recipe.setup()
     try:
-        raw = read_actions(dataset, "action", recipe.paired.info.num_frames)
-        frame = int(recipe.train_data.frames[0])
-        assert np.allclose(recipe.train_data[0]["actions"][:, 6].numpy(), raw[frame : frame + WINDOW, 6])
+        raw = read_actions(dataset, "action", recipe.data.paired.info.num_frames)
+        frame = int(recipe.data.train_data.frames[0])
+        assert np.allclose(recipe.data.train_data[0]["actions"][:, 6].numpy(), raw[frame : frame + WINDOW, 6])
     finally:
         recipe.cleanup()
 

@@ -14,7 +14,7 @@ from glad_train import PretrainConfig, pretrain
 from glad_train.cli import main
 from glad_train.errors import CheckpointError, ConfigError
 from glad_train.model import load_univla
-from glad_train.train import PretrainRecipe, load_checkpoint, read_metrics
+from glad_train.train import PRETRAIN, Trainer, load_checkpoint, read_metrics
 from tests.train.conftest import CODES_COLUMN, tiny_config
 
 PINNED_FIRST_DISTILL = 0.90793  # seed 0, tiny preset, the session train_store
@@ -32,8 +32,8 @@ def test_distill_loss_falls(train_store, tmp_path):
     assert result.history[0]["distill"] == pytest.approx(PINNED_FIRST_DISTILL, rel=1e-3)
 
 
-def _trained(store, out, **overrides) -> PretrainRecipe:
-    recipe = PretrainRecipe(tiny_config(store, out, **overrides))
+def _trained(store, out, **overrides) -> Trainer:
+    recipe = Trainer(tiny_config(store, out, **overrides), PRETRAIN)
     try:
         recipe.setup()
         recipe.train()
@@ -84,7 +84,7 @@ def test_a_checkpoint_is_a_univla_checkpoint_that_loads_back_exactly(train_store
 
 def test_init_from_a_saved_tiny_checkpoint(train_store, tmp_path):
     first = pretrain(tiny_config(train_store, tmp_path / "a", steps=2))
-    recipe = PretrainRecipe(tiny_config(train_store, tmp_path / "b", steps=1, init_from=first.checkpoint, seed=5))
+    recipe = Trainer(tiny_config(train_store, tmp_path / "b", steps=1, init_from=first.checkpoint, seed=5), PRETRAIN)
     try:
         recipe.setup()
         assert _equal(recipe.model.student.state_dict(), load_univla(first.checkpoint).state_dict())

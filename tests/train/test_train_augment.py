@@ -11,7 +11,7 @@ from glad_train.cli import main
 from glad_train.config import RESUME_SAFE_FIELDS
 from glad_train.data import UniVLAAugment, crop_targets, eval_crop_box
 from glad_train.errors import CheckpointError
-from glad_train.train import PretrainRecipe
+from glad_train.train import PRETRAIN, Trainer
 from tests.train.conftest import tiny_config
 
 
@@ -49,8 +49,8 @@ def test_augmented_resume_equals_an_uninterrupted_run(train_store, tmp_path):
         pretrain(tiny_config(train_store, tmp_path / "parts", steps=5, resume="latest"))
 
 
-def _recipe(store, out, **overrides) -> PretrainRecipe:
-    recipe = PretrainRecipe(tiny_config(store, out, **overrides))
+def _recipe(store, out, **overrides) -> Trainer:
+    recipe = Trainer(tiny_config(store, out, **overrides), PRETRAIN)
     recipe.setup()
     return recipe
 
@@ -58,29 +58,29 @@ def _recipe(store, out, **overrides) -> PretrainRecipe:
 def test_the_loss_target_is_the_cached_target_cropped_to_the_items_box(train_store, tmp_path):
     recipe = _recipe(train_store, tmp_path, steps=1, image_aug="univla", seed=7)
     try:
-        recipe.sampler.set_position(0, 0)
-        batch = next(iter(recipe.loader))
+        recipe.data.sampler.set_position(0, 0)
+        batch = next(iter(recipe.data.loader))
         assert batch["boxes"].shape == (4, 4)
         augment = UniVLAAugment(7)
         for row, index in enumerate(batch["index"].tolist()):
             box, _ = augment.draw(0, index, (224, 224))
             assert batch["boxes"][row].tolist() == pytest.approx(box, abs=0)
-        cached = recipe.read_targets(batch)["targets"].clone()
+        cached = recipe.data.read_targets(batch)["targets"].clone()
         fed = recipe.on_device(batch)["targets"]
-        expected = crop_targets(cached, recipe.paired.grid, batch["boxes"])
+        expected = crop_targets(cached, recipe.data.paired.grid, batch["boxes"])
         assert torch.equal(fed, expected) and not torch.equal(fed, cached)
         # The item's own view: the augmentation of the unaugmented image, by (seed, epoch, frame index).
         index = int(batch["index"][0])
-        position = int(torch.nonzero(torch.as_tensor(recipe.train_data.frames) == index)[0])
-        recipe.train_data.augment = None
-        plain = recipe.train_data[position]["pixels"]
+        position = int(torch.nonzero(torch.as_tensor(recipe.data.train_data.frames) == index)[0])
+        recipe.data.train_data.augment = None
+        plain = recipe.data.train_data[position]["pixels"]
         assert torch.equal(batch["pixels"][0], augment(plain, 0, index)[0])
-        recipe.train_data.augment = augment
-        assert not torch.equal(recipe.train_data[(1, position)]["pixels"], batch["pixels"][0])  # a new epoch, a new view
+        recipe.data.train_data.augment = augment
+        assert not torch.equal(recipe.data.train_data[(1, position)]["pixels"], batch["pixels"][0])  # a new epoch, a new view
         # A dataset that reads its own targets crops them alike.
-        recipe.train_data.with_targets, recipe.train_data.grid = True, recipe.paired.grid
-        item = recipe.train_data[(0, position)]
-        assert torch.equal(item["target"], crop_targets(cached[0], recipe.paired.grid, item["box"]))
+        recipe.data.train_data.with_targets, recipe.data.train_data.grid = True, recipe.data.paired.grid
+        item = recipe.data.train_data[(0, position)]
+        assert torch.equal(item["target"], crop_targets(cached[0], recipe.data.paired.grid, item["box"]))
     finally:
         recipe.cleanup()
 

@@ -13,7 +13,7 @@ from glad_train import pretrain
 from glad_train.data import load_tokenizer
 from glad_train.errors import ConfigError, TrainingDivergedError
 from glad_train.model import GladModel, GladOutput, make_student
-from glad_train.train import LRSchedule, PretrainRecipe
+from glad_train.train import LRSchedule, Trainer
 from glad_train.train.parallel import sharded_units
 from tests.train.conftest import tiny_config
 
@@ -32,8 +32,8 @@ def test_a_resumed_run_follows_the_schedule_of_its_new_steps(train_store, tmp_pa
 def test_a_resumed_run_with_nothing_left_stops_before_evaluating_and_exporting(train_store, tmp_path, monkeypatch):
     done = pretrain(tiny_config(train_store, tmp_path, steps=2, val_episodes=1))
     files = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
-    monkeypatch.setattr(PretrainRecipe, "evaluate", lambda self: pytest.fail("evaluated with nothing to do"))
-    monkeypatch.setattr(PretrainRecipe, "save", lambda self, export=False: pytest.fail("saved with nothing to do"))
+    monkeypatch.setattr(Trainer, "evaluate", lambda self: pytest.fail("evaluated with nothing to do"))
+    monkeypatch.setattr(Trainer, "save", lambda self, export=False: pytest.fail("saved with nothing to do"))
     again = pretrain(tiny_config(train_store, tmp_path, steps=2, val_episodes=1, resume="latest"))
     assert (again.steps, again.history, again.checkpoint) == (2, [], None)
     assert again.resumed_from == done.checkpoint
@@ -42,7 +42,7 @@ def test_a_resumed_run_with_nothing_left_stops_before_evaluating_and_exporting(t
 
 def test_non_finite_targets_stop_the_run_before_the_step_and_before_any_checkpoint(train_store, tmp_path,
                                                                                    monkeypatch):  # fmt: skip
-    real = PretrainRecipe.on_device
+    real = Trainer.on_device
 
     def poisoned(self, batch):
         moved = real(self, batch)
@@ -50,7 +50,7 @@ def test_non_finite_targets_stop_the_run_before_the_step_and_before_any_checkpoi
             moved["targets"] = torch.full_like(moved["targets"], math.nan)
         return moved
 
-    monkeypatch.setattr(PretrainRecipe, "on_device", poisoned)
+    monkeypatch.setattr(Trainer, "on_device", poisoned)
     with pytest.raises(TrainingDivergedError, match=r"step 2: loss is nan, distill is nan, grad_norm is nan; stopped "
                        r"before its optimizer step, nothing of it saved \(newest checkpoint: .*step_00000001\)"):
         pretrain(tiny_config(train_store, tmp_path, steps=3, checkpoint_every=1))
