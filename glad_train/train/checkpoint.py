@@ -132,7 +132,7 @@ def save_checkpoint(out: str | Path, step: int, model: nn.Module, optimizer: tor
 
     ``model`` is the model itself (FSDP-sharded or not), not a DDP wrapper, with the student as ``.student``.
     ``exporter``: also export the model, gathered whole on rank 0, into the checkpoint's folder (the recipe's
-    ``export_files``: for pretraining the student in UniVLA's Hugging Face layout); without it, the student's
+    exporter: for pretraining the student in UniVLA's Hugging Face layout); without it, the student's
     ``config.json`` alone. ``keep``: then keep only the newest ``keep`` checkpoints (0: all).
     """
     final = checkpoint_dir(out, step)
