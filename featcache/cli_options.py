@@ -87,7 +87,8 @@ def click_options(*option_classes: type) -> Callable[[Callable], Callable]:
     field order."""
 
     def decorate(command: Callable) -> Callable:
-        flagged = [(f, type_hints(cls)[f.name]) for cls in option_classes for f in fields(cls) if f.metadata.get("flag")]
+        flagged = [(f, type_hints(cls)[f.name]) for cls in option_classes for f in fields(cls)
+                   if f.metadata.get("flag")]
         for f, hint in reversed(flagged):
             command = _click_option(f, hint)(command)
         return command

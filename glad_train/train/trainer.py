@@ -300,7 +300,7 @@ class Trainer:
         """Mean terms over the validation split (all ranks' shares together)."""
         val_loader = self.data.val_loader
         if val_loader is None:
-            raise ConfigError("evaluate: this run has no validation split (--val-episodes 0)")
+            raise ConfigError("--eval-every: this run has no validation split to evaluate on (see --val-episodes)")
         self.model.eval()
         sums: dict[str, float] = {}
         count = forwards = 0

@@ -21,7 +21,8 @@ def test_parsing_nothing_gives_the_dataclass_defaults():
 
 def test_choices_come_from_the_annotations_and_bind_the_python_api_too():
     schedule = next(f for f in fields(PretrainConfig) if f.name == "schedule")
-    assert choices_of(schedule, type_hints(PretrainConfig)["schedule"]) == ("cosine", "constant", "step")  # `Schedule | None`
+    hint = type_hints(PretrainConfig)["schedule"]
+    assert choices_of(schedule, hint) == ("cosine", "constant", "step")  # `Schedule | None`
     result = CliRunner().invoke(pretrain, ["--cache", "x", "--preset", "huge"])
     assert result.exit_code == 2 and "'huge' is not one of 'tiny', 'univla-7b'" in result.output
     with pytest.raises(ConfigError, match="--preset must be one of tiny, univla-7b, got 'huge'"):

@@ -86,7 +86,8 @@ def test_items_are_univlas_samples_never_across_an_episode(libero_like, tmp_path
             item = recipe.data.train_data[position]
             assert item["index"] == frame
             target = [act[c] for c in codes.targets(TOP, [frame])[0]]
-            assert item["labels"][-5:].tolist() == [*target, recipe.data.tokenizer.eos_id] == item["input_ids"][-5:].tolist()
+            eos = recipe.data.tokenizer.eos_id
+            assert item["labels"][-5:].tolist() == [*target, eos] == item["input_ids"][-5:].tolist()
             assert (item["labels"][:-5] == -100).all()
             prompt = item["input_ids"][:-5].tolist()
             history = [act[c] for c in codes.targets(TOP, [frame - 1])[0]] if frame - 1 >= 0 else []

@@ -76,7 +76,8 @@ def test_the_loss_target_is_the_cached_target_cropped_to_the_items_box(train_sto
         plain = recipe.data.train_data[position]["pixels"]
         assert torch.equal(batch["pixels"][0], augment(plain, 0, index)[0])
         recipe.data.train_data.augment = augment
-        assert not torch.equal(recipe.data.train_data[(1, position)]["pixels"], batch["pixels"][0])  # a new epoch, a new view
+        # a new epoch, a new view
+        assert not torch.equal(recipe.data.train_data[(1, position)]["pixels"], batch["pixels"][0])
         # A dataset that reads its own targets crops them alike.
         recipe.data.train_data.with_targets, recipe.data.train_data.grid = True, recipe.data.paired.grid
         item = recipe.data.train_data[(0, position)]

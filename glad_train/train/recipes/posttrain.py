@@ -131,9 +131,10 @@ def _build_model(cfg: PosttrainConfig, env: DistEnv, data: PretrainData, checkpo
         student = apply_lora(student, cfg.lora_rank)
         if cfg.init_decoder is not None and checkpoint_path is None:
             decoder = load_action_decoder(cfg.init_decoder, cfg.window)
-            if decoder.visual_pool.projection.in_features != width:
-                raise ConfigError(f"--init-decoder {cfg.init_decoder} reads {decoder.visual_pool.projection.in_features}"
-                                  f"-wide states; the student's are {width}")  # fmt: skip
+            reads = decoder.visual_pool.projection.in_features
+            if reads != width:
+                raise ConfigError(f"--init-decoder {cfg.init_decoder} reads {reads}-wide states; the student's are "
+                                  f"{width}")  # fmt: skip
         else:
             decoder = ActionDecoder(width, cfg.decoder_width, cfg.window, ACTION_DIM)
         weight = 0.0 if cfg.no_align else cfg.distill_weight
