@@ -90,12 +90,12 @@ def test_eval_crop_changes_the_validation_images_and_targets(train_store, tmp_pa
     plain = _recipe(train_store, tmp_path / "a", steps=1, val_episodes=1)
     cropped = _recipe(train_store, tmp_path / "b", steps=1, val_episodes=1, eval_crop=True)
     try:
-        a, b = next(iter(plain.val_loader)), next(iter(cropped.val_loader))
+        a, b = next(iter(plain.data.val_loader)), next(iter(cropped.data.val_loader))
         assert "boxes" not in a and not torch.equal(a["pixels"], b["pixels"])
         assert torch.equal(b["boxes"], torch.tensor([eval_crop_box()] * len(b["index"]), dtype=torch.float64))
         assert torch.equal(b["pixels"][0], UniVLAAugment(0).eval_view(a["pixels"][0])[0])
         cached = plain.on_device(a)["targets"]
-        assert torch.equal(cropped.on_device(b)["targets"], crop_targets(cached, plain.paired.grid, b["boxes"]))
+        assert torch.equal(cropped.on_device(b)["targets"], crop_targets(cached, plain.data.paired.grid, b["boxes"]))
         assert plain.evaluate()["distill"] != cropped.evaluate()["distill"]
     finally:
         plain.cleanup()
