@@ -1,14 +1,12 @@
 """The extraction options, defined once: ``ExtractOptions`` and its companions (``TeacherOptions``, the teachers')
 are the Python API, and the ``featcache extract`` options and the job spec's sections are built from their fields
-(name, default, help; featcache.option_fields says how a field is declared).
+(name, default, help; ``featcache.option_fields`` says how a field is declared, ``featcache.cli_options`` builds
+the command-line options).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import MISSING, Field, dataclass, fields, replace
-
-import click
+from dataclasses import dataclass, fields, replace
 
 from featcache.arrays import COMPRESSORS
 from featcache.errors import BadInputError
@@ -17,7 +15,7 @@ from featcache.option_fields import option as _option
 from featcache.store.layout import StoreLayout
 from featcache.store.records import VERIFY_LEVELS
 from featcache.teachers.kinds import teacher_kind
-from featcache.teachers.options import Grid, TeacherOptions, parse_grid
+from featcache.teachers.options import TeacherOptions, parse_grid
 
 __all__ = [
     "ON_ERROR",
@@ -27,7 +25,6 @@ __all__ = [
     "SourceOptions",
     "TeacherOptions",
     "VerifyOptions",
-    "click_options",
     "parse_grid",
 ]
 
@@ -167,32 +164,3 @@ class VerifyOptions(_Options):
     def recompute_frames(self) -> int:
         """Frames to recompute: ``recompute`` at level recompute, none below it."""
         return self.recompute if self.level == "recompute" else 0
-
-
-def _click_option(f: Field) -> Callable:
-    md = f.metadata
-    default = None if f.default is MISSING else f.default
-    if md.get("is_flag"):
-        return click.option(md["flag"], f.name, is_flag=True, default=default, help=md["help"])
-    if md.get("multiple"):
-        return click.option(md["flag"], f.name, multiple=True, default=default, help=md["help"])
-    kind = click.Choice(md["choices"]) if "choices" in md else md.get("type")
-    if md.get("required"):
-        return click.option(md["flag"], f.name, required=True, type=kind, help=md["help"])
-    if isinstance(default, tuple) and isinstance(kind, Grid):
-        default = "x".join(str(d) for d in default)
-    if kind is None and default is None:
-        kind = int if f.type in ("int | None", "int") else str
-    return click.option(md["flag"], f.name, default=default, type=kind, show_default=default is not None, help=md["help"])
-
-
-def click_options(*option_classes: type) -> Callable[[Callable], Callable]:
-    """Add a command-line option for every field of ``option_classes`` that has a ``flag``."""
-
-    def decorate(command: Callable) -> Callable:
-        flagged = [f for cls in option_classes for f in fields(cls) if f.metadata.get("flag")]
-        for f in reversed(flagged):
-            command = _click_option(f)(command)
-        return command
-
-    return decorate

@@ -39,6 +39,9 @@ class Grid(click.ParamType):
         except BadInputError as err:
             self.fail(str(err), param, ctx)
 
+    def unparse(self, value: tuple[int, int]) -> str:
+        return "x".join(str(v) for v in value)
+
 
 def _teacher_help() -> str:
     kinds = [kind.help.format(presets=", ".join(kind.presets)) for kind in TEACHER_KINDS.values()]

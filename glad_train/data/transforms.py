@@ -12,10 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from featcache.crop import PREPROCESSINGS, seen_rows_of
-from featcache.errors import listed
+from featcache import PREPROCESSINGS, listed, seen_rows_of
 from glad_train.errors import DataMismatchError
-from glad_train.model.univla import resize_frame
+from glad_train.model.preprocess import resize_frame
 
 __all__ = ["Crop", "teacher_crop", "StudentView"]
 
