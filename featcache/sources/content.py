@@ -24,10 +24,10 @@ import pyarrow.parquet as pq
 from featcache.errors import SourceError, listed
 from featcache.sources.base import DatasetInfo
 from featcache.fsutil import checksum_file, write_json_atomic
+from featcache.store.layout import CONTENT_CACHE as CHECK_CACHE  # in the store's folder: {unit: [size, mtime_ns, sha256]}
 
 __all__ = ["CHECK_CACHE", "changed_episodes", "changed_units", "column_unit", "content_check", "unit_entry"]
 
-CHECK_CACHE = "dataset-files.json"  # in the store's folder: {unit: [size, mtime_ns, sha256]}
 _COLUMN = "#"
 
 # Per process, by what the file is now: a worker hashes each unit once however many of its shards read it.

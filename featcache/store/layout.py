@@ -5,22 +5,36 @@ Specified in docs/store-format.md; reader and writer both format the names here.
 
 from __future__ import annotations
 
+import os
+import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from featcache.arrays import COMPRESSORS, FEATURES, ArrayKind, RowEncoding, array_kind
 from featcache.errors import StoreError
+from featcache.fsutil import TEMP_SUFFIX
 
 __all__ = [
+    "CONTENT_CACHE",
     "EPISODE_INDEX",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "FRAME_INDEX",
+    "METADATA",
+    "OLD_SUFFIX",
+    "PARTIAL_SUFFIX",
     "PROVENANCE_ATTR",
+    "STAGING_SUFFIX",
+    "TEMP_SUFFIX",
     "StoreLayout",
     "lock_path",
+    "old_path",
+    "private_name",
     "rebuild_path",
+    "staging_path",
+    "swap_marker_path",
+    "write_probe_name",
 ]
 
 FORMAT_NAME = "glad-featcache"
@@ -34,10 +48,24 @@ FRAME_INDEX = "frame_index"
 # Version 2 keeps each array's bookkeeping inside the array's own folder, where Zarr never lists, so zarr tools and
 # xarray see only cameras and arrays. Version 1 kept completion records in a root folder ``_featcache/shards``.
 RECORDS_DIR_V1 = "_featcache/shards"
-RECORDS = "_records"
-VERIFIED = "_verified"
-QUANTISER = "_quantiser.json"
 INDEX_CHUNK = 65536
+
+# Every name a store folder, or the folder beside it, holds besides Zarr's own chunk keys: formatted here only.
+METADATA = "zarr.json"  # Zarr's, of the root, of each camera group and of each array
+RECORDS = "_records"  # in an array's folder: one completion record per shard, {shard:08d}.json
+PENDING_SUFFIX = ".next.json"  # a record announcing the file about to replace a recorded shard's
+VERIFIED = "_verified"  # in an array's folder: one verification record per shard
+QUANTISER = "_quantiser.json"  # in an array's folder: the camera's quantiser (an int8 array)
+CONTENT_CACHE = "dataset-files.json"  # in the store: the dataset files last hashed (featcache.sources.content)
+PARTIAL_SUFFIX = ".partial"  # a shard file being written, renamed into place once durable
+WRITE_PROBE = ".write-probe"  # a writer's proof that the store is writable, removed at once
+# TEMP_SUFFIX (featcache.fsutil, which writes them): a JSON file being written, renamed into place once durable.
+# Beside the store, in its parent folder:
+REBUILD_SUFFIX = ".rebuild"  # .NAME.rebuild: a replacement being built (--overwrite, --rebuild)
+STAGING_SUFFIX = ".creating"  # .NAME.TAG.creating: a new store being built, renamed into place once laid out
+OLD_SUFFIX = ".old"  # .NAME.TAG.old: a replaced store, until it is deleted
+SWAP_MARKER_SUFFIX = ".swapping.json"  # .NAME.swapping.json: names the replacement while a swap is under way
+LOCK_SUFFIX = ".lock"  # NAME.lock: the writers' lock
 
 
 @dataclass(frozen=True)
@@ -134,7 +162,7 @@ class StoreLayout:
 
     def pending_record_path(self, camera: str, shard: int) -> str:
         """The record of a shard file about to replace the recorded one (a shard that grew or is recomputed)."""
-        return f"{self.records_dir(camera)}/{shard:08d}.next.json"
+        return f"{self.records_dir(camera)}/{shard:08d}{PENDING_SUFFIX}"
 
     def quantiser_path(self, camera: str) -> str:
         """The camera's quantiser (a ``quantised`` encoding's mean and rotation seed), fixed by its first shard."""
@@ -155,13 +183,33 @@ class StoreLayout:
         return cls(**(data | {"cameras": tuple(data["cameras"])}))
 
 
-_REBUILD_SUFFIX = ".rebuild"
+def private_name(name: str, suffix: str) -> str:
+    """A name beside ``name`` that only this thread of this process writes (a file in the making)."""
+    return f"{name}.{os.getpid()}-{threading.get_ident()}{suffix}"
+
+
+def write_probe_name() -> str:
+    return private_name(WRITE_PROBE, TEMP_SUFFIX)
 
 
 def rebuild_path(store: str | Path) -> Path:
     """Where a replacement store is built (and resumed) before it is swapped in."""
     store = Path(store)
-    return store.with_name(f".{store.name}{_REBUILD_SUFFIX}")
+    return store.with_name(f".{store.name}{REBUILD_SUFFIX}")
+
+
+def staging_path(store: Path, tag: str) -> Path:
+    """Where a new store is laid out before it is renamed to ``store``."""
+    return store.with_name(f".{store.name}.{tag}{STAGING_SUFFIX}")
+
+
+def old_path(store: Path, tag: str) -> Path:
+    """Where a replaced store waits to be deleted."""
+    return store.with_name(f".{store.name}.{tag}{OLD_SUFFIX}")
+
+
+def swap_marker_path(store: Path) -> Path:
+    return store.with_name(f".{store.name}{SWAP_MARKER_SUFFIX}")
 
 
 def lock_path(store: str | Path) -> Path:
@@ -169,6 +217,6 @@ def lock_path(store: str | Path) -> Path:
     beside a store shares that store's lock."""
     store = Path(store)
     name = store.name
-    if name.startswith(".") and name.endswith(_REBUILD_SUFFIX):
-        name = name[1 : -len(_REBUILD_SUFFIX)]
-    return store.with_name(name + ".lock")
+    if name.startswith(".") and name.endswith(REBUILD_SUFFIX):
+        name = name[1 : -len(REBUILD_SUFFIX)]
+    return store.with_name(name + LOCK_SUFFIX)

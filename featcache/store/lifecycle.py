@@ -22,14 +22,28 @@ import numpy as np
 
 from featcache.arrays import FEATURES
 from featcache.errors import DamagedStoreError, DatasetChangedError, MissingArrayError, StoreError, StoreMismatchError
-from featcache.store.layout import EPISODE_INDEX, FORMAT_NAME, FRAME_INDEX, RECORDS, lock_path, rebuild_path
+from featcache.store.layout import (
+    EPISODE_INDEX,
+    FORMAT_NAME,
+    FRAME_INDEX,
+    METADATA,
+    OLD_SUFFIX,
+    PARTIAL_SUFFIX,
+    RECORDS,
+    STAGING_SUFFIX,
+    TEMP_SUFFIX,
+    lock_path,
+    old_path,
+    rebuild_path,
+    staging_path,
+    swap_marker_path,
+)
 from featcache.store.lock import StoreLock
 from featcache.store.provenance import DatasetState, Provenance, known_arrays
 from featcache.store.reader import FeatureStore, open_store, read_provenance
-from featcache.fsutil import TEMP_SUFFIX, fsync_path, write_json_atomic
+from featcache.fsutil import fsync_path, write_json_atomic
 from featcache.store.records import VERIFY_LEVELS, still_holds
 from featcache.store.writer import (
-    PARTIAL_SUFFIX,
     StoreWriter,
     add_array,
     build_store,
@@ -51,10 +65,6 @@ __all__ = [
 ]
 
 log = logging.getLogger("featcache")
-
-STAGING_SUFFIX = ".creating"
-OLD_SUFFIX = ".old"  # a replaced store, beside the store, until it is deleted
-
 
 def _require_lock(path: Path) -> None:
     if not StoreLock.held(path):
@@ -82,7 +92,7 @@ def _written_by_featcache(path: Path) -> bool:
     """A folder featcache wrote, whatever is damaged in it: its root metadata names the format, or its arrays hold
     shard records. Anything else is never replaced."""
     try:
-        named = FORMAT_NAME in (path / "zarr.json").read_text(errors="replace")
+        named = FORMAT_NAME in (path / METADATA).read_text(errors="replace")
     except OSError:
         named = False
     return named or any(path.glob(f"*/*/{RECORDS}"))
@@ -103,7 +113,7 @@ def clean_leftovers(path: str | Path) -> int:
     stagings = list(path.parent.glob(f".{path.name}.*{STAGING_SUFFIX}"))
     for staging in stagings:
         _remove_old(staging)  # a half-built store: a failure to remove it is said, and retried next time
-    if (path / "zarr.json").is_file():
+    if (path / METADATA).is_file():
         try:
             _, arrays = read_provenance(path)
         except StoreError as err:
@@ -122,7 +132,7 @@ def create_store(
     with StoreLock(path):
         if path.exists():
             raise StoreError(f"{path} already exists")
-        staging = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{STAGING_SUFFIX}")
+        staging = staging_path(path, uuid.uuid4().hex[:8])
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             build_store(staging, provenance, episode_index, frame_index)
@@ -222,7 +232,7 @@ def _resumable_rebuild(target: Path, wanted: Provenance, fingerprint_of: Callabl
             _check_dataset(staged, wanted, fingerprint_of, "")
             if content_changed(target) is None:
                 return staged
-        elif staged is None and (target / "zarr.json").is_file():
+        elif staged is None and (target / METADATA).is_file():
             if not _of_another_dataset(target, wanted, fingerprint_of, strict=True) and content_changed(target) is None:
                 return None
     except StoreMismatchError:  # not a store, or one of another dataset: not this rebuild's
@@ -400,10 +410,10 @@ def carry_other_arrays(built: Path, path: Path, drop: Collection[str] = ()) -> N
     try:
         for name in carried:
             # Every camera folder holding the array: an opaque array's layout is not known here, its folders are.
-            for camera in sorted(p.parent.parent.name for p in path.glob(f"*/{name}/zarr.json")):
-                if not (built / camera / "zarr.json").is_file():  # a camera only the carried array has
+            for camera in sorted(p.parent.parent.name for p in path.glob(f"*/{name}/{METADATA}")):
+                if not (built / camera / METADATA).is_file():  # a camera only the carried array has
                     (built / camera).mkdir()
-                    shutil.copy2(path / camera / "zarr.json", built / camera / "zarr.json")
+                    shutil.copy2(path / camera / METADATA, built / camera / METADATA)
                     for index in (EPISODE_INDEX, FRAME_INDEX):
                         shutil.copytree(path / camera / index, built / camera / index, copy_function=_link_or_copy)
                 destination = built / camera / name
@@ -426,22 +436,18 @@ def swap_in(built: str | Path, path: str | Path, drop: Collection[str] = ()) -> 
     built, path = Path(built), Path(path)
     _require_lock(path)
     carry_other_arrays(built, path, drop)
-    old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{OLD_SUFFIX}")
+    old = old_path(path, uuid.uuid4().hex[:8])
     # Names the replacement until the swap is over: after a crash, recover_swap tells by it whether what sits under
     # the rebuild's name is the replacement (not swapped yet) or the store it replaced (swapped).
-    write_json_atomic(_swap_marker(path), {"replacement": _store_ids(built)})
+    write_json_atomic(swap_marker_path(path), {"replacement": _store_ids(built)})
     if _exchange(built, path):
         os.rename(built, old)
     else:
         os.rename(path, old)  # a crash here leaves no store: recover_swap finishes the swap from the rebuild
         os.rename(built, path)
     fsync_path(path.parent)
-    _swap_marker(path).unlink()
+    swap_marker_path(path).unlink()
     _remove_old(old)
-
-
-def _swap_marker(path: Path) -> Path:
-    return path.with_name(f".{path.name}.swapping.json")
 
 
 def _store_ids(path: Path) -> dict[str, str | None]:
@@ -468,15 +474,15 @@ def recover_swap(path: str | Path) -> None:
     goes back."""
     path = Path(path)
     _require_lock(path)
-    marker, rebuilt = _swap_marker(path), rebuild_path(path)
+    marker, rebuilt = swap_marker_path(path), rebuild_path(path)
     if marker.is_file():
         swapped = path.exists() and _store_ids(path) == json.loads(marker.read_text())["replacement"]
         if swapped and rebuilt.exists():  # cut between the exchange and the old store's rename
-            os.rename(rebuilt, path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{OLD_SUFFIX}"))
+            os.rename(rebuilt, old_path(path, uuid.uuid4().hex[:8]))
         marker.unlink()
     olds = sorted(path.parent.glob(f".{path.name}.*{OLD_SUFFIX}"))
     if not path.exists():
-        if (rebuilt / "zarr.json").is_file() and all(s.layout_complete() for s in _stores(rebuilt)):
+        if (rebuilt / METADATA).is_file() and all(s.layout_complete() for s in _stores(rebuilt)):
             os.rename(rebuilt, path)
             log.warning("finished the swap of %s that a crash cut short: its replacement is in place", path)
         elif olds:

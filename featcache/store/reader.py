@@ -18,7 +18,7 @@ from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.errors import MissingArrayError, MissingRowsError, StoreError, listed
 from featcache.quantise import Int8Quantiser
 from featcache.spec import fingerprint
-from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, PROVENANCE_ATTR, StoreLayout
+from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, METADATA, PROVENANCE_ATTR, StoreLayout
 from featcache.store.provenance import (
     OpaqueArray,
     Provenance,
@@ -51,7 +51,7 @@ class Completeness:
 
 def read_provenance(path: Path) -> tuple[zarr.Group, dict[str, Provenance | OpaqueArray]]:
     """The store's root group and the provenance of each array it holds (``OpaqueArray`` for a kind unknown here)."""
-    if not (path / "zarr.json").is_file():
+    if not (path / METADATA).is_file():
         raise StoreError(f"{path} is not a Zarr v3 store (no zarr.json)")
     try:
         root = zarr.open_group(zarr.storage.LocalStore(path, read_only=True), mode="r")
@@ -68,7 +68,7 @@ def _metadata_digest(metadata: bytes) -> str:
 def metadata_checks(store: FeatureStore, camera: str, num_frames: int) -> dict[str, str]:
     """What a reader of ``camera`` checks at open besides the shards: the array's metadata, and the episode and frame
     index of the first ``num_frames`` rows (by value: a grown index keeps the digest of its published rows)."""
-    metadata = (store.path / store.layout.array_path(camera) / "zarr.json").read_bytes()
+    metadata = (store.path / store.layout.array_path(camera) / METADATA).read_bytes()
     return {
         "metadata": _metadata_digest(metadata),
         EPISODE_INDEX: _values_digest(store._index(camera, EPISODE_INDEX)[:num_frames]),
@@ -137,7 +137,7 @@ class FeatureStore:
             found = metadata_checks(self, camera, published.num_frames)
             for name, digest in recorded.items():
                 if found.get(name) != digest:
-                    what = self.layout.array_path(camera) + "/zarr.json" if name == "metadata" else f"{camera}/{name}"
+                    what = f"{self.layout.array_path(camera)}/{METADATA}" if name == "metadata" else f"{camera}/{name}"
                     raise StoreError(f"store {self.path}: {what} is not what was published (its digest differs); "
                                      "rebuild the store (--overwrite, or featcache run --rebuild)")  # fmt: skip
 
@@ -356,7 +356,7 @@ class FeatureStore:
 
     def codec(self, camera: str) -> ShardCodec:
         if camera not in self._codecs:
-            metadata = (self.path / self.layout.array_path(camera) / "zarr.json").read_bytes()
+            metadata = (self.path / self.layout.array_path(camera) / METADATA).read_bytes()
             self._codecs[camera] = ShardCodec(metadata, self.layout)
         return self._codecs[camera]
 

@@ -24,14 +24,13 @@ from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec
 from zarr.core.buffer import default_buffer_prototype
 
 from featcache.errors import StoreError
-from featcache.store.layout import StoreLayout
+from featcache.store.layout import METADATA, StoreLayout
 
 __all__ = ["ShardCodec", "ShardFile", "direct_layout"]
 
 _ENTRY = np.dtype("<u8")
 _MISSING = np.iinfo(np.uint64).max
 _CRC32C_BYTES = 4
-_METADATA = "zarr.json"
 
 
 def _name(setting: object) -> str:
@@ -66,7 +65,7 @@ class ShardCodec:
 
     def _array(self, contents: dict) -> zarr.Array:
         name = self.layout.array
-        contents[f"{name}/{_METADATA}"] = default_buffer_prototype().buffer.from_bytes(self._metadata)
+        contents[f"{name}/{METADATA}"] = default_buffer_prototype().buffer.from_bytes(self._metadata)
         store = zarr.storage.MemoryStore(contents)
         # A shard of quarantined rows only is all fill value; it must still exist to be checksummed and served.
         return zarr.open_array(store, path=name, mode="r+", config={"write_empty_chunks": True})

@@ -9,7 +9,6 @@ replaced). A reader hashing its open file between any two steps finds it accepte
 from __future__ import annotations
 
 import os
-import threading
 import uuid
 from dataclasses import replace
 from pathlib import Path
@@ -20,9 +19,21 @@ import zarr.codecs
 
 from featcache.arrays import FEATURES
 from featcache.errors import NonFiniteTargetsError, StoreError
-from featcache.fsutil import TEMP_SUFFIX, checksum_file, fsync_path, now, write_json_atomic
+from featcache.fsutil import checksum_file, fsync_path, now, write_json_atomic
 from featcache.quantise import ROTATION_SEED, Int8Quantiser
-from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, INDEX_CHUNK, PROVENANCE_ATTR, StoreLayout
+from featcache.store.layout import (
+    EPISODE_INDEX,
+    FRAME_INDEX,
+    INDEX_CHUNK,
+    METADATA,
+    PARTIAL_SUFFIX,
+    PENDING_SUFFIX,
+    PROVENANCE_ATTR,
+    TEMP_SUFFIX,
+    StoreLayout,
+    private_name,
+    write_probe_name,
+)
 from featcache.store.provenance import (
     DatasetState,
     Provenance,
@@ -34,9 +45,7 @@ from featcache.store.provenance import (
 from featcache.store.reader import FeatureStore, metadata_checks, read_provenance
 from featcache.store.records import ShardRecord, VerifiedRecord, still_holds
 
-__all__ = ["PARTIAL_SUFFIX", "StoreWriter", "add_array", "build_store", "write_store_attribute"]
-
-PARTIAL_SUFFIX = ".partial"
+__all__ = ["StoreWriter", "add_array", "build_store", "write_store_attribute"]
 
 
 def storage_error(action: str, path: Path, err: OSError) -> StoreError:
@@ -97,7 +106,7 @@ def write_store_attribute(path: Path, arrays: dict[str, Provenance]) -> None:
     """Make the root attribute of the store at ``path`` the provenance of ``arrays``, durably (zarr replaces
     ``zarr.json`` by rename; it is then flushed). Callers turn an ``OSError`` into their own ``StoreError``."""
     zarr.open_group(_local(path), mode="r+").attrs[PROVENANCE_ATTR] = store_attribute(arrays)
-    fsync_path(path / "zarr.json")
+    fsync_path(path / METADATA)
 
 
 def add_array(path: Path, provenance: Provenance, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
@@ -154,7 +163,7 @@ class StoreWriter:
 
     def _probe_writable(self) -> None:
         # os.access says yes to root on a read-only filesystem; only a write tells.
-        probe = self.path / f".write-probe.{os.getpid()}-{threading.get_ident()}{TEMP_SUFFIX}"
+        probe = self.path / write_probe_name()
         try:
             probe.write_bytes(b"")
             probe.unlink()
@@ -199,7 +208,7 @@ class StoreWriter:
 
     def _fix_quantiser(self, camera: str, fitted: Int8Quantiser) -> None:
         path = self.path / self.layout.quantiser_path(camera)
-        temp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}{TEMP_SUFFIX}")
+        temp = path.with_name(private_name(path.name, TEMP_SUFFIX))
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             with open(temp, "w") as f:
@@ -247,7 +256,7 @@ class StoreWriter:
             raise StoreError(f"shard {shard} of {camera}: {self.array} shape {features.shape}, expected {expected}")
         self._refuse_invalid_rows(camera, start, features, quarantined)
         shard_file = self.path / self.layout.shard_key(camera, shard)
-        temp = shard_file.with_name(f"{shard_file.name}.{os.getpid()}-{threading.get_ident()}{PARTIAL_SUFFIX}")
+        temp = shard_file.with_name(private_name(shard_file.name, PARTIAL_SUFFIX))
         data = self.store.codec(camera).encode(shard, features)
         previous = self.store.record(camera, shard)
         try:
@@ -293,7 +302,7 @@ class StoreWriter:
         still in place: drop the pending record). Run under the store's lock, before anything else writes."""
         for camera in self.layout.cameras:
             folder = self.path / self.layout.records_dir(camera)
-            for pending_path in folder.glob("*.next.json") if folder.is_dir() else ():
+            for pending_path in folder.glob(f"*{PENDING_SUFFIX}") if folder.is_dir() else ():
                 shard = int(pending_path.name.split(".")[0])
                 pending = self.store.pending_record(camera, shard)
                 shard_file = self.path / self.layout.shard_key(camera, shard)
