@@ -2,7 +2,8 @@
 
 A kind says what its rows are (dtype, rank, dimension names), what marks a row never written (the fill value), which
 rows are invalid (the writer refuses a shard holding one, ``verify`` reports it), how a recomputed row is compared
-with the stored one, and how its bytes compress. A new kind is one ``register_array_kind`` call.
+with the stored one, the other ways its rows may be stored (``featcache.encodings``), and how its bytes compress. A
+new kind is one ``register_array_kind`` call.
 
 Torch-free and store-free (numpy only), so a teacher, a trainer or a CLI option names an array without loading the
 store package.
@@ -17,21 +18,18 @@ from typing import Any
 
 import numpy as np
 
+from featcache.encodings import ENCODINGS, INT8, IdentityEncoding, RowEncoding
 from featcache.errors import StoreError
 
 __all__ = [
     "ARRAY_KINDS",
     "COMPRESSORS",
-    "ENCODINGS",
     "FEATURES",
-    "INT8",
     "LATENT_ACTIONS",
     "PI3_FEATURES",
     "ArrayKind",
-    "RowEncoding",
     "array_kind",
     "register_array_kind",
-    "register_encoding",
 ]
 
 COMPRESSORS = ("none", "zstd", "blosc")
@@ -52,33 +50,6 @@ def _fraction_differing(fresh: np.ndarray, stored: np.ndarray) -> float:
 
 
 @dataclass(frozen=True)
-class RowEncoding:
-    """How an array's rows are stored, where that is not as the kind's own dtype (``int8``: codes and a scale per
-    token, featcache.quantise). The layout's ``dtype`` names it; ``quantised`` rows are encoded and decoded by the
-    store's per-camera quantiser."""
-
-    name: str
-    dtype: str  # the Zarr array's
-    fill_value: float | int
-    invalid: str
-    invalid_rows: Callable[[np.ndarray], np.ndarray]  # of stored rows
-    difference: Callable[[np.ndarray, np.ndarray], float]  # stored rows: a recomputation's against the store's
-    recompute_tolerance: float
-    stored_row_shape: Callable[[tuple[int, ...]], tuple[int, ...]]
-    quantised: bool = False
-
-
-ENCODINGS: dict[str, RowEncoding] = {}
-
-
-def register_encoding(encoding: RowEncoding) -> RowEncoding:
-    if encoding.name in ENCODINGS:
-        raise ValueError(f"row encoding {encoding.name!r} is already registered")
-    ENCODINGS[encoding.name] = encoding
-    return encoding
-
-
-@dataclass(frozen=True)
 class ArrayKind:
     """One kind of store array, laid out per camera as ``[frames, *row_shape]``."""
 
@@ -93,10 +64,7 @@ class ArrayKind:
     difference: Callable[[np.ndarray, np.ndarray], float]
     recompute_tolerance: float
     extract_hint: str = ""  # how a store without this array gets one (for the reader's error)
-    # What a reader's stored rows become for their user (e.g. a unit changed); None: served as stored. ``invalid_rows``
-    # and ``difference`` see the stored rows, as the writer and verify do.
-    decode: Callable[[np.ndarray], np.ndarray] | None = None
-    # Other ways its rows may be stored (``--target-dtype``): names of ``ENCODINGS``.
+    # Other ways its rows may be stored (``--target-dtype``): names of ``featcache.encodings.ENCODINGS``.
     encodings: tuple[str, ...] = ()
 
     @property
@@ -105,8 +73,7 @@ class ArrayKind:
 
     @cached_property
     def _own_encoding(self) -> RowEncoding:
-        return RowEncoding(self.dtype, self.dtype, self.fill_value, self.invalid, self.invalid_rows, self.difference,
-                           self.recompute_tolerance, lambda row_shape: row_shape)  # fmt: skip
+        return IdentityEncoding(self.dtype, self.fill_value, self.invalid, self.invalid_rows)
 
     def encoding(self, dtype: str) -> RowEncoding:
         """How rows of a layout of this kind with ``dtype`` are stored: the kind's own dtype, or one of
@@ -156,31 +123,6 @@ def array_kind(name: str) -> ArrayKind:
     except KeyError:
         raise StoreError(f"unknown store array {name!r}; this featcache knows {', '.join(ARRAY_KINDS)}") from None
 
-
-def _int8_invalid(rows: np.ndarray) -> np.ndarray:
-    from featcache.quantise import SCALE_BYTES, UNWRITTEN_CODE
-
-    codes = rows[..., :-SCALE_BYTES]
-    scales = np.ascontiguousarray(rows[..., -SCALE_BYTES:]).view("<f2")
-    return ((codes == UNWRITTEN_CODE).reshape(len(rows), -1).any(axis=1)
-            | ~np.isfinite(scales).reshape(len(rows), -1).all(axis=1))  # fmt: skip
-
-
-INT8 = register_encoding(
-    RowEncoding(
-        name="int8",
-        dtype="int8",
-        fill_value=-128,  # featcache.quantise.UNWRITTEN_CODE: codes are clipped to ±127
-        invalid="unwritten codes or a non-finite scale",
-        invalid_rows=_int8_invalid,
-        # Stored rows against each other (a conversion's check); verify compares the two quantisations decoded, with
-        # the kind's own difference and tolerance.
-        difference=_fraction_differing,
-        recompute_tolerance=0.0,
-        stored_row_shape=lambda row_shape: (*row_shape[:-1], row_shape[-1] + 2),
-        quantised=True,
-    )
-).name
 
 FEATURES = register_array_kind(
     ArrayKind(

@@ -158,8 +158,8 @@ def _summary_text(name: str, store: Any) -> str:
                                      else f"random weights (seed {teacher.random_init_seed}): not a real teacher")
     params = ", ".join(f"{k} {v}" for k, v in teacher.params.items() if k != "preprocessing")
     published = provenance.published
-    stored = (f" (stored as {layout.dtype} codes and a float16 scale per token, served as {layout.kind.dtype})"
-              if layout.encoding.quantised else "")  # fmt: skip
+    stored = (f" (stored as {layout.dtype} {layout.encoding.stored_as}, served as {layout.kind.dtype})"
+              if layout.encoding.stored_as else "")  # fmt: skip
     lines = [
         f"{name}: [{layout.num_frames}, {', '.join(map(str, layout.row_shape))}] {layout.dtype}{stored} per camera, "
         f"{layout.frames_per_shard} frames per shard, compressor {layout.compressor}",

@@ -59,10 +59,10 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, array: 
                             f"{source.layout.num_frames} frames): finish it (featcache extract) before converting")  # fmt: skip
     if source.layout.dtype == target_dtype:
         raise BadInputError(f"store {store}: its {array} array is {target_dtype} already")
-    if source.layout.encoding.quantised:  # its rows would carry the quantisation error under an extraction's name
-        raise BadInputError(f"store {store}: its {array} array is {source.layout.dtype}; convert re-encodes exact "
-                            "rows only (extract a float16 store to have them back)")  # fmt: skip
     kind = array_kind(array)
+    if source.layout.dtype != kind.dtype:  # its rows would carry the encoding's error under an extraction's name
+        raise BadInputError(f"store {store}: its {array} array is {source.layout.dtype}; convert re-encodes exact "
+                            f"rows only (extract a {kind.dtype} store to have them back)")  # fmt: skip
     if target_dtype not in kind.encodings:
         raise BadInputError(f"--target-dtype {target_dtype}: the {array} array is stored as "
                             f"{' or '.join((kind.dtype, *kind.encodings))}")  # fmt: skip
@@ -89,7 +89,7 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, array: 
         writer = prepared.writer
         for camera in layout.cameras:
             done = writer.store.complete_records(camera)
-            # Shards in order: the camera's first shard fixes its quantiser, as in an extraction.
+            # Shards in order: the camera's first shard fixes its encoding state, as in an extraction.
             for shard in range(layout.num_shards):
                 record, rows = source.recorded_rows(camera, shard)
                 summary.bytes_before += record.nbytes

@@ -14,6 +14,7 @@ from typing import Any
 import click
 
 from featcache.arrays import COMPRESSORS
+from featcache.encodings import ENCODINGS, OWN_DTYPE
 from featcache.errors import BadInputError
 from featcache.store.layout import StoreLayout
 from featcache.store.records import VERIFY_LEVELS
@@ -35,7 +36,7 @@ __all__ = [
 ]
 
 ON_ERROR = ("fail", "skip-episode")
-TARGET_DTYPES = ("float16", "int8")
+TARGET_DTYPES = (OWN_DTYPE, *ENCODINGS)
 DEFAULT_WORKER_FAILURES = 3
 _LAYOUT_DEFAULTS = {f.name: f.default for f in fields(StoreLayout)}
 
@@ -161,7 +162,7 @@ class ExtractOptions(_Options):
     compressor: str = _option(_LAYOUT_DEFAULTS["compressor"], "Codec of the array extracted (none, zstd, blosc).",
                               "--compressor", "store", choices=COMPRESSORS)  # fmt: skip
     target_dtype: str = _option(
-        "float16",
+        OWN_DTYPE,
         "How the teacher's features are stored: float16, or int8 (half the bytes: a fixed per-channel mean removed, "
         "a fixed randomized Hadamard rotation, int8 codes with one float16 scale per token; docs/store-format.md).",
         "--target-dtype", "store", choices=TARGET_DTYPES,
@@ -220,8 +221,8 @@ class ExtractOptions(_Options):
             (self.on_error in ON_ERROR, f"--on-error must be one of {', '.join(ON_ERROR)}, got {self.on_error!r}"),
             (self.compressor in COMPRESSORS,
              f"--compressor must be one of {', '.join(COMPRESSORS)}, got {self.compressor!r}"),
-            (self.target_dtype in TARGET_DTYPES,
-             f"--target-dtype must be one of {', '.join(TARGET_DTYPES)}, got {self.target_dtype!r}"),
+            (self.target_dtype in (OWN_DTYPE, *ENCODINGS),
+             f"--target-dtype must be one of {', '.join((OWN_DTYPE, *ENCODINGS))}, got {self.target_dtype!r}"),
             (bool(self.out), "--out is required: the store to create or resume"),
         ]  # fmt: skip
         for ok, message in checks:

@@ -162,12 +162,12 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
         fresh = teacher_spec.compute(teacher, inputs, 1, np.array([frame]), camera)[0]
         # From the verified shard bytes: rows of a store not yet published are checked before readers may see them.
         _, rows = store.recorded_rows(camera, record.shard)
-        encoding, stored = store.layout.encoding, rows[frame - record.start]
-        if encoding.quantised:
-            # The recomputation quantised by the store's quantiser, both decoded: 0 where the bytes are equal, and
-            # otherwise the codes a recomputation on another device rounded the other way, measured as features.
-            quantiser = store.quantiser(camera)
-            fresh, stored = quantiser.decode(quantiser.encode(fresh[None]))[0], quantiser.decode(stored[None])[0]
+        # Both as a reader is served them: the recomputation encoded as the store encodes it, then decoded. For int8,
+        # 0 where the bytes are equal, and otherwise the codes a recomputation on another device rounded the other
+        # way, measured as features.
+        encoding, state = store.layout.encoding, store.encoding_state(camera)
+        fresh = encoding.decode(encoding.encode(fresh[None], state), state)[0]
+        stored = encoding.decode(rows[frame - record.start][None], state)[0]
         error = store.layout.kind.difference(fresh, stored)
         worst = max(worst, error)
         if error > store.layout.kind.recompute_tolerance:

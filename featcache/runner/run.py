@@ -243,13 +243,11 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     log.info("extract: %s: %d shards to compute, %d already done, store %s", teacher.array, len(units),
              layout.num_shards * len(layout.cameras) - len(units), options.out)  # fmt: skip
     writer = prepared.writer
-    # A quantised encoding's per-camera quantiser is fixed by the camera's first shard: that one runs first, alone.
-    first: list = []
-    if layout.encoding.quantised:
-        firsts = {}
-        for unit in units:
-            firsts.setdefault(unit.camera, unit)
-        first = [unit for camera, unit in firsts.items() if not writer.has_quantiser(camera)]
+    # Where the encoding's state is fixed by a camera's first shard (int8's quantiser), that shard runs first, alone.
+    firsts = {}
+    for unit in units:
+        firsts.setdefault(unit.camera, unit)
+    first = [unit for camera, unit in firsts.items() if writer.awaits_first_shard(camera)]
     for batch in (first, [unit for unit in units if unit not in first]):
         if batch and summary.shards_failed == 0:
             _execute(executor, job, writer.store, batch, summary, options.progress, began)

@@ -55,7 +55,8 @@ METADATA = "zarr.json"  # Zarr's, of the root, of each camera group and of each 
 RECORDS = "_records"  # in an array's folder: one completion record per shard, {shard:08d}.json
 PENDING_SUFFIX = ".next.json"  # a record announcing the file about to replace a recorded shard's
 VERIFIED = "_verified"  # in an array's folder: one verification record per shard
-QUANTISER = "_quantiser.json"  # in an array's folder: the camera's quantiser (an int8 array)
+# In an array's folder, where its encoding keeps a state per camera: ``RowEncoding.state_file`` (int8's quantiser,
+# ``_quantiser.json``), the encoding's own name for its own format.
 CONTENT_CACHE = "dataset-files.json"  # in the store: the dataset files last hashed (featcache.sources.content)
 PARTIAL_SUFFIX = ".partial"  # a shard file being written, renamed into place once durable
 WRITE_PROBE = ".write-probe"  # a writer's proof that the store is writable, removed at once
@@ -85,9 +86,7 @@ class StoreLayout:
         self.kind.check_row_shape(self.row_shape)
         if self.dtype is None:
             object.__setattr__(self, "dtype", self.kind.dtype)
-        if self.encoding.quantised and (self.row_shape[-1] & (self.row_shape[-1] - 1)):
-            raise StoreError(f"{self.dtype} rows are rotated by a Hadamard matrix: their width must be a power of two, "
-                             f"not {self.row_shape[-1]}")  # fmt: skip
+        self.encoding.check_row_shape(self.row_shape)
         if not self.cameras:
             raise StoreError("a store needs at least one camera")
         for camera in self.cameras:
@@ -164,9 +163,11 @@ class StoreLayout:
         """The record of a shard file about to replace the recorded one (a shard that grew or is recomputed)."""
         return f"{self.records_dir(camera)}/{shard:08d}{PENDING_SUFFIX}"
 
-    def quantiser_path(self, camera: str) -> str:
-        """The camera's quantiser (a ``quantised`` encoding's mean and rotation seed), fixed by its first shard."""
-        return f"{self.array_path(camera)}/{QUANTISER}"
+    def state_path(self, camera: str) -> str:
+        """The camera's encoding state (``RowEncoding.state_file``: int8's quantiser), fixed by its first shard."""
+        if self.encoding.state_file is None:
+            raise StoreError(f"the {self.array} array's rows ({self.dtype}) are stored without a state")
+        return f"{self.array_path(camera)}/{self.encoding.state_file}"
 
     def verified_path(self, camera: str, shard: int) -> str:
         """Proof that a shard's recorded bytes passed verification (``featcache run`` publishes only those)."""

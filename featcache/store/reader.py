@@ -16,7 +16,7 @@ import zarr
 
 from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.errors import MissingArrayError, MissingRowsError, StoreError, listed
-from featcache.quantise import Int8Quantiser
+from featcache.encodings import EncodingState
 from featcache.spec import fingerprint
 from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, METADATA, PROVENANCE_ATTR, StoreLayout
 from featcache.store.provenance import (
@@ -112,7 +112,7 @@ class FeatureStore:
         self._decoded: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self._direct: dict[str, bool] = {}
         self._codecs: dict[str, ShardCodec] = {}
-        self._quantisers: dict[str, Int8Quantiser] = {}
+        self._states: dict[str, EncodingState] = {}
         self._left_out: dict[str, dict[int, str]] = {
             camera: {q.episode: q.error for q in self.provenance.quarantine if q.camera == camera}
             for camera in self.cameras
@@ -283,8 +283,7 @@ class FeatureStore:
                 raise MissingRowsError(f"{where} has no completion record")
             if record.store_id != self.provenance.store_id:
                 raise StoreError(f"store {self.path} was replaced since it was opened; open it again")
-            if self.layout.encoding.quantised:
-                self._check_quantiser(camera, record, where)
+            self._check_state(camera, record, where)
             if verify:
                 accepted = record.versions + (pending.versions[:1] if pending else ())
                 if found not in accepted:
@@ -297,16 +296,20 @@ class FeatureStore:
             raise
         return shard_file, record
 
-    def _check_quantiser(self, camera: str, record: ShardRecord, where: str) -> None:
-        """A quantised shard's rows decode only with the quantiser they were encoded with; a record naming none
+    def _check_state(self, camera: str, record: ShardRecord, where: str) -> None:
+        """Rows of an encoding with a state decode only with the state they were encoded with; a record naming none
         holds only rows of quarantined episodes (never served)."""
+        encoding = self.layout.encoding
+        if encoding.state_file is None:
+            return
         if record.quantiser is None:
             episodes = set(self.episode_index(camera, record.start, record.stop).tolist())
             if not episodes <= {int(q["episode"]) for q in record.quarantined}:
-                raise StoreError(f"{where} names no quantiser but holds rows of episodes it does not quarantine")
-        elif record.quantiser != self.quantiser(camera).digest:
-            raise StoreError(f"{where} was encoded with quantiser {record.quantiser}, not the camera's "
-                             f"({self.quantiser(camera).digest}): its rows cannot be decoded")  # fmt: skip
+                raise StoreError(f"{where} names no {encoding.state_name} but holds rows of episodes it does not "
+                                 "quarantine")  # fmt: skip
+        elif record.quantiser != self.encoding_state(camera).digest:
+            raise StoreError(f"{where} was encoded with {encoding.state_name} {record.quantiser}, not the camera's "
+                             f"({self.encoding_state(camera).digest}): its rows cannot be decoded")  # fmt: skip
 
     def _checksum(self, camera: str, shard: int, shard_file: ShardFile) -> tuple[str, int]:
         """(sha256, size) of an open shard file, hashed once per process for each version of the file."""
@@ -339,20 +342,22 @@ class FeatureStore:
             raise StoreError(f"{self._where(camera, shard)} cannot be decoded ({type(err).__name__}: "
                              f"{' '.join(str(err).split())}); check it with featcache verify") from None  # fmt: skip
 
-    def quantiser(self, camera: str) -> Int8Quantiser:
-        """The camera's quantiser (an array of a quantised encoding, ``--target-dtype int8``): what its codes and
-        scales decode with, on the CPU (``targets``) or a GPU (``featcache.quantise.dequantise_torch``)."""
-        if camera not in self._quantisers:
-            if not self.layout.encoding.quantised:
-                raise StoreError(f"store {self.path}: the {self.layout.array} array is {self.layout.dtype}, not quantised")
-            path = self._file(self.layout.quantiser_path(camera))
+    def encoding_state(self, camera: str) -> EncodingState | None:
+        """The state the camera's rows are encoded with (int8: its quantiser), for ``layout.encoding``'s ``decode``
+        (``targets``) or ``decode_torch`` (a trainer's); None for an encoding without one."""
+        encoding = self.layout.encoding
+        if encoding.state_file is None:
+            return None
+        if camera not in self._states:
+            path = self._file(self.layout.state_path(camera))
             try:
-                self._quantisers[camera] = Int8Quantiser.from_dict(json.loads(path.read_text()), str(path))
+                self._states[camera] = encoding.read_state(json.loads(path.read_text()), str(path))
             except FileNotFoundError:
-                raise StoreError(f"store {self.path}: camera {camera} has no quantiser ({path} is missing)") from None
+                raise StoreError(f"store {self.path}: camera {camera} has no {encoding.state_name} ({path} is "
+                                 "missing)") from None  # fmt: skip
             except (OSError, ValueError) as err:
                 raise StoreError(f"store {self.path}: cannot read {path}: {err}") from None
-        return self._quantisers[camera]
+        return self._states[camera]
 
     def codec(self, camera: str) -> ShardCodec:
         if camera not in self._codecs:
@@ -401,10 +406,9 @@ class FeatureStore:
         ``indices``; raises for any row not served.
 
         Served rows are those of the published state, in shards recorded complete, outside quarantined episodes.
-        An int8 array's rows are served decoded (float16); with ``encoded``, as stored (``[k, Np, D + 2]`` int8:
-        ``quantiser(camera).split`` gives codes and scales). ``out``: a C-contiguous array of the returned shape and
-        dtype to fill (a reused or pinned buffer); for a kind with its own ``decode`` (featcache.arrays), of the
-        stored rows.
+        Rows of an encoding (``layout.encoding``: int8) are served decoded, as the kind's dtype; with ``encoded``, as
+        stored (int8: ``[k, Np, D + 2]``, for the encoding's ``decode_torch`` with ``encoding_state(camera)``).
+        ``out``: a C-contiguous array of the returned shape and dtype to fill (a reused or pinned buffer).
         """
         self._camera(camera)
         rows = np.asarray(indices, dtype=np.int64).reshape(-1)
@@ -429,13 +433,14 @@ class FeatureStore:
         for shard in shards.tolist():
             self._shard(camera, shard)  # opened (and verified) first: its record may name quarantined episodes
         self._refuse_quarantined(camera, rows)
-        decode = self.layout.encoding.quantised and not encoded
-        served = (len(rows), *(self.layout.row_shape if decode else self.layout.stored_row_shape))
-        served_dtype = np.dtype(self.layout.kind.dtype if decode else self.layout.stored_dtype)
+        layout, encoding = self.layout, self.layout.encoding
+        as_stored = encoded or encoding.stores_rows_as_served
+        served = (len(rows), *(layout.stored_row_shape if as_stored else layout.row_shape))
+        served_dtype = np.dtype(layout.stored_dtype if as_stored else layout.kind.dtype)
         if out is not None and (out.shape != served or out.dtype != served_dtype or not out.flags.c_contiguous):
             raise StoreError(f"out must be a C-contiguous {served_dtype} array of shape {served}")
-        stored = np.empty((len(rows), *self.layout.stored_row_shape), dtype=self.layout.stored_dtype) if (
-            decode or out is None) else out  # fmt: skip
+        stored = out if as_stored and out is not None else np.empty((len(rows), *layout.stored_row_shape),
+                                                                     dtype=layout.stored_dtype)  # fmt: skip
         direct = self._direct_layout(camera)
         for k, row in enumerate(rows.tolist()):
             shard, within = divmod(row, per_shard)
@@ -443,9 +448,9 @@ class FeatureStore:
                 self._shard(camera, shard).read_row(within, stored[k], self._where(camera, shard))
             else:
                 stored[k] = self._decoded_rows(camera, shard)[within]
-        if not decode:
-            return stored if encoded or self.layout.kind.decode is None else self.layout.kind.decode(stored)
-        decoded = self.quantiser(camera).decode(stored)
+        if as_stored:
+            return stored
+        decoded = encoding.decode(stored, self.encoding_state(camera))
         if out is None:
             return decoded
         out[...] = decoded

@@ -43,7 +43,7 @@ class ShardRecord:
     # What the rows were decoded from, as it was just before (``featcache.sources.content``): {a dataset file, or
     # one column of one: [size, mtime_ns, sha256]} (empty in stores written before content was recorded).
     sources: dict[str, list] = field(default_factory=dict)
-    # A quantised encoding's rows: the digest of the camera's quantiser they were encoded with.
+    # Rows of an encoding with a state (int8's quantiser): the digest of the camera's state they were encoded with.
     quantiser: str | None = None
 
     def to_dict(self) -> dict:

@@ -20,7 +20,7 @@ import zarr.codecs
 from featcache.arrays import FEATURES
 from featcache.errors import NonFiniteTargetsError, StoreError
 from featcache.fsutil import checksum_file, fsync_path, now, write_json_atomic
-from featcache.quantise import ROTATION_SEED, Int8Quantiser
+from featcache.encodings import EncodingState
 from featcache.store.layout import (
     EPISODE_INDEX,
     FRAME_INDEX,
@@ -188,26 +188,25 @@ class StoreWriter:
         return rows[: stop - record.start]
 
     def encode(self, camera: str, rows: np.ndarray) -> np.ndarray:
-        """Rows ``[n, *row_shape]`` as the shard files store them: of a quantised encoding, encoded with the
-        camera's quantiser, which the first valid rows written fix where the camera has none yet. Non-finite rows
-        (quarantined episodes) become the fill value."""
-        if not self.layout.encoding.quantised:
-            return rows
-        valid = np.isfinite(rows.reshape(len(rows), -1)).all(axis=1)
-        encoded = np.full((len(rows), *self.layout.stored_row_shape), self.layout.encoding.fill_value,
-                          dtype=self.layout.stored_dtype)  # fmt: skip
-        if valid.any():
-            if not self.has_quantiser(camera):
-                self._fix_quantiser(camera, Int8Quantiser.fit(rows[valid], ROTATION_SEED))
-            encoded[valid] = self.store.quantiser(camera).encode(rows[valid])
-        return encoded
+        """Rows ``[n, *row_shape]`` as the shard files store them (``layout.encoding``), with the camera's encoding
+        state, which the first valid rows written fix where the camera has none yet. Non-finite rows (quarantined
+        episodes) become the fill value."""
+        encoding = self.layout.encoding
+        if self.awaits_first_shard(camera):
+            fitted = encoding.fit(rows)
+            if fitted is None:  # no valid row yet: every row is the fill value
+                return encoding.encode(rows, None)
+            self._fix_state(camera, fitted)
+        return encoding.encode(rows, self.store.encoding_state(camera))
 
-    def has_quantiser(self, camera: str) -> bool:
-        """Whether the camera's quantiser is fixed (a quantised encoding's)."""
-        return (self.path / self.layout.quantiser_path(camera)).exists()
+    def awaits_first_shard(self, camera: str) -> bool:
+        """Whether the camera's encoding state is still to be fixed by the first valid rows written: until it is,
+        the camera's shards are written one at a time (``RowEncoding.needs_first_shard``)."""
+        encoding = self.layout.encoding
+        return encoding.needs_first_shard and not (self.path / self.layout.state_path(camera)).exists()
 
-    def _fix_quantiser(self, camera: str, fitted: Int8Quantiser) -> None:
-        path = self.path / self.layout.quantiser_path(camera)
+    def _fix_state(self, camera: str, fitted: EncodingState) -> None:
+        path = self.path / self.layout.state_path(camera)
         temp = path.with_name(private_name(path.name, TEMP_SUFFIX))
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -221,19 +220,21 @@ class StoreWriter:
                 pass
             fsync_path(path.parent)
         except OSError as err:
-            raise storage_error(f"write the quantiser of {camera} in", self.path, err) from err
+            raise storage_error(f"write the {self.layout.encoding.state_name} of {camera} in", self.path, err) from err
         finally:
             temp.unlink(missing_ok=True)
 
-    def _quantiser_digest(self, camera: str, rows: np.ndarray) -> str | None:
-        """What a quantised shard's record names: the camera's quantiser; none only for a shard of fill rows alone
-        (every episode in it quarantined) written before any valid row fixed one."""
-        if not self.layout.encoding.quantised:
+    def _state_digest(self, camera: str, rows: np.ndarray) -> str | None:
+        """What a shard's record names: the camera's encoding state; none for an encoding without one, or for a
+        shard of fill rows alone (every episode in it quarantined) written before any valid row fixed it."""
+        encoding = self.layout.encoding
+        if encoding.state_file is None:
             return None
-        if self.has_quantiser(camera):
-            return self.store.quantiser(camera).digest
-        if not self.layout.encoding.invalid_rows(rows).all():
-            raise StoreError(f"store {self.path}: camera {camera}: rows encoded without the camera's quantiser")
+        if not self.awaits_first_shard(camera):
+            return self.store.encoding_state(camera).digest
+        if not encoding.invalid_rows(rows).all():
+            raise StoreError(f"store {self.path}: camera {camera}: rows encoded without the camera's "
+                             f"{encoding.state_name}")  # fmt: skip
         return None
 
     def write_shard(
@@ -270,7 +271,7 @@ class StoreWriter:
                 camera, shard, start, stop, nbytes, checksum, now(), list(quarantined),
                 replaces={"checksum": previous.checksum, "nbytes": previous.nbytes} if previous else None,
                 store_id=self.provenance.store_id, sources=dict(sources or {}),
-                quantiser=self._quantiser_digest(camera, features),
+                quantiser=self._state_digest(camera, features),
             )  # fmt: skip
             pending = self.path / self.layout.pending_record_path(camera, shard)
             if previous is not None:

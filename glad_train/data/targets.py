@@ -12,8 +12,9 @@ from typing import Any
 
 import torch
 
+import numpy as np
+
 from featcache.arrays import FEATURES
-from featcache.quantise import SCALE_BYTES, dequantise_torch
 from featcache.store import FeatureStore, open_store
 
 __all__ = ["TargetReader"]
@@ -24,22 +25,17 @@ class TargetReader:
                  array: str = FEATURES) -> None:  # fmt: skip
         self.camera, self.pin_memory = camera, pin_memory
         self.store: FeatureStore = open_store(cache, verify_checksums=verify_checksums, array=array)
-
-        self.encoded = self.store.layout.encoding.quantised
+        self.encoding, self.state = self.store.layout.encoding, self.store.encoding_state(camera)
 
     def __call__(self, batch: dict[str, Any]) -> dict[str, Any]:
-        """``batch`` with ``targets``: the store's rows of ``batch["index"]``, ``[B, Np, D]`` float16, or of an int8
-        store as stored (``[B, Np, D + 2]`` int8), for ``decode`` once on the device."""
+        """``batch`` with ``targets``: the store's rows of ``batch["index"]`` as stored (``[B, Np, D]`` float16, or of
+        an int8 store ``[B, Np, D + 2]`` int8), for ``decode`` once on the device."""
         layout = self.store.layout
-        dtype, row = (torch.int8, layout.stored_row_shape) if self.encoded else (torch.float16, layout.row_shape)
-        targets = torch.empty((len(batch["index"]), *row), dtype=dtype, pin_memory=self.pin_memory)
-        self.store.targets(self.camera, batch["index"].numpy(), out=targets.numpy(), encoded=self.encoded)
+        dtype = getattr(torch, np.dtype(layout.stored_dtype).name)
+        targets = torch.empty((len(batch["index"]), *layout.stored_row_shape), dtype=dtype, pin_memory=self.pin_memory)
+        self.store.targets(self.camera, batch["index"].numpy(), out=targets.numpy(), encoded=True)
         return batch | {"targets": targets}
 
     def decode(self, targets: torch.Tensor) -> torch.Tensor:
         """``__call__``'s targets, moved, as ``[B, Np, D]`` float16 on their device."""
-        if not self.encoded:
-            return targets
-        codes, scale_bytes = targets[..., :-SCALE_BYTES], targets[..., -SCALE_BYTES:].contiguous()
-        scales = scale_bytes.view(torch.float16).squeeze(-1)  # little-endian, as every CUDA and x86 host is
-        return dequantise_torch(codes, scales, self.store.quantiser(self.camera)).to(torch.float16)
+        return self.encoding.decode_torch(targets, self.state)

@@ -1,5 +1,6 @@
-"""Store arrays are kinds declared once (featcache.arrays): a new kind works end to end from its declaration, an
-array of a kind this featcache does not know is kept as it is, and every kind's invalid rows are refused."""
+"""Store arrays are kinds declared once (featcache.arrays): a new kind (and a new row encoding of it,
+featcache.encodings) works end to end from its declaration, an array of a kind this featcache does not know is kept
+as it is, and every kind's invalid rows are refused."""
 
 from __future__ import annotations
 
@@ -11,35 +12,62 @@ import pytest
 import zarr
 
 from featcache.arrays import ARRAY_KINDS, FEATURES, ArrayKind, array_kind, register_array_kind
+from featcache.encodings import ENCODINGS, RowEncoding, register_encoding
 from featcache.errors import NonFiniteTargetsError, StoreError
 from featcache.store import StoreLayout, StoreLock, StoreWriter, create_store, open_store, swap_in
 from featcache.store.layout import PROVENANCE_ATTR
 from featcache.verify import verify_store
 from tests.store.test_store import LAYOUT, provenance, published, rows
 
+class Millimetres(RowEncoding):
+    """Depths served in metres, stored in millimetres (int16)."""
+
+    name = "depth_mm_test"
+    dtype = "int16"
+    fill_value = -1
+    invalid = "negative depths"
+
+    def stored_row_shape(self, row_shape):
+        return tuple(row_shape)
+
+    def invalid_rows(self, stored):
+        return (stored < 0).any(axis=1)
+
+    def encode(self, rows, state):
+        return np.where(np.isfinite(rows), np.rint(rows * 1000), -1).astype(np.int16)
+
+    def decode(self, stored, state):
+        return stored.astype(np.float32) / 1000
+
+    def decode_torch(self, stored, state):
+        return stored.float() / 1000
+
+
+MILLIMETRES = Millimetres()
 DEPTH = ArrayKind(
     name="depth_test",
-    dtype="int16",
+    dtype="float32",
     dimension_names=("frame", "pixel"),
-    fill_value=-1,
-    invalid="negative depths",
-    invalid_rows=lambda r: (r < 0).any(axis=1),
-    difference=lambda a, b: float(np.abs(a.astype(int) - b).max()),
+    fill_value=float("nan"),
+    invalid="NaN/Inf",
+    invalid_rows=lambda r: ~np.isfinite(r).all(axis=1),
+    difference=lambda a, b: float(np.abs(a - b).max()),
     recompute_tolerance=0,
-    decode=lambda rows: rows.astype(np.float32) / 1000,  # stored in millimetres, served in metres
+    encodings=(MILLIMETRES.name,),
 )
 
 
 @pytest.fixture
 def depth_kind():
+    register_encoding(MILLIMETRES)
     register_array_kind(DEPTH)
     yield DEPTH
-    del ARRAY_KINDS[DEPTH.name]
+    del ARRAY_KINDS[DEPTH.name], ENCODINGS[MILLIMETRES.name]
 
 
 def depth_provenance(cameras=LAYOUT.cameras, episodes: int = 1):
     layout = StoreLayout(cameras=cameras, num_frames=10, row_shape=(3,), frames_per_shard=4, array=DEPTH.name,
-                         compressor="blosc")  # fmt: skip
+                         compressor="blosc", dtype=MILLIMETRES.name)  # fmt: skip
     return provenance(layout, episodes)
 
 

@@ -93,10 +93,10 @@ def test_an_int8_store_serves_float16_rows_near_the_float16_stores_in_half_the_b
     assert _relative_l2(served.astype(np.float32), exact).max() < 0.02
     stored = int8.targets(TOP, frames, encoded=True)
     assert stored.dtype == np.int8 and stored.shape == (*exact.shape[:-1], exact.shape[-1] + 2)
-    codes, scales = int8.quantiser(TOP).split(stored)
+    codes, scales = int8.encoding_state(TOP).split(stored)
     assert codes.shape == exact.shape and scales.dtype == np.float16
     record = int8.record(TOP, 0)
-    assert record.quantiser == int8.quantiser(TOP).digest
+    assert record.quantiser == int8.encoding_state(TOP).digest
     assert record.nbytes < 0.55 * half.record(TOP, 0).nbytes
     result = CliRunner().invoke(main, ["verify", str(stores["int8"]), "--recompute", "3"])
     assert result.exit_code == 0 and json.loads(result.stdout)["arrays"]["features"]["recompute_max_error"] == 0.0
@@ -106,7 +106,7 @@ def test_the_rotation_signs_are_stored_and_the_same_on_every_machine(stores):
     from featcache.quantise import rotation_signs
 
     data = json.loads((stores["int8"] / TOP / "features" / "_quantiser.json").read_text())
-    quantiser = open_store(stores["int8"]).quantiser(TOP)
+    quantiser = open_store(stores["int8"]).encoding_state(TOP)
     assert data["format"] == "featcache-int8-hadamard-1" and data["digest"] == quantiser.digest
     assert np.array_equal(quantiser.signs, rotation_signs(ROTATION_SEED, 128))
     # SHA-256 in counter mode, not a library's random stream: these are the signs on any machine, forever.
@@ -131,7 +131,7 @@ def test_a_first_shard_of_quarantined_episodes_only_leaves_the_quantiser_to_the_
     summary = extract(SourceSpec(root=str(sample_dataset)), tiny_teacher, options)
     assert summary.published and {q["episode"] for q in summary.quarantined} == {0}
     store = open_store(summary.store)
-    assert store.record(TOP, 0).quantiser is None and store.record(TOP, 2).quantiser == store.quantiser(TOP).digest
+    assert store.record(TOP, 0).quantiser is None and store.record(TOP, 2).quantiser == store.encoding_state(TOP).digest
     assert store.targets(TOP, range(5, 19)).dtype == np.float16
     with pytest.raises(StoreError, match="episode 0 is quarantined"):
         store.targets(TOP, [0])
