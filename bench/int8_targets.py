@@ -87,7 +87,7 @@ def stores(rows: np.ndarray, folder: Path) -> dict[str, Path]:
             path = folder / f"{dtype}-{compressor}.zarr"
             shutil.rmtree(path, ignore_errors=True)
             layout = StoreLayout(cameras=("cam",), num_frames=len(rows), row_shape=rows.shape[1:], frames_per_shard=16,
-                                 dtype=dtype, compressor=compressor)  # fmt: skip
+                                 dtype=dtype, compressor=compressor, array="features")  # fmt: skip
             create_store(path, provenance(layout), np.zeros(len(rows), np.int64), np.arange(len(rows)))
             paths[f"{dtype}, {compressor}"] = path
     return paths
@@ -96,7 +96,7 @@ def stores(rows: np.ndarray, folder: Path) -> dict[str, Path]:
 def write_all(path: Path, rows: np.ndarray) -> None:
     from featcache.store import StoreWriter
 
-    writer = StoreWriter(path)
+    writer = StoreWriter(path, array="features")
     for shard in range(writer.layout.num_shards):
         start, stop = writer.layout.shard_range(shard)
         writer.write_shard("cam", shard, writer.encode("cam", rows[start:stop].astype(np.float16)))
@@ -121,7 +121,7 @@ def throughput(rows: np.ndarray, rounds: int) -> list[list[object]]:
 
     writes = interleaved({name: writer_of(path) for name, path in paths.items()}, rounds)
     for path in paths.values():
-        StoreWriter(path).publish()  # readers are served published rows
+        StoreWriter(path, array="features").publish()  # readers are served published rows
 
     def reader_of(path: Path, encoded: bool = False):
         order = np.random.default_rng(0).permutation(frames)
@@ -191,7 +191,7 @@ def two_trainings(steps: int) -> tuple[list[list[object]], Path | None]:
     teacher = resolve_teacher("vggt-tiny", random_init=True, grid=(16, 16))
     half = extract(SourceSpec(root=str(root)), teacher, ExtractOptions(out=str(folder / "float16.zarr"),
                                                                       frames_per_shard=8, progress=False)).store  # fmt: skip
-    convert_store(half, folder / "int8.zarr", "int8")
+    convert_store(half, folder / "int8.zarr", "int8", array="features")
     curves = {}
     for name in ("float16", "int8"):
         config = PretrainConfig(cache=str(folder / f"{name}.zarr"), out=str(folder / f"run-{name}"), steps=steps,

@@ -118,7 +118,7 @@ def main() -> None:
             pool_patch_tokens(torch.zeros(n, 37 * 37, spec_1b.feature_dim), 37, 37, (16, 16)).numpy().astype(np.float16)
     rows = np.zeros((args.frames_per_shard, 256, spec_1b.feature_dim), dtype=np.float16)
     layout = StoreLayout(cameras=(CAMERA,), num_frames=frames, row_shape=(256, spec_1b.feature_dim),
-                         frames_per_shard=args.frames_per_shard)
+                         frames_per_shard=args.frames_per_shard, array="features")
     write_path = BENCH_DIR / "stores" / "pipeline-write.zarr"
     shutil.rmtree(write_path, ignore_errors=True)
     from featcache.runner.run import wanted_provenance

@@ -62,7 +62,7 @@ def main() -> None:
                 path = BENCH_DIR / "stores" / f"storage-{compressor}.zarr"
                 shutil.rmtree(path, ignore_errors=True)
                 layout = StoreLayout(cameras=(CAMERA,), num_frames=n, row_shape=(256, values.shape[-1]),
-                                     compressor=compressor)
+                                     compressor=compressor, array="features")
                 writer = create_store(path, wanted_provenance(info, tspec, layout), *info.frame_indices())
                 began = time.perf_counter()
                 for shard in range(layout.num_shards):
@@ -70,7 +70,7 @@ def main() -> None:
                     writer.write_shard(CAMERA, shard, values[start:stop])
                 written[compressor].append(time.perf_counter() - began)
                 writer.publish()
-                sizes[compressor] = sum(rec.nbytes for rec in writer.store.records(CAMERA).values())
+                sizes[compressor] = sum(rec.nbytes for rec in writer.book.records(CAMERA).values())
                 store = open_store(path)
                 order = np.random.default_rng(r).integers(0, n, args.reads)
                 began = time.perf_counter()

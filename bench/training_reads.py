@@ -101,7 +101,7 @@ def make_store(root: Path, path: Path) -> None:
 
     info = open_source(SourceSpec(root=str(root))).info
     spec = resolve_teacher("vggt-1b", random_init=True, grid=(16, 16))
-    layout = StoreLayout(cameras=(CAMERA,), num_frames=info.num_frames, row_shape=(NP, D))
+    layout = StoreLayout(cameras=(CAMERA,), num_frames=info.num_frames, row_shape=(NP, D), array="features")
     shutil.rmtree(path, ignore_errors=True)
     writer = create_store(path, wanted_provenance(info, spec, layout), *info.frame_indices())
     rng = np.random.default_rng(0)
@@ -148,7 +148,7 @@ def main() -> None:
     ctx = mp.get_context("spawn")
     workers = [int(w) for w in args.workers.split(",")]
     samples = len(frames) // args.batch_size * args.batch_size
-    reader = TargetReader(str(cache), CAMERA)
+    reader = TargetReader(str(cache), CAMERA, array="features")
     assert reader.store._direct_layout(CAMERA)  # the direct path applies to this store
     rows = []
     for w in workers:

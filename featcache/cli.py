@@ -223,7 +223,7 @@ def convert(store: str, target_dtype: str, out: str, array: str) -> None:
     when whole)."""
     from featcache.convert import convert_store
 
-    click.echo(json.dumps(convert_store(store, out, target_dtype, array).to_dict(), indent=2))
+    click.echo(json.dumps(convert_store(store, out, target_dtype, array=array).to_dict(), indent=2))
 
 
 def _repair(report) -> str:

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from featcache.arrays import FEATURES, array_kind
+from featcache.arrays import array_kind
 from featcache.errors import BadInputError
 from featcache.fsutil import now
 from featcache.store import (
@@ -49,7 +49,7 @@ class ConvertSummary:
         return asdict(self)
 
 
-def convert_store(store: str | Path, out: str | Path, target_dtype: str, array: str = FEATURES) -> ConvertSummary:
+def convert_store(store: str | Path, out: str | Path, target_dtype: str, *, array: str) -> ConvertSummary:
     """Write ``store``'s ``array`` with rows stored as ``target_dtype`` into the store ``out`` (created, or resumed
     where a conversion was cut short), then publish it."""
     store, out = Path(store), Path(out)
@@ -81,14 +81,14 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, array: 
     indices = (source.episode_index(first), source.frame_index(first))
     summary = ConvertSummary(str(store), str(out), array, target_dtype)
     with StoreLock(out):
-        existing = open_existing_store(out, array)
+        existing = open_existing_store(out, array=array)
         if out.exists() and (existing is None or existing.provenance.software.get("converted_from") != origin):
             raise BadInputError(f"--out {out} holds a store that is not a conversion of {store} cut short; choose a "
                                 "new --out")  # fmt: skip
         prepared = prepare_store(out, wanted, indices, lambda episodes: known.get(episodes, ""))
         writer = prepared.writer
         for camera in layout.cameras:
-            done = writer.store.complete_records(camera)
+            done = writer.book.complete_records(camera)
             # Shards in order: the camera's first shard fixes its encoding state, as in an extraction.
             for shard in range(layout.num_shards):
                 record, rows = source.recorded_rows(camera, shard)

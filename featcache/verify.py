@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 
-from featcache.arrays import FEATURES
 from featcache.errors import DatasetChangedError, StoreError
 from featcache.runner.executors import Executor, InProcess
 from featcache.runner.plan import ShardUnit
@@ -28,7 +27,7 @@ _THREADS = 4  # shard checks at once in this process: hashing releases the GIL, 
 @dataclass
 class VerifyReport:
     store: str
-    array: str = FEATURES
+    array: str
     shards_checked: int = 0
     problems: list[str] = field(default_factory=list)
     recomputed: int = 0
@@ -96,7 +95,8 @@ def verify_store(
     device: str = "cpu",
     shards: Mapping[str, Iterable[int]] | None = None,
     root: str | None = None,
-    array: str = FEATURES,
+    *,
+    array: str,
     executor: Executor | None = None,
 ) -> VerifyReport:
     """Check one array of a store; ``shards`` limits the checks (and the recomputed frames) to some shards, say those
@@ -108,7 +108,7 @@ def verify_store(
     layout = store.layout
     units = []
     for camera in store.cameras:
-        done = store.complete_records(camera)
+        done = store.book.complete_records(camera)
         missing = [s for s in range(layout.num_shards) if s not in done]
         if missing:
             report.problems.append(f"camera {camera}: {len(missing)} of {layout.num_shards} shards not written")
@@ -165,7 +165,7 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
         # Both as a reader is served them: the recomputation encoded as the store encodes it, then decoded. For int8,
         # 0 where the bytes are equal, and otherwise the codes a recomputation on another device rounded the other
         # way, measured as features.
-        encoding, state = store.layout.encoding, store.encoding_state(camera)
+        encoding, state = store.layout.encoding, store.book.encoding_state(camera)
         fresh = encoding.decode(encoding.encode(fresh[None], state), state)[0]
         stored = encoding.decode(rows[frame - record.start][None], state)[0]
         error = store.layout.kind.difference(fresh, stored)

@@ -12,13 +12,21 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from featcache.errors import BadInputError, DamagedStoreError, FeatcacheError, LockHeldError, StoreMismatchError
+from featcache.errors import BadInputError, FeatcacheError, LockHeldError, StoreMismatchError
 from featcache.jobs.spec import JobSpec
 from featcache.runner import ExtractFailed, extract
 from featcache.runner.run import check_device, make_executor, store_layout, wanted_provenance
 from featcache.sources import open_source
 from featcache.sources.content import content_check
-from featcache.store import StoreLock, StoreWriter, open_existing_store, recover_swap, swap_in, unverified_shards
+from featcache.store import (
+    Action,
+    StoreLock,
+    StoreWriter,
+    open_existing_store,
+    plan_store,
+    publish_and_swap,
+    survey_store,
+)
 from featcache.teachers.registry import resolve_teacher
 from featcache.verify import verify_store
 
@@ -84,29 +92,15 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
         source, info = dataset.spec, dataset.info  # pinned to the commit it opened
         if info.num_frames == 0:
             raise BadInputError(f"dataset {info.root} has no frames")
-        recover_swap(spec.store)
-        try:
-            existing = open_existing_store(spec.store, teacher.array)
-        except DamagedStoreError:
-            if not rebuild:
-                raise
-            existing = None  # --rebuild replaces it whole
-        if existing is not None and not rebuild:
-            wanted = wanted_provenance(info, teacher, store_layout(info, teacher, options))
-            differences = existing.provenance.identity_differences(wanted)
-            if differences:
-                raise StoreMismatchError(
-                    f"store {spec.store} was made with other settings than {spec.path} asks for "
-                    f"({'; '.join(differences)}); run with --rebuild to recompute it"
-                )
-        if (
-            not rebuild
-            and existing is not None
-            and existing.is_complete
-            and existing.published.fingerprint == info.fingerprint
-            and not any(unverified_shards(existing, spec.verify.level).values())
-            and content_check(info, update_cache=True)(Path(spec.store)) is None
-        ):
+        wanted = wanted_provenance(info, teacher, store_layout(info, teacher, options))
+        found = survey_store(spec.store, wanted, info.fingerprint_of, content_check(info, update_cache=True),
+                             rebuild=rebuild, verify_level=spec.verify.level)  # fmt: skip
+        if not rebuild and found.array is not None and found.array.differences:
+            raise StoreMismatchError(
+                f"store {spec.store} was made with other settings than {spec.path} asks for "
+                f"({'; '.join(found.array.differences)}); run with --rebuild to recompute it"
+            )
+        if plan_store(found, rebuild=rebuild, rebuild_identical=rebuild).action is Action.NOTHING:
             result.status = "up-to-date"
             log.info("run: store %s is up to date with its dataset and verified; nothing to do", spec.store)
         else:
@@ -145,7 +139,7 @@ def _update(spec: JobSpec, source, teacher, options, dataset, result: JobResult)
                        (reports[array] for array in damaged)):  # fmt: skip
         # Shards whose bytes no longer match their records: forget them, compute them again, verify again.
         for array, shards_of in damaged.items():
-            writer = StoreWriter(target, array)
+            writer = StoreWriter(target, array=array)
             for camera, shards in shards_of.items():
                 for shard in shards:
                     writer.invalidate(camera, shard)
@@ -160,10 +154,8 @@ def _update(spec: JobSpec, source, teacher, options, dataset, result: JobResult)
     if problems:
         result.problems = problems
         return
-    published = [StoreWriter(target, array).publish() for array in arrays]
+    published = publish_and_swap([StoreWriter(target, array=array) for array in arrays], spec.store)
     result.published = asdict(published[0])
-    if target != Path(spec.store):
-        swap_in(target, spec.store)
     log.info("run: published %s: %d frames", Path(spec.store), result.published["num_frames"])
 
 
@@ -173,13 +165,12 @@ def _verify(spec: JobSpec, target: Path, array: str):
     level = spec.verify.level
     if level == "none":
         return None
-    store = open_existing_store(target, array)
-    todo = unverified_shards(store, level)
+    todo = open_existing_store(target, array=array).book.unverified(level)
     # On the cluster the extraction used (or in this process's threads), shard by shard, like the extraction.
     report = verify_store(target, recompute=spec.verify.recompute_frames, device=spec.extract.device, shards=todo,
                           array=array, executor=make_executor(spec.extract))  # fmt: skip
     if report.ok:
-        writer = StoreWriter(target, array)
+        writer = StoreWriter(target, array=array)
         for record in report.passed:
             writer.mark_verified(record, level)
     return report

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from featcache.store.layout import FEATURES, StoreLayout
+from featcache.store.layout import StoreLayout
 
 if TYPE_CHECKING:
     from featcache.sources.base import SourceSpec
@@ -24,7 +24,7 @@ class ShardUnit:
     start: int
     stop: int
     kept: int = 0
-    array: str = FEATURES
+    array: str = field(kw_only=True)
 
     @property
     def key(self) -> str:
@@ -56,7 +56,7 @@ def plan_units(layout: StoreLayout, written: Mapping[str, Mapping[int, tuple[int
             if covered == (start, stop):
                 continue
             kept = covered[1] - start if covered and covered[0] == start and covered[1] < stop else 0
-            units.append(ShardUnit(camera, shard, start, stop, kept, layout.array))
+            units.append(ShardUnit(camera, shard, start, stop, kept, array=layout.array))
     return units
 
 

@@ -25,15 +25,15 @@ from featcache.sources.content import content_check
 from featcache.sources.lerobot import open_source
 from featcache.store import (
     DatasetState,
-    FeatureStore,
     PreparedStore,
     Provenance,
     QuarantineEntry,
+    ShardBook,
     StoreLayout,
     StoreLock,
     TeacherIdentity,
     prepare_store,
-    swap_in,
+    publish_and_swap,
 )
 from featcache.teachers.registry import spec_from_provenance
 
@@ -222,7 +222,7 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     for camera, shards in damaged.items():
         summary.recomputed_damaged[camera] = sorted({*summary.recomputed_damaged.get(camera, []), *shards})
     written = {
-        camera: {shard: (r.start, r.stop) for shard, r in prepared.writer.store.records(camera).items()}
+        camera: {shard: (r.start, r.stop) for shard, r in prepared.writer.book.records(camera).items()}
         for camera in layout.cameras
     }
     units = plan_units(layout, written)
@@ -250,11 +250,11 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     first = [unit for camera, unit in firsts.items() if writer.awaits_first_shard(camera)]
     for batch in (first, [unit for unit in units if unit not in first]):
         if batch and summary.shards_failed == 0:
-            _execute(executor, job, writer.store, batch, summary, options.progress, began)
+            _execute(executor, job, writer.book, batch, summary, options.progress, began)
     return prepared
 
 
-def _execute(executor: Executor, job: ExtractJob, store: FeatureStore, units, summary: ExtractSummary,
+def _execute(executor: Executor, job: ExtractJob, book: ShardBook, units, summary: ExtractSummary,
              progress: bool | None, began: float):  # fmt: skip
     show_bar = sys.stderr.isatty() if progress is None else progress
     last_log = time.perf_counter()
@@ -265,7 +265,7 @@ def _execute(executor: Executor, job: ExtractJob, store: FeatureStore, units, su
 
     with tqdm(total=sum(u.frames for u in units), unit="frame", disable=not show_bar, dynamic_ncols=True) as bar:
         for unit, outcome in executor.run(run_unit, job, units, stop_early):
-            if isinstance(outcome, ShardReceipt) and not _recorded(store, unit, outcome):
+            if isinstance(outcome, ShardReceipt) and not _recorded(book, unit, outcome):
                 outcome = StoreError(f"reported written ({outcome.checksum[:19]}…), but the store holds no such record")
             if isinstance(outcome, ShardReceipt):
                 summary.shards_done += 1
@@ -284,10 +284,10 @@ def _execute(executor: Executor, job: ExtractJob, store: FeatureStore, units, su
     summary.failures += [message for _, message in sorted(failed)]
 
 
-def _recorded(store: FeatureStore, unit, receipt: ShardReceipt) -> bool:
+def _recorded(book: ShardBook, unit, receipt: ShardReceipt) -> bool:
     """Whether the shard a task reports written is recorded in this run's store with the bytes it reports: a result
     that is not this run's (a task of another run on a shared scheduler) is never counted."""
-    record = store.record(unit.camera, unit.shard)
+    record = book.record(unit.camera, unit.shard)
     return record is not None and record.checksum == receipt.checksum
 
 
@@ -299,22 +299,19 @@ def _finish(prepared: list[PreparedStore], summary: ExtractSummary, publish: boo
         recorded = [
             QuarantineEntry(camera, int(q["episode"]), q["error"])
             for camera in writer.layout.cameras
-            for record in writer.store.complete_records(camera).values()
+            for record in writer.book.complete_records(camera).values()
             for q in record.quarantined
         ]
         merged = writer.add_quarantine(recorded)
         if position == 0:  # the array asked for; the others' are in their provenance
             summary.quarantined = [asdict(q) for q in merged]
     # Told before a swap: the writers' view is of the replacement's folder, which the swap moves away.
-    summary.complete = all(array.writer.store.layout_complete() for array in prepared)
+    summary.complete = all(array.writer.book.layout_complete() for array in prepared)
     if publish and summary.complete:
-        for array in prepared:
-            array.writer.publish()
-        summary.published = True
         main = prepared[0]
-        if main.replacing:
-            swap_in(main.path, main.final)
-            summary.written_to = str(main.final)
+        publish_and_swap([array.writer for array in prepared], main.final)
+        summary.published = True
+        summary.written_to = str(main.final)
 
 
 def _write_summary(path: Path, summary: ExtractSummary) -> None:

@@ -112,7 +112,7 @@ def compute_shard(
     sources: dict[str, list] = {}
     if unit.kept:
         rows[: unit.kept] = writer.recorded_rows(unit.camera, unit.shard, unit.first_new)
-        kept = writer.store.record(unit.camera, unit.shard)
+        kept = writer.book.record(unit.camera, unit.shard)
         quarantined += kept.quarantined
         sources |= kept.sources
     decoded, newly_quarantined = _decode_segments(job, source, unit, sources)
@@ -131,7 +131,7 @@ def compute_shard(
 
 def run_unit(job: ExtractJob, unit: ShardUnit) -> ShardReceipt:
     began = time.perf_counter()
-    writer = StoreWriter(job.store, job.teacher.array)
+    writer = StoreWriter(job.store, array=job.teacher.array)
     rows, quarantined, sources = compute_shard(job, unit, writer)
     record = writer.write_shard(unit.camera, unit.shard, rows, quarantined, sources)
     return ShardReceipt(unit.camera, unit.shard, unit.frames, time.perf_counter() - began, record.checksum, quarantined)

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 from featcache.errors import SourceError, listed
 from featcache.sources.base import DatasetInfo
 from featcache.fsutil import checksum_file, write_json_atomic
-from featcache.store.layout import CONTENT_CACHE as CHECK_CACHE  # in the store's folder: {unit: [size, mtime_ns, sha256]}
+from featcache.store.layout import CONTENT_CACHE as CHECK_CACHE  # in the store: {unit: [size, mtime_ns, sha256]}
 
 __all__ = ["CHECK_CACHE", "changed_episodes", "changed_units", "column_unit", "content_check", "unit_entry"]
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 import threading
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +79,7 @@ class StoreLayout:
     frames_per_shard: int = 64
     dtype: str | None = None  # the kind's, or one of its encodings (featcache.arrays): what its rows are stored as
     compressor: str = "none"
-    array: str = FEATURES
+    array: str = field(kw_only=True)  # the kind of ``featcache.arrays`` its rows are
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "row_shape", tuple(int(n) for n in self.row_shape))
@@ -181,6 +181,7 @@ class StoreLayout:
         data = dict(data)
         if "row_shape" not in data:  # versions 1 and 2 named the two sizes of a features row
             data["row_shape"] = (data.pop("num_patches"), data.pop("feature_dim"))
+        data.setdefault("array", FEATURES)  # versions 1 and 2 hold only features
         return cls(**(data | {"cameras": tuple(data["cameras"])}))
 
 

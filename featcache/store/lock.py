@@ -17,7 +17,7 @@ from types import TracebackType
 from featcache.errors import LockHeldError, StoreError
 from featcache.store.layout import lock_path
 
-__all__ = ["StoreLock", "lock_path"]
+__all__ = ["StoreLock", "lock_path", "require_lock"]
 
 
 log = logging.getLogger("featcache")
@@ -131,3 +131,10 @@ class StoreLock:
 
     def __exit__(self, kind: type[BaseException] | None, error: BaseException | None, trace: TracebackType | None):
         self.release()
+
+
+def require_lock(store: str | Path) -> None:
+    """Refuse a change to ``store`` by a thread that does not hold its lock."""
+    if not StoreLock.held(store):
+        raise StoreError(f"store {store}: writers must hold its lock ({lock_path(Path(store))}); take it with "
+                         "StoreLock")  # fmt: skip

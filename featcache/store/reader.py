@@ -7,7 +7,6 @@ import json
 import os
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +15,6 @@ import zarr
 
 from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.errors import MissingArrayError, MissingRowsError, StoreError, listed
-from featcache.encodings import EncodingState
 from featcache.spec import fingerprint
 from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, METADATA, PROVENANCE_ATTR, StoreLayout
 from featcache.store.provenance import (
@@ -28,25 +26,14 @@ from featcache.store.provenance import (
     parse_store_attribute,
 )
 from featcache.fsutil import checksum_fd
-from featcache.store.records import ShardRecord, VerifiedRecord, read_record, read_verified
+from featcache.store.book import Completeness, ShardBook
+from featcache.store.records import ShardRecord
 from featcache.store.shards import ShardCodec, ShardFile, ShardFiles, direct_layout
 
-__all__ = ["Completeness", "FeatureStore", "open_store"]
+__all__ = ["FeatureStore", "open_store", "read_provenance"]
 
 _OPEN_SHARDS = 256
 _DECODED_SHARDS = 2
-
-
-@dataclass(frozen=True)
-class Completeness:
-    shards_done: int
-    shards_total: int
-    frames_done: int
-    frames_total: int
-
-    @property
-    def complete(self) -> bool:
-        return self.shards_done == self.shards_total
 
 
 def read_provenance(path: Path) -> tuple[zarr.Group, dict[str, Provenance | OpaqueArray]]:
@@ -65,27 +52,19 @@ def _metadata_digest(metadata: bytes) -> str:
     return fingerprint({k: v for k, v in json.loads(metadata).items() if k != "shape"})
 
 
-def metadata_checks(store: FeatureStore, camera: str, num_frames: int) -> dict[str, str]:
-    """What a reader of ``camera`` checks at open besides the shards: the array's metadata, and the episode and frame
-    index of the first ``num_frames`` rows (by value: a grown index keeps the digest of its published rows)."""
-    metadata = (store.path / store.layout.array_path(camera) / METADATA).read_bytes()
-    return {
-        "metadata": _metadata_digest(metadata),
-        EPISODE_INDEX: _values_digest(store._index(camera, EPISODE_INDEX)[:num_frames]),
-        FRAME_INDEX: _values_digest(store._index(camera, FRAME_INDEX)[:num_frames]),
-    }
-
-
 def _values_digest(values: np.ndarray) -> str:
     return "sha256:" + hashlib.sha256(np.ascontiguousarray(values, dtype="<i8").tobytes()).hexdigest()
 
 
 class FeatureStore:
-    """A read-only view of one array of a store (``features``, the default, or ``latent_actions``). ``targets``
-    serves only published rows of shards recorded complete, outside quarantined episodes, from shard files checked
-    against their records (unless told not to). Each array is published, grown and quarantined on its own."""
+    """A read-only view of one array of a store (any kind of ``featcache.arrays``). ``targets`` serves only
+    published rows of shards recorded complete, outside quarantined episodes, from shard files checked against their
+    records (unless told not to). Each array is published, grown and quarantined on its own; its records are its
+    ``book``.
 
-    def __init__(self, path: str | Path, verify_checksums: bool = True, array: str = FEATURES,
+    Owns: the open shard files (checked once each), the decoded shards of a compressed layout, the index arrays."""
+
+    def __init__(self, path: str | Path, verify_checksums: bool = True, *, array: str,
                  check_metadata: bool = True) -> None:  # fmt: skip
         self.path = Path(path)
         self.verify_checksums = verify_checksums
@@ -103,8 +82,8 @@ class FeatureStore:
             )
         self.provenance = self.arrays[array]
         self.layout: StoreLayout = self.provenance.layout
+        self.book = ShardBook(self.path, self.layout, self.provenance.format_version)
         self._arrays: dict[str, zarr.Array] = {}
-        self._done: dict[str, set[int]] = {}
         self._open = ShardFiles(_OPEN_SHARDS)
         # (checksum, size) of each shard file hashed, by (camera, shard, inode, size, mtime_ns): a file closed to
         # keep at most _OPEN_SHARDS open is not hashed again when reopened unchanged.
@@ -112,7 +91,6 @@ class FeatureStore:
         self._decoded: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self._direct: dict[str, bool] = {}
         self._codecs: dict[str, ShardCodec] = {}
-        self._states: dict[str, EncodingState] = {}
         self._left_out: dict[str, dict[int, str]] = {
             camera: {q.episode: q.error for q in self.provenance.quarantine if q.camera == camera}
             for camera in self.cameras
@@ -134,12 +112,23 @@ class FeatureStore:
             recorded = published.checks.get(camera)
             if recorded is None:
                 raise StoreError(f"store {self.path}: its publication records no checks for camera {camera}")
-            found = metadata_checks(self, camera, published.num_frames)
+            found = self.index_digests(camera, published.num_frames)
             for name, digest in recorded.items():
                 if found.get(name) != digest:
                     what = f"{self.layout.array_path(camera)}/{METADATA}" if name == "metadata" else f"{camera}/{name}"
                     raise StoreError(f"store {self.path}: {what} is not what was published (its digest differs); "
                                      "rebuild the store (--overwrite, or featcache run --rebuild)")  # fmt: skip
+
+    def index_digests(self, camera: str, num_frames: int) -> dict[str, str]:
+        """What a reader of ``camera`` checks at open besides the shards: the array's metadata, and the episode and
+        frame index of the first ``num_frames`` rows (by value: a grown index keeps the digest of its published
+        rows)."""
+        metadata = (self.path / self.layout.array_path(camera) / METADATA).read_bytes()
+        return {
+            "metadata": _metadata_digest(metadata),
+            EPISODE_INDEX: _values_digest(self._index(camera, EPISODE_INDEX)[:num_frames]),
+            FRAME_INDEX: _values_digest(self._index(camera, FRAME_INDEX)[:num_frames]),
+        }
 
     def _index(self, camera: str, name: str) -> np.ndarray:
         """A camera's whole episode or frame index, read once."""
@@ -172,9 +161,7 @@ class FeatureStore:
         return self.provenance.quarantine
 
     def _camera(self, camera: str) -> str:
-        if camera not in self.layout.cameras:
-            raise StoreError(f"store {self.path} has no camera {camera!r}; it has {', '.join(self.layout.cameras)}")
-        return camera
+        return self.book.check_camera(camera)
 
     def _array(self, camera: str, name: str) -> zarr.Array:
         key = f"{self._camera(camera)}/{name}"
@@ -201,60 +188,12 @@ class FeatureStore:
         return self.path / relative
 
     def done_shards(self, camera: str, refresh: bool = False) -> frozenset[int]:
-        """Shards of ``camera`` with a completion record."""
-        if refresh or camera not in self._done:
-            folder = self._file(self.layout.records_dir(self._camera(camera), self.provenance.format_version))
-            names = [p.name.removesuffix(".json") for p in folder.glob("*.json")] if folder.is_dir() else []
-            self._done[camera] = {int(n) for n in names if n.isdigit()}
-        return frozenset(self._done[camera])
-
-    def record(self, camera: str, shard: int) -> ShardRecord | None:
-        return read_record(self._file(self.layout.record_path(camera, shard, self.provenance.format_version)))
-
-    def pending_record(self, camera: str, shard: int) -> ShardRecord | None:
-        """The record of a file that is replacing the shard's recorded one, while the replacement is under way."""
-        if self.provenance.format_version == 1:
-            return None
-        return read_record(self._file(self.layout.pending_record_path(camera, shard)))
-
-    def verified(self, camera: str, shard: int) -> VerifiedRecord | None:
-        """The shard's verification record, if it is of the bytes recorded now."""
-        if self.provenance.format_version == 1:
-            return None
-        found = read_verified(self._file(self.layout.verified_path(camera, shard)))
-        record = self.record(camera, shard)
-        return found if found is not None and record is not None and found.checksum == record.checksum else None
-
-    def records(self, camera: str) -> dict[int, ShardRecord]:
-        """Every shard record of ``camera``, read from disk now."""
-        found = ((shard, self.record(camera, shard)) for shard in self.done_shards(camera, refresh=True))
-        return {shard: record for shard, record in found if record is not None}
-
-    def complete_records(self, camera: str) -> dict[int, ShardRecord]:
-        """Records of shards written whole for the current layout; a shard written before the store grew is not."""
-        return {
-            shard: record
-            for shard, record in self.records(camera).items()
-            if shard < self.layout.num_shards and (record.start, record.stop) == self.layout.shard_range(shard)
-        }
-
-    def layout_complete(self) -> bool:
-        return all(len(self.complete_records(c)) == self.layout.num_shards for c in self.cameras)
+        """Shards of ``camera`` with a completion record (``book.done_shards``)."""
+        return self.book.done_shards(camera, refresh)
 
     def completeness(self, camera: str | None = None) -> Completeness:
         """Shards and frames written, for one camera or summed over all."""
-        cameras = [camera] if camera else list(self.cameras)
-        shards_done = frames_done = 0
-        for name in cameras:
-            done = self.complete_records(name)
-            shards_done += len(done)
-            frames_done += sum(record.stop - record.start for record in done.values())
-        return Completeness(
-            shards_done=shards_done,
-            shards_total=self.layout.num_shards * len(cameras),
-            frames_done=int(frames_done),
-            frames_total=self.layout.num_frames * len(cameras),
-        )
+        return self.book.completeness(camera)
 
     @property
     def is_complete(self) -> bool:
@@ -277,8 +216,8 @@ class FeatureStore:
             raise StoreError(f"{where} is recorded but its file is gone") from None
         try:
             found = self._checksum(camera, shard, shard_file) if verify else None
-            pending = self.pending_record(camera, shard)
-            record = self.record(camera, shard)
+            pending = self.book.pending_record(camera, shard)
+            record = self.book.record(camera, shard)
             if record is None:
                 raise MissingRowsError(f"{where} has no completion record")
             if record.store_id != self.provenance.store_id:
@@ -307,9 +246,9 @@ class FeatureStore:
             if not episodes <= {int(q["episode"]) for q in record.quarantined}:
                 raise StoreError(f"{where} names no {encoding.state_name} but holds rows of episodes it does not "
                                  "quarantine")  # fmt: skip
-        elif record.quantiser != self.encoding_state(camera).digest:
+        elif record.quantiser != self.book.encoding_state(camera).digest:
             raise StoreError(f"{where} was encoded with {encoding.state_name} {record.quantiser}, not the camera's "
-                             f"({self.encoding_state(camera).digest}): its rows cannot be decoded")  # fmt: skip
+                             f"({self.book.encoding_state(camera).digest}): its rows cannot be decoded")  # fmt: skip
 
     def _checksum(self, camera: str, shard: int, shard_file: ShardFile) -> tuple[str, int]:
         """(sha256, size) of an open shard file, hashed once per process for each version of the file."""
@@ -341,23 +280,6 @@ class FeatureStore:
         except Exception as err:  # bytes no checksum vouched for (--no-verify-checksums): the codecs fail many ways
             raise StoreError(f"{self._where(camera, shard)} cannot be decoded ({type(err).__name__}: "
                              f"{' '.join(str(err).split())}); check it with featcache verify") from None  # fmt: skip
-
-    def encoding_state(self, camera: str) -> EncodingState | None:
-        """The state the camera's rows are encoded with (int8: its quantiser), for ``layout.encoding``'s ``decode``
-        (``targets``) or ``decode_torch`` (a trainer's); None for an encoding without one."""
-        encoding = self.layout.encoding
-        if encoding.state_file is None:
-            return None
-        if camera not in self._states:
-            path = self._file(self.layout.state_path(camera))
-            try:
-                self._states[camera] = encoding.read_state(json.loads(path.read_text()), str(path))
-            except FileNotFoundError:
-                raise StoreError(f"store {self.path}: camera {camera} has no {encoding.state_name} ({path} is "
-                                 "missing)") from None  # fmt: skip
-            except (OSError, ValueError) as err:
-                raise StoreError(f"store {self.path}: cannot read {path}: {err}") from None
-        return self._states[camera]
 
     def codec(self, camera: str) -> ShardCodec:
         if camera not in self._codecs:
@@ -407,7 +329,7 @@ class FeatureStore:
 
         Served rows are those of the published state, in shards recorded complete, outside quarantined episodes.
         Rows of an encoding (``layout.encoding``: int8) are served decoded, as the kind's dtype; with ``encoded``, as
-        stored (int8: ``[k, Np, D + 2]``, for the encoding's ``decode_torch`` with ``encoding_state(camera)``).
+        stored (int8: ``[k, Np, D + 2]``, for the encoding's ``decode_torch`` with ``book.encoding_state(camera)``).
         ``out``: a C-contiguous array of the returned shape and dtype to fill (a reused or pinned buffer).
         """
         self._camera(camera)
@@ -450,7 +372,7 @@ class FeatureStore:
                 stored[k] = self._decoded_rows(camera, shard)[within]
         if as_stored:
             return stored
-        decoded = encoding.decode(stored, self.encoding_state(camera))
+        decoded = encoding.decode(stored, self.book.encoding_state(camera))
         if out is None:
             return decoded
         out[...] = decoded
@@ -472,7 +394,7 @@ class FeatureStore:
         cameras = {}
         for camera in self.cameras:
             done = self.completeness(camera)
-            records = self.complete_records(camera).values()
+            records = self.book.complete_records(camera).values()
             cameras[camera] = {
                 "frames_done": done.frames_done,
                 "frames_total": done.frames_total,
@@ -507,7 +429,8 @@ class FeatureStore:
 
 
 def open_store(path: str | Path, verify_checksums: bool = True, array: str = FEATURES) -> FeatureStore:
-    """Open one array of a store for reading (``features``, or ``latent_actions``). Each shard file is checked
+    """Open one array of a store for reading (``features`` where not told which: the public face keeps the default
+    its callers outside featcache rely on; inside, every caller names the array). Each shard file is checked
     against its record's sha256 once per process, when first read, and again only if the file changed
     (``verify_checksums=False`` skips that, for trusted storage; docs/store-format.md gives its cost)."""
     return FeatureStore(path, verify_checksums=verify_checksums, array=array)

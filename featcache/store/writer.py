@@ -17,7 +17,6 @@ import numpy as np
 import zarr
 import zarr.codecs
 
-from featcache.arrays import FEATURES
 from featcache.errors import NonFiniteTargetsError, StoreError
 from featcache.fsutil import checksum_file, fsync_path, now, write_json_atomic
 from featcache.encodings import EncodingState
@@ -42,7 +41,8 @@ from featcache.store.provenance import (
     merge_quarantine,
     store_attribute,
 )
-from featcache.store.reader import FeatureStore, metadata_checks, read_provenance
+from featcache.store.book import ShardBook
+from featcache.store.reader import FeatureStore, read_provenance
 from featcache.store.records import ShardRecord, VerifiedRecord, still_holds
 
 __all__ = ["StoreWriter", "add_array", "build_store", "write_store_attribute"]
@@ -133,33 +133,36 @@ class StoreWriter:
 
     Workers write their own shards with it; everything else (growth, quarantine, publication) runs in the process
     holding the store's lock (``featcache.store.lifecycle``).
+
+    Owns: its array's ``book`` (the records it writes) and a reader of the rows it carries over, verified.
     """
 
-    def __init__(self, path: str | Path, array: str = FEATURES) -> None:
+    def __init__(self, path: str | Path, array: str) -> None:
         self.path = Path(path)
         self.array = array
-        self.store = self._view()
+        self._open()
         # Version 2 differs from 3 only in its root attribute, which the first change rewrites; version 1 kept
         # its records elsewhere.
-        if self.store.provenance.format_version < 2:
+        if self.provenance.format_version < 2:
             raise StoreError(
-                f"store {self.path} has format version {self.store.provenance.format_version}: readable, but this "
+                f"store {self.path} has format version {self.provenance.format_version}: readable, but this "
                 "featcache writes only the current version; rebuild it (--overwrite, or featcache run --rebuild)"
             )
         self._probe_writable()
 
-    def _view(self) -> FeatureStore:
+    def _open(self) -> None:
         # The lock holder opened the store and checked its metadata and indices (``prepare_store``); a writer, one
         # per shard task, does not read them all again: it reads the rows it needs.
-        return FeatureStore(self.path, verify_checksums=True, array=self.array, check_metadata=False)
+        self._reader = FeatureStore(self.path, verify_checksums=True, array=self.array, check_metadata=False)
+        self.book = ShardBook(self.path, self.layout, self.provenance.format_version)
 
     @property
     def layout(self) -> StoreLayout:
-        return self.store.layout
+        return self._reader.layout
 
     @property
     def provenance(self) -> Provenance:
-        return self.store.provenance
+        return self._reader.provenance
 
     def _probe_writable(self) -> None:
         # os.access says yes to root on a read-only filesystem; only a write tells.
@@ -177,12 +180,12 @@ class StoreWriter:
             write_store_attribute(self.path, arrays | {self.array: provenance})
         except OSError as err:
             raise storage_error("update the provenance of", self.path, err) from err
-        self.store = self._view()
+        self._open()
 
     def recorded_rows(self, camera: str, shard: int, stop: int) -> np.ndarray:
         """Rows of a recorded shard up to global frame ``stop``, from its file checked against its record: what a
         grown shard carries over is never bytes that nobody verified."""
-        record, rows = self.store.recorded_rows(camera, shard)
+        record, rows = self._reader.recorded_rows(camera, shard)
         if record.stop < stop:
             raise StoreError(f"store {self.path}: shard {shard} of {camera} has no record covering rows up to {stop}")
         return rows[: stop - record.start]
@@ -197,13 +200,12 @@ class StoreWriter:
             if fitted is None:  # no valid row yet: every row is the fill value
                 return encoding.encode(rows, None)
             self._fix_state(camera, fitted)
-        return encoding.encode(rows, self.store.encoding_state(camera))
+        return encoding.encode(rows, self.book.encoding_state(camera))
 
     def awaits_first_shard(self, camera: str) -> bool:
         """Whether the camera's encoding state is still to be fixed by the first valid rows written: until it is,
         the camera's shards are written one at a time (``RowEncoding.needs_first_shard``)."""
-        encoding = self.layout.encoding
-        return encoding.needs_first_shard and not (self.path / self.layout.state_path(camera)).exists()
+        return self.layout.encoding.needs_first_shard and not self.book.state_fixed(camera)
 
     def _fix_state(self, camera: str, fitted: EncodingState) -> None:
         path = self.path / self.layout.state_path(camera)
@@ -231,7 +233,7 @@ class StoreWriter:
         if encoding.state_file is None:
             return None
         if not self.awaits_first_shard(camera):
-            return self.store.encoding_state(camera).digest
+            return self.book.encoding_state(camera).digest
         if not encoding.invalid_rows(rows).all():
             raise StoreError(f"store {self.path}: camera {camera}: rows encoded without the camera's "
                              f"{encoding.state_name}")  # fmt: skip
@@ -258,8 +260,8 @@ class StoreWriter:
         self._refuse_invalid_rows(camera, start, features, quarantined)
         shard_file = self.path / self.layout.shard_key(camera, shard)
         temp = shard_file.with_name(private_name(shard_file.name, PARTIAL_SUFFIX))
-        data = self.store.codec(camera).encode(shard, features)
-        previous = self.store.record(camera, shard)
+        data = self._reader.codec(camera).encode(shard, features)
+        previous = self.book.record(camera, shard)
         try:
             shard_file.parent.mkdir(parents=True, exist_ok=True)
             with open(temp, "wb") as f:
@@ -289,7 +291,7 @@ class StoreWriter:
         invalid = encoding.invalid_rows(rows)
         if not invalid.any():
             return
-        episodes = self.store.episode_index(camera, start, start + len(rows))
+        episodes = self._reader.episode_index(camera, start, start + len(rows))
         invalid &= ~np.isin(episodes, [int(q["episode"]) for q in quarantined])
         if invalid.any():
             frames = (start + np.flatnonzero(invalid)).tolist()
@@ -305,7 +307,7 @@ class StoreWriter:
             folder = self.path / self.layout.records_dir(camera)
             for pending_path in folder.glob(f"*{PENDING_SUFFIX}") if folder.is_dir() else ():
                 shard = int(pending_path.name.split(".")[0])
-                pending = self.store.pending_record(camera, shard)
+                pending = self.book.pending_record(camera, shard)
                 shard_file = self.path / self.layout.shard_key(camera, shard)
                 if pending is not None and shard_file.exists() and checksum_file(shard_file) == (
                     pending.checksum, pending.nbytes
@@ -320,7 +322,7 @@ class StoreWriter:
         its record is written, and never written in place)."""
         damaged: dict[str, list[int]] = {}
         for camera in self.layout.cameras:
-            for shard, record in sorted(self.store.records(camera).items()):
+            for shard, record in sorted(self.book.records(camera).items()):
                 shard_file = self.path / self.layout.shard_key(camera, shard)
                 if not still_holds(shard_file, record.versions, self.path / self.layout.record_path(camera, shard)):
                     damaged.setdefault(camera, []).append(shard)
@@ -380,10 +382,10 @@ class StoreWriter:
 
     def publish(self) -> Published:
         """Let readers see the store as it is now. Callers publish only a complete, verified store."""
-        if not self.store.layout_complete():
+        if not self.book.layout_complete():
             raise StoreError(f"store {self.path} is not complete; it cannot be published")
         dataset = self.provenance.dataset
-        checks = {camera: metadata_checks(self.store, camera, self.layout.num_frames) for camera in self.layout.cameras}
+        checks = {camera: self._reader.index_digests(camera, self.layout.num_frames) for camera in self.layout.cameras}
         published = Published(self.layout.num_frames, dataset.num_episodes, dataset.fingerprint, now(), checks)
         self._set_provenance(replace(self.provenance, published=published))
         return published

@@ -14,18 +14,17 @@ import torch
 
 import numpy as np
 
-from featcache.arrays import FEATURES
 from featcache.store import FeatureStore, open_store
 
 __all__ = ["TargetReader"]
 
 
 class TargetReader:
-    def __init__(self, cache: str, camera: str, verify_checksums: bool = True, pin_memory: bool = False,
-                 array: str = FEATURES) -> None:  # fmt: skip
+    def __init__(self, cache: str, camera: str, verify_checksums: bool = True, pin_memory: bool = False, *,
+                 array: str) -> None:  # fmt: skip
         self.camera, self.pin_memory = camera, pin_memory
         self.store: FeatureStore = open_store(cache, verify_checksums=verify_checksums, array=array)
-        self.encoding, self.state = self.store.layout.encoding, self.store.encoding_state(camera)
+        self.encoding, self.state = self.store.layout.encoding, self.store.book.encoding_state(camera)
 
     def __call__(self, batch: dict[str, Any]) -> dict[str, Any]:
         """``batch`` with ``targets``: the store's rows of ``batch["index"]`` as stored (``[B, Np, D]`` float16, or of

@@ -98,7 +98,7 @@ class PretrainRecipe(Trainer):
         extras = self.item_extras()
         self.train_data = GladDataset(spec, train_frames, self.tokenizer, self.actions, with_targets=False,
                                       augment=augment, **extras)
-        self.read_targets = TargetReader(paired.cache, paired.camera, cfg.verify_checksums, pin, cfg.target_array)
+        self.read_targets = TargetReader(paired.cache, paired.camera, cfg.verify_checksums, pin, array=cfg.target_array)
         self.loader = make_loader(self.train_data, self.sampler, collate, cfg.num_workers, pin)
         self.val_loader = None
         if len(val_frames):

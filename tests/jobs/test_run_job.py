@@ -19,7 +19,7 @@ from featcache.jobs import load_job_spec, run_job
 from featcache.runner import ExtractOptions, extract
 from featcache.sample import append_sample_episodes, write_sample_dataset
 from featcache.sources import SourceSpec, open_source
-from featcache.store import StoreLock, lock_path, open_store, rebuild_path, unverified_shards
+from featcache.store import StoreLock, lock_path, open_store, rebuild_path
 from featcache.teachers.registry import resolve_teacher
 from tests.helpers import lock_held_elsewhere, rename_task, tiny_lam_config
 
@@ -196,7 +196,7 @@ def test_shards_written_by_a_killed_run_are_verified_before_publishing(sample_di
     spec = load_job_spec(spec_file(sample_dir))
     extract(spec.source.resolve(), resolve_teacher(spec.teacher), replace(spec.extract, publish=False))  # then killed
     store = open_store(spec.store)
-    assert store.published is None and store.layout_complete()
+    assert store.published is None and store.book.layout_complete()
     shard_file = Path(spec.store) / store.layout.shard_key("observation.images.wrist", 1)
     data = bytearray(shard_file.read_bytes())
     data[100] ^= 0x01
@@ -205,7 +205,7 @@ def test_shards_written_by_a_killed_run_are_verified_before_publishing(sample_di
     assert result.status == "updated" and result.recomputed_damaged == {"observation.images.wrist": [1]}
     assert result.extract["shards_done"] == 1 and result.published["num_frames"] == 14
     published = open_store(spec.store)
-    assert unverified_shards(published, "recompute") == {c: [] for c in CAMERAS}
+    assert published.book.unverified("recompute") == {c: [] for c in CAMERAS}
     assert published.targets("observation.images.wrist", range(14)).shape == (14, 16, 128)
     assert run_job(spec).status == "up-to-date"
 
@@ -311,5 +311,5 @@ def test_a_rebuild_recomputes_verifies_and_publishes_every_array_of_a_changed_da
     fingerprint = open_source(SourceSpec(root=str(sample_dir / "dataset"))).info.fingerprint
     for array in ("features", "latent_actions"):
         store = open_store(store_path, array=array)
-        assert store.published.fingerprint == fingerprint and not any(unverified_shards(store, "checksums").values())
+        assert store.published.fingerprint == fingerprint and not any(store.book.unverified("checksums").values())
     assert json.loads(invoke("run", str(path)).stdout)["status"] == "up-to-date"

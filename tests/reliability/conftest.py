@@ -43,7 +43,7 @@ def written_state(store_path: Path) -> dict[str, bytes]:
     store = open_store(store_path)
     state = {}
     for camera in store.cameras:
-        for shard in store.records(camera):
+        for shard in store.book.records(camera):
             state[f"{camera}/{shard}"] = (store_path / store.layout.shard_key(camera, shard)).read_bytes()
             state[f"{camera}/{shard}.json"] = (store_path / store.layout.record_path(camera, shard)).read_bytes()
     return state
@@ -53,7 +53,7 @@ def assert_records_match_bytes(store_path: Path) -> None:
     """No shard is recorded complete unless its bytes are the ones recorded."""
     store = open_store(store_path)
     for camera in store.cameras:
-        for shard in store.records(camera):
+        for shard in store.book.records(camera):
             store.verify_shard(camera, shard)
 
 

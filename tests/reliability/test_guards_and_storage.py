@@ -39,7 +39,7 @@ def test_non_finite_teacher_output_is_never_stored(monkeypatch, dataset, tiny_te
     with pytest.raises(ExtractFailed, match=r"not finite \(NaN/Inf, or beyond float16's range\) at frames \[3\]"):
         run_extract(dataset, tiny_teacher, tmp_path / "s.zarr")
     store = open_store(tmp_path / "s.zarr")
-    assert store.records("observation.images.top") == {} and store.published is None
+    assert store.book.records("observation.images.top") == {} and store.published is None
 
 
 def test_injected_enospc_is_a_clear_error_and_records_nothing(monkeypatch, dataset, tiny_teacher, tmp_path):
@@ -112,7 +112,7 @@ def test_injected_read_only(monkeypatch, dataset, tiny_teacher, tmp_path):
 
     monkeypatch.setattr(Path, "write_bytes", read_only)
     with pytest.raises(StoreError, match="is not writable: Read-only file system"):
-        StoreWriter(out)
+        StoreWriter(out, "features")
 
 
 def test_one_store_one_lock_whatever_path_names_it(dataset, tmp_path):

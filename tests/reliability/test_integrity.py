@@ -38,7 +38,7 @@ def test_a_quarantined_episode_stays_quarantined_when_the_store_grows(short_last
     assert grown.exit_code == 0, grown.output
     store = open_store(out)
     assert store.num_frames == 17 and store.quarantine == (QuarantineEntry(WRIST, 3, store.quarantine[0].error),)
-    assert [q["episode"] for q in store.record(WRIST, 3).quarantined] == [3]  # the grown shard's record says so too
+    assert [q["episode"] for q in store.book.record(WRIST, 3).quarantined] == [3]  # the grown shard's record says so too
     with pytest.raises(MissingRowsError, match="episode 3 is quarantined"):
         store.targets(WRIST, [12])
     assert np.isfinite(store.targets(WRIST, [11, 14, 16]).astype(np.float32)).all()

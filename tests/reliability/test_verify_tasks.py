@@ -31,11 +31,11 @@ def test_verification_runs_as_tasks_of_the_executor_given(dataset, tiny_teacher,
     out = tmp_path / "s.zarr"
     run_extract(dataset, tiny_teacher, out)
     executor = Backwards(failing=(WRIST, 0))
-    report = verify_store(out, executor=executor)
+    report = verify_store(out, array="features", executor=executor)
     shards = open_store(out).layout.num_shards
     assert sorted(executor.seen) == sorted(("check_shard", c, s) for c in (TOP, WRIST) for s in range(shards))
     assert report.shards_checked == 2 * shards and not report.ok
     assert report.problems == [f"shard 0 of {WRIST}: not checked (ConnectionError: the worker went away)"]
     assert [(r.camera, r.shard) for r in report.passed] == [(TOP, s) for s in range(shards)] + [
         (WRIST, s) for s in range(1, shards)]  # store order
-    assert verify_store(out).ok  # in threads of this process, every shard
+    assert verify_store(out, array="features").ok  # in threads of this process, every shard

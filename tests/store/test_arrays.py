@@ -100,7 +100,7 @@ def test_a_kinds_invalid_rows_are_refused_by_the_writer_naming_the_frames(depth_
     bad[2, 1] = -5
     with pytest.raises(NonFiniteTargetsError, match=r"depth_test rows of cam.top at frames \[6\] hold negative depths"):
         writer.write_shard("cam.top", 1, bad)
-    assert writer.store.record("cam.top", 1) is None and not (tmp_path / "d.zarr/cam.top/depth_test/c/1/0").exists()
+    assert writer.book.record("cam.top", 1) is None and not (tmp_path / "d.zarr/cam.top/depth_test/c/1/0").exists()
 
 
 def test_features_with_nan_are_refused_unless_their_episode_is_quarantined(writer):
@@ -131,7 +131,7 @@ def test_an_unknown_array_is_kept_opaque_and_read_only(writer):
     assert store.opaque_arrays == ("future",) and store.targets("cam.top", [3])[0, 0, 0] == 3
     with pytest.raises(StoreError, match="its future array is of a kind this featcache does not know"):
         open_store(writer.path, array="future")
-    StoreWriter(writer.path).publish()  # rewrites the root attribute
+    StoreWriter(writer.path, "features").publish()  # rewrites the root attribute
     assert zarr.open_group(writer.path, mode="r").attrs[PROVENANCE_ATTR]["arrays"]["future"] == future
 
 

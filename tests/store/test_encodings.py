@@ -68,21 +68,21 @@ def test_a_new_encoding_round_trips_through_extract_read_verify_and_convert(floa
     assert wide.targets(TOP, frames, encoded=True).dtype == np.float32
     served = wide.targets(TOP, frames)
     assert served.dtype == np.float16 and np.array_equal(served, half.targets(TOP, frames))
-    assert wide.record(TOP, 0).nbytes > 1.9 * half.record(TOP, 0).nbytes
-    report = verify_store(stores[float32], recompute=3)
+    assert wide.book.record(TOP, 0).nbytes > 1.9 * half.book.record(TOP, 0).nbytes
+    report = verify_store(stores[float32], recompute=3, array=FEATURES)
     assert report.ok and report.recomputed == 3, report.problems
 
     import torch
 
     from glad_train.data.targets import TargetReader
 
-    reader = TargetReader(stores[float32], TOP)
+    reader = TargetReader(stores[float32], TOP, array=FEATURES)
     batch = reader({"index": torch.tensor([3, 0, 11])})
     assert batch["targets"].dtype == torch.float32
     assert np.array_equal(reader.decode(batch["targets"]).numpy(), half.targets(TOP, [3, 0, 11]))
 
-    converted = convert_store(stores["float16"], tmp_path / "converted.zarr", float32)
+    converted = convert_store(stores["float16"], tmp_path / "converted.zarr", float32, array=FEATURES)
     assert converted.published and converted.shards_converted == 2 * 5
     assert np.array_equal(open_store(tmp_path / "converted.zarr").targets(TOP, frames), served)
     with pytest.raises(BadInputError, match="convert re-encodes exact rows only"):
-        convert_store(stores[float32], tmp_path / "back.zarr", "int8")
+        convert_store(stores[float32], tmp_path / "back.zarr", "int8", array=FEATURES)

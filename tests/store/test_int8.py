@@ -93,11 +93,11 @@ def test_an_int8_store_serves_float16_rows_near_the_float16_stores_in_half_the_b
     assert _relative_l2(served.astype(np.float32), exact).max() < 0.02
     stored = int8.targets(TOP, frames, encoded=True)
     assert stored.dtype == np.int8 and stored.shape == (*exact.shape[:-1], exact.shape[-1] + 2)
-    codes, scales = int8.encoding_state(TOP).split(stored)
+    codes, scales = int8.book.encoding_state(TOP).split(stored)
     assert codes.shape == exact.shape and scales.dtype == np.float16
-    record = int8.record(TOP, 0)
-    assert record.quantiser == int8.encoding_state(TOP).digest
-    assert record.nbytes < 0.55 * half.record(TOP, 0).nbytes
+    record = int8.book.record(TOP, 0)
+    assert record.quantiser == int8.book.encoding_state(TOP).digest
+    assert record.nbytes < 0.55 * half.book.record(TOP, 0).nbytes
     result = CliRunner().invoke(main, ["verify", str(stores["int8"]), "--recompute", "3"])
     assert result.exit_code == 0 and json.loads(result.stdout)["arrays"]["features"]["recompute_max_error"] == 0.0
 
@@ -106,7 +106,7 @@ def test_the_rotation_signs_are_stored_and_the_same_on_every_machine(stores):
     from featcache.quantise import rotation_signs
 
     data = json.loads((stores["int8"] / TOP / "features" / "_quantiser.json").read_text())
-    quantiser = open_store(stores["int8"]).encoding_state(TOP)
+    quantiser = open_store(stores["int8"]).book.encoding_state(TOP)
     assert data["format"] == "featcache-int8-hadamard-1" and data["digest"] == quantiser.digest
     assert np.array_equal(quantiser.signs, rotation_signs(ROTATION_SEED, 128))
     # SHA-256 in counter mode, not a library's random stream: these are the signs on any machine, forever.
@@ -131,7 +131,8 @@ def test_a_first_shard_of_quarantined_episodes_only_leaves_the_quantiser_to_the_
     summary = extract(SourceSpec(root=str(sample_dataset)), tiny_teacher, options)
     assert summary.published and {q["episode"] for q in summary.quarantined} == {0}
     store = open_store(summary.store)
-    assert store.record(TOP, 0).quantiser is None and store.record(TOP, 2).quantiser == store.encoding_state(TOP).digest
+    book = store.book
+    assert book.record(TOP, 0).quantiser is None and book.record(TOP, 2).quantiser == book.encoding_state(TOP).digest
     assert store.targets(TOP, range(5, 19)).dtype == np.float16
     with pytest.raises(StoreError, match="episode 0 is quarantined"):
         store.targets(TOP, [0])
@@ -175,7 +176,7 @@ def test_conversion_equals_extraction_and_is_resumable_byte_stable_and_locked(st
     from featcache.store import StoreWriter
 
     converted = tmp_path / "converted.zarr"
-    summary = convert_store(stores["float16"], converted, "int8")
+    summary = convert_store(stores["float16"], converted, "int8", array="features")
     assert summary.published and summary.shards_converted == 2 * 5
     assert _shard_bytes(converted) == _shard_bytes(stores["int8"])  # the same bytes as an int8 extraction
     # Cut short after three shards: nothing published; the rerun converts only the rest, to the same bytes.
@@ -191,20 +192,20 @@ def test_conversion_equals_extraction_and_is_resumable_byte_stable_and_locked(st
     monkeypatch.setattr(StoreWriter, "write_shard", fail_after_three)
     cut = tmp_path / "cut.zarr"
     with pytest.raises(KeyboardInterrupt):
-        convert_store(stores["float16"], cut, "int8")
+        convert_store(stores["float16"], cut, "int8", array="features")
     assert open_store(cut).published is None
     monkeypatch.setattr(StoreWriter, "write_shard", original)
-    resumed = convert_store(stores["float16"], cut, "int8")
+    resumed = convert_store(stores["float16"], cut, "int8", array="features")
     assert (resumed.shards_skipped, resumed.shards_converted) == (3, 7)
     assert _shard_bytes(cut) == _shard_bytes(converted)
     assert np.array_equal(open_store(cut).targets(TOP, range(19)), open_store(converted).targets(TOP, range(19)))
     with lock_held_elsewhere(tmp_path / "locked.zarr"), pytest.raises(LockHeldError):
-        convert_store(stores["float16"], tmp_path / "locked.zarr", "int8")
+        convert_store(stores["float16"], tmp_path / "locked.zarr", "int8", array="features")
     with pytest.raises(BadInputError, match="its features array is int8 already"):
-        convert_store(stores["int8"], tmp_path / "again.zarr", "int8")
+        convert_store(stores["int8"], tmp_path / "again.zarr", "int8", array="features")
     # Never back to float16: the rows would carry the quantisation error under an extraction's name.
     with pytest.raises(BadInputError, match="convert re-encodes exact rows only"):
-        convert_store(converted, tmp_path / "back.zarr", "float16")
+        convert_store(converted, tmp_path / "back.zarr", "float16", array="features")
 
 
 def test_convert_carries_the_other_arrays_and_refuses_what_is_not_finished(stores, lam_config_file, sample_dataset,
@@ -222,7 +223,8 @@ def test_convert_carries_the_other_arrays_and_refuses_what_is_not_finished(store
     codes = open_store(tmp_path / "n.zarr", array="latent_actions")
     assert np.array_equal(codes.targets(TOP, range(19)), open_store(store, array="latent_actions").targets(TOP, range(19)))
     with pytest.raises(BadInputError, match="holds a store that is not a conversion of .* cut short"):
-        convert_store(store, stores["int8"], "int8")  # an int8 extraction is not resumed as a conversion
+        # An int8 extraction is not resumed as a conversion.
+        convert_store(store, stores["int8"], "int8", array="features")
     unfinished = tmp_path / "unfinished.zarr"
     extract(SourceSpec(root=str(sample_dataset)), lam, ExtractOptions(out=str(unfinished), frames_per_shard=4,
                                                                       progress=False, publish=False))  # fmt: skip

@@ -13,6 +13,7 @@ import pytest
 import zarr
 
 import featcache.store.writer as writer_module
+from featcache.arrays import FEATURES
 from featcache.errors import MissingRowsError, StoreError, StoreMismatchError
 from featcache.store import (
     DatasetState,
@@ -28,7 +29,8 @@ from featcache.store import (
 )
 from featcache.store.layout import PROVENANCE_ATTR, rebuild_path
 
-LAYOUT = StoreLayout(cameras=("cam.top", "cam.wrist"), num_frames=10, row_shape=(4, 6), frames_per_shard=4)
+LAYOUT = StoreLayout(cameras=("cam.top", "cam.wrist"), num_frames=10, row_shape=(4, 6), frames_per_shard=4,
+                     array=FEATURES)  # fmt: skip
 
 
 def provenance(layout: StoreLayout = LAYOUT, episodes: int = 1, **teacher) -> Provenance:
@@ -183,7 +185,7 @@ def test_growing_keeps_rows_quarantine_and_published_state(writer):
     store = open_store(writer.path, verify_checksums=False)
     assert store.num_frames == 10 and store.layout.num_frames == 13  # readers still see the published 10
     assert store.frame_index().tolist()[10:] == [10, 11, 12]
-    assert sorted(store.complete_records("cam.top")) == [0, 1]  # shard 2 now spans [8, 12)
+    assert sorted(store.book.complete_records("cam.top")) == [0, 1]  # shard 2 now spans [8, 12)
     assert store.quarantine == (QuarantineEntry("cam.top", 0, "bad video"),)
     assert [h.num_episodes for h in store.provenance.dataset.history] == [1]
     assert store.targets("cam.wrist", [9])[0, 0, 0] == 9
@@ -246,7 +248,7 @@ def test_format_version_2_stores_are_read_and_become_version_3_when_written(writ
     root.attrs[PROVENANCE_ATTR] = _single_array_attribute(root, 2)
     store = open_store(writer.path)
     assert store.provenance.format_version == 2 and store.targets("cam.wrist", [7])[0, 0, 0] == 7
-    writer_module.StoreWriter(writer.path).publish()
+    writer_module.StoreWriter(writer.path, "features").publish()
     attribute = zarr.open_group(writer.path, mode="r").attrs[PROVENANCE_ATTR]
     assert attribute["format_version"] == 3 and list(attribute["arrays"]) == ["features"]
     assert open_store(writer.path).targets("cam.wrist", [7])[0, 0, 0] == 7
@@ -269,19 +271,19 @@ def test_format_version_1_stores_are_read_but_not_written(writer):
     store = open_store(writer.path)
     assert store.provenance.format_version == 1 and store.targets("cam.wrist", [7])[0, 0, 0] == 7
     with pytest.raises(StoreError, match="format version 1: readable, but this featcache writes only"):
-        writer_module.StoreWriter(writer.path)
+        writer_module.StoreWriter(writer.path, "features")
 
 
 def test_open_store_refuses_other_folders(tmp_path):
     with pytest.raises(StoreError, match="not a Zarr v3 store"):
         open_store(tmp_path)
-    assert open_existing_store(tmp_path / "nothing") is None
+    assert open_existing_store(tmp_path / "nothing", array="features") is None
 
 
 @pytest.mark.parametrize("compressor", ["none", "zstd", "blosc"])
 def test_direct_and_zarr_reads_agree_for_every_codec(tmp_path, compressor):
     layout = StoreLayout(cameras=("cam.top",), num_frames=10, row_shape=(4, 6), frames_per_shard=4,
-                         compressor=compressor)  # fmt: skip
+                         compressor=compressor, array=FEATURES)  # fmt: skip
     writer = create_store(tmp_path / "s.zarr", provenance(layout), np.zeros(10, np.int64), np.arange(10))
     values = np.random.default_rng(0).standard_normal((10, 4, 6)).astype(np.float16)
     for shard in range(layout.num_shards):
@@ -332,7 +334,7 @@ def _replacement(writer):
 
 def _crash_at_rename(monkeypatch, number: int) -> None:
     """The ``number``-th ``os.rename`` of the swap dies (a kill), the ones before it done."""
-    import featcache.store.lifecycle as lifecycle
+    import featcache.store.swap as swap
 
     real, calls = os.rename, []
 
@@ -342,17 +344,17 @@ def _crash_at_rename(monkeypatch, number: int) -> None:
             raise KeyboardInterrupt
         return real(source, destination)
 
-    monkeypatch.setattr(lifecycle.os, "rename", rename)
+    monkeypatch.setattr(swap.os, "rename", rename)
 
 
 @pytest.mark.parametrize("exchange", [True, False], ids=["exchange", "two renames"])
 def test_a_swap_cut_short_is_finished_by_the_next_writer(writer, monkeypatch, exchange):
-    import featcache.store.lifecycle as lifecycle
+    import featcache.store.swap as swap
 
     published(writer)
     new_id = _replacement(writer)
     if not exchange:
-        monkeypatch.setattr(lifecycle, "_exchange", lambda a, b: False)
+        monkeypatch.setattr(swap, "_exchange", lambda a, b: False)
     # exchange: killed before the old store leaves the rebuild's name; two renames: between them, no store at all
     _crash_at_rename(monkeypatch, 1 if exchange else 2)
     with StoreLock(writer.path), pytest.raises(KeyboardInterrupt):
@@ -360,25 +362,25 @@ def test_a_swap_cut_short_is_finished_by_the_next_writer(writer, monkeypatch, ex
     monkeypatch.undo()
     assert writer.path.exists() == exchange
     with StoreLock(writer.path):
-        lifecycle.recover_swap(writer.path)
+        swap.recover_swap(writer.path)
     assert open_store(writer.path).provenance.store_id == new_id and open_store(writer.path).is_complete
     assert sorted(p.name for p in writer.path.parent.iterdir()) == ["s.zarr", "s.zarr.lock"]  # no old copy, no marker
 
 
 def test_a_swap_cut_short_with_no_whole_replacement_gives_the_old_store_back(writer, monkeypatch):
-    import featcache.store.lifecycle as lifecycle
+    import featcache.store.swap as swap
 
     published(writer)
     old_id = writer.provenance.store_id
     _replacement(writer)
-    monkeypatch.setattr(lifecycle, "_exchange", lambda a, b: False)
+    monkeypatch.setattr(swap, "_exchange", lambda a, b: False)
     _crash_at_rename(monkeypatch, 2)
     with StoreLock(writer.path), pytest.raises(KeyboardInterrupt):
         swap_in(rebuild_path(writer.path), writer.path)
     monkeypatch.undo()
     (rebuild_path(writer.path) / LAYOUT.record_path("cam.top", 0)).unlink()  # the replacement is not whole
     with StoreLock(writer.path):
-        lifecycle.recover_swap(writer.path)
+        swap.recover_swap(writer.path)
     back = open_store(writer.path)
     assert back.provenance.store_id == old_id and back.targets("cam.top", [3])[0, 0, 0] == 3
 
@@ -459,7 +461,7 @@ def test_a_published_frame_count_beyond_the_array_is_refused(writer):
 
 def test_a_damaged_compressed_shard_read_without_checksums_is_one_line(tmp_path):
     layout = StoreLayout(cameras=("cam.top", "cam.wrist"), num_frames=10, row_shape=(4, 6), frames_per_shard=4,
-                         compressor="zstd")  # fmt: skip
+                         compressor="zstd", array=FEATURES)  # fmt: skip
     writer = published(create_store(tmp_path / "z.zarr", provenance(layout), np.zeros(10, np.int64), np.arange(10)))
     shard = writer.path / layout.shard_key("cam.top", 1)
     data = bytearray(shard.read_bytes())

@@ -101,7 +101,7 @@ def write_index_store(path: Path, dataset: Path, teacher, publish: bool = True, 
 
     info = open_source(SourceSpec(root=str(dataset))).info
     layout = StoreLayout(cameras=(TOP, WRIST), num_frames=info.num_frames, row_shape=(teacher.num_patches, feature_dim),
-                         frames_per_shard=4)  # fmt: skip
+                         frames_per_shard=4, array=teacher.array)  # fmt: skip
     provenance = wanted_provenance(info, teacher, layout)
     episode_index, frame_index = info.frame_indices()
     writer = create_store(path, provenance, episode_index, frame_index)

@@ -54,7 +54,7 @@ def test_batches_read_in_the_training_process_pair_targets_by_index(index_store,
     data, paired = _dataset(index_store, camera)
     data.with_targets = False
     loader = make_loader(data, EpochBatchSampler(len(data), 4, seed=3), Collate(TOKENIZER.pad_id))
-    reader = TargetReader(paired.cache, camera)
+    reader = TargetReader(paired.cache, camera, array="features")
     seen = []
     for batch in loader:
         assert "targets" not in batch

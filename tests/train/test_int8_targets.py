@@ -14,7 +14,7 @@ from tests.train.conftest import tiny_config
 @pytest.fixture(scope="module")
 def int8_store(train_store, tmp_path_factory):
     out = tmp_path_factory.mktemp("int8") / "train-int8.zarr"
-    convert_store(train_store, out, "int8")
+    convert_store(train_store, out, "int8", array="features")
     return out
 
 
@@ -45,7 +45,7 @@ def test_the_trainer_reads_half_the_bytes_and_decodes_them_as_the_store_does(int
     from glad_train.data import TargetReader
 
     camera = "observation.images.top"
-    reader = TargetReader(str(int8_store), camera)
+    reader = TargetReader(str(int8_store), camera, array="features")
     batch = reader({"index": torch.tensor([3, 0, 11])})
     assert batch["targets"].dtype == torch.int8 and batch["targets"].shape[-1] == 128 + 2
     decoded = reader.decode(batch["targets"])
