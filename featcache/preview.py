@@ -34,8 +34,10 @@ def recorded_rows_sample(store: FeatureStore, camera: str, count: int) -> dict[i
     chosen = sorted({done[i] for i in np.linspace(0, len(done) - 1, min(count, len(done))).round().astype(int)})
     rows = {}
     for shard in chosen if done else ():
-        record, values = store.recorded_rows(camera, shard)
-        finite = np.flatnonzero(~store.layout.kind.invalid_rows(values))
+        record, stored = store.recorded_rows(camera, shard)
+        encoding = store.layout.encoding
+        finite = np.flatnonzero(~encoding.invalid_rows(stored))
+        values = encoding.decode(stored, store.book.encoding_state(camera))
         for offset in finite[np.linspace(0, len(finite) - 1, min(len(finite), -(-count // len(chosen)))).astype(int)]:
             rows[record.start + int(offset)] = values[offset]
     return rows

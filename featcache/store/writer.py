@@ -9,7 +9,6 @@ replaced). A reader hashing its open file between any two steps finds it accepte
 from __future__ import annotations
 
 import os
-import threading
 import uuid
 from dataclasses import replace
 from pathlib import Path
@@ -18,11 +17,22 @@ import numpy as np
 import zarr
 import zarr.codecs
 
-from featcache.arrays import FEATURES
 from featcache.errors import NonFiniteTargetsError, StoreError
-from featcache.fsutil import TEMP_SUFFIX, checksum_file, fsync_path, now, write_json_atomic
-from featcache.quantise import ROTATION_SEED, Int8Quantiser
-from featcache.store.layout import EPISODE_INDEX, FRAME_INDEX, INDEX_CHUNK, PROVENANCE_ATTR, StoreLayout
+from featcache.fsutil import checksum_file, fsync_path, now, write_json_atomic
+from featcache.encodings import EncodingState
+from featcache.store.layout import (
+    EPISODE_INDEX,
+    FRAME_INDEX,
+    INDEX_CHUNK,
+    METADATA,
+    PARTIAL_SUFFIX,
+    PENDING_SUFFIX,
+    PROVENANCE_ATTR,
+    TEMP_SUFFIX,
+    StoreLayout,
+    private_name,
+    write_probe_name,
+)
 from featcache.store.provenance import (
     DatasetState,
     Provenance,
@@ -31,12 +41,11 @@ from featcache.store.provenance import (
     merge_quarantine,
     store_attribute,
 )
-from featcache.store.reader import FeatureStore, metadata_checks, read_provenance
+from featcache.store.book import ShardBook
+from featcache.store.reader import FeatureStore, read_provenance
 from featcache.store.records import ShardRecord, VerifiedRecord, still_holds
 
-__all__ = ["PARTIAL_SUFFIX", "StoreWriter", "add_array", "build_store", "write_store_attribute"]
-
-PARTIAL_SUFFIX = ".partial"
+__all__ = ["StoreWriter", "add_array", "build_store", "write_store_attribute"]
 
 
 def storage_error(action: str, path: Path, err: OSError) -> StoreError:
@@ -97,7 +106,7 @@ def write_store_attribute(path: Path, arrays: dict[str, Provenance]) -> None:
     """Make the root attribute of the store at ``path`` the provenance of ``arrays``, durably (zarr replaces
     ``zarr.json`` by rename; it is then flushed). Callers turn an ``OSError`` into their own ``StoreError``."""
     zarr.open_group(_local(path), mode="r+").attrs[PROVENANCE_ATTR] = store_attribute(arrays)
-    fsync_path(path / "zarr.json")
+    fsync_path(path / METADATA)
 
 
 def add_array(path: Path, provenance: Provenance, episode_index: np.ndarray, frame_index: np.ndarray) -> None:
@@ -124,37 +133,40 @@ class StoreWriter:
 
     Workers write their own shards with it; everything else (growth, quarantine, publication) runs in the process
     holding the store's lock (``featcache.store.lifecycle``).
+
+    Owns: its array's ``book`` (the records it writes) and a reader of the rows it carries over, verified.
     """
 
-    def __init__(self, path: str | Path, array: str = FEATURES) -> None:
+    def __init__(self, path: str | Path, array: str) -> None:
         self.path = Path(path)
         self.array = array
-        self.store = self._view()
+        self._open()
         # Version 2 differs from 3 only in its root attribute, which the first change rewrites; version 1 kept
         # its records elsewhere.
-        if self.store.provenance.format_version < 2:
+        if self.provenance.format_version < 2:
             raise StoreError(
-                f"store {self.path} has format version {self.store.provenance.format_version}: readable, but this "
+                f"store {self.path} has format version {self.provenance.format_version}: readable, but this "
                 "featcache writes only the current version; rebuild it (--overwrite, or featcache run --rebuild)"
             )
         self._probe_writable()
 
-    def _view(self) -> FeatureStore:
+    def _open(self) -> None:
         # The lock holder opened the store and checked its metadata and indices (``prepare_store``); a writer, one
         # per shard task, does not read them all again: it reads the rows it needs.
-        return FeatureStore(self.path, verify_checksums=True, array=self.array, check_metadata=False)
+        self._reader = FeatureStore(self.path, verify_checksums=True, array=self.array, check_metadata=False)
+        self.book = ShardBook(self.path, self.layout, self.provenance.format_version)
 
     @property
     def layout(self) -> StoreLayout:
-        return self.store.layout
+        return self._reader.layout
 
     @property
     def provenance(self) -> Provenance:
-        return self.store.provenance
+        return self._reader.provenance
 
     def _probe_writable(self) -> None:
         # os.access says yes to root on a read-only filesystem; only a write tells.
-        probe = self.path / f".write-probe.{os.getpid()}-{threading.get_ident()}{TEMP_SUFFIX}"
+        probe = self.path / write_probe_name()
         try:
             probe.write_bytes(b"")
             probe.unlink()
@@ -168,38 +180,36 @@ class StoreWriter:
             write_store_attribute(self.path, arrays | {self.array: provenance})
         except OSError as err:
             raise storage_error("update the provenance of", self.path, err) from err
-        self.store = self._view()
+        self._open()
 
     def recorded_rows(self, camera: str, shard: int, stop: int) -> np.ndarray:
         """Rows of a recorded shard up to global frame ``stop``, from its file checked against its record: what a
         grown shard carries over is never bytes that nobody verified."""
-        record, rows = self.store.recorded_rows(camera, shard)
+        record, rows = self._reader.recorded_rows(camera, shard)
         if record.stop < stop:
             raise StoreError(f"store {self.path}: shard {shard} of {camera} has no record covering rows up to {stop}")
         return rows[: stop - record.start]
 
     def encode(self, camera: str, rows: np.ndarray) -> np.ndarray:
-        """Rows ``[n, *row_shape]`` as the shard files store them: of a quantised encoding, encoded with the
-        camera's quantiser, which the first valid rows written fix where the camera has none yet. Non-finite rows
-        (quarantined episodes) become the fill value."""
-        if not self.layout.encoding.quantised:
-            return rows
-        valid = np.isfinite(rows.reshape(len(rows), -1)).all(axis=1)
-        encoded = np.full((len(rows), *self.layout.stored_row_shape), self.layout.encoding.fill_value,
-                          dtype=self.layout.stored_dtype)  # fmt: skip
-        if valid.any():
-            if not self.has_quantiser(camera):
-                self._fix_quantiser(camera, Int8Quantiser.fit(rows[valid], ROTATION_SEED))
-            encoded[valid] = self.store.quantiser(camera).encode(rows[valid])
-        return encoded
+        """Rows ``[n, *row_shape]`` as the shard files store them (``layout.encoding``), with the camera's encoding
+        state, which the first valid rows written fix where the camera has none yet. Non-finite rows (quarantined
+        episodes) become the fill value."""
+        encoding = self.layout.encoding
+        if self.awaits_first_shard(camera):
+            fitted = encoding.fit(rows)
+            if fitted is None:  # no valid row yet: every row is the fill value
+                return encoding.encode(rows, None)
+            self._fix_state(camera, fitted)
+        return encoding.encode(rows, self.book.encoding_state(camera))
 
-    def has_quantiser(self, camera: str) -> bool:
-        """Whether the camera's quantiser is fixed (a quantised encoding's)."""
-        return (self.path / self.layout.quantiser_path(camera)).exists()
+    def awaits_first_shard(self, camera: str) -> bool:
+        """Whether the camera's encoding state is still to be fixed by the first valid rows written: until it is,
+        the camera's shards are written one at a time (``RowEncoding.needs_first_shard``)."""
+        return self.layout.encoding.needs_first_shard and not self.book.state_fixed(camera)
 
-    def _fix_quantiser(self, camera: str, fitted: Int8Quantiser) -> None:
-        path = self.path / self.layout.quantiser_path(camera)
-        temp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}{TEMP_SUFFIX}")
+    def _fix_state(self, camera: str, fitted: EncodingState) -> None:
+        path = self.path / self.layout.state_path(camera)
+        temp = path.with_name(private_name(path.name, TEMP_SUFFIX))
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             with open(temp, "w") as f:
@@ -212,19 +222,21 @@ class StoreWriter:
                 pass
             fsync_path(path.parent)
         except OSError as err:
-            raise storage_error(f"write the quantiser of {camera} in", self.path, err) from err
+            raise storage_error(f"write the {self.layout.encoding.state_name} of {camera} in", self.path, err) from err
         finally:
             temp.unlink(missing_ok=True)
 
-    def _quantiser_digest(self, camera: str, rows: np.ndarray) -> str | None:
-        """What a quantised shard's record names: the camera's quantiser; none only for a shard of fill rows alone
-        (every episode in it quarantined) written before any valid row fixed one."""
-        if not self.layout.encoding.quantised:
+    def _state_digest(self, camera: str, rows: np.ndarray) -> str | None:
+        """What a shard's record names: the camera's encoding state; none for an encoding without one, or for a
+        shard of fill rows alone (every episode in it quarantined) written before any valid row fixed it."""
+        encoding = self.layout.encoding
+        if encoding.state_file is None:
             return None
-        if self.has_quantiser(camera):
-            return self.store.quantiser(camera).digest
-        if not self.layout.encoding.invalid_rows(rows).all():
-            raise StoreError(f"store {self.path}: camera {camera}: rows encoded without the camera's quantiser")
+        if not self.awaits_first_shard(camera):
+            return self.book.encoding_state(camera).digest
+        if not encoding.invalid_rows(rows).all():
+            raise StoreError(f"store {self.path}: camera {camera}: rows encoded without the camera's "
+                             f"{encoding.state_name}")  # fmt: skip
         return None
 
     def write_shard(
@@ -247,9 +259,9 @@ class StoreWriter:
             raise StoreError(f"shard {shard} of {camera}: {self.array} shape {features.shape}, expected {expected}")
         self._refuse_invalid_rows(camera, start, features, quarantined)
         shard_file = self.path / self.layout.shard_key(camera, shard)
-        temp = shard_file.with_name(f"{shard_file.name}.{os.getpid()}-{threading.get_ident()}{PARTIAL_SUFFIX}")
-        data = self.store.codec(camera).encode(shard, features)
-        previous = self.store.record(camera, shard)
+        temp = shard_file.with_name(private_name(shard_file.name, PARTIAL_SUFFIX))
+        data = self._reader.codec(camera).encode(shard, features)
+        previous = self.book.record(camera, shard)
         try:
             shard_file.parent.mkdir(parents=True, exist_ok=True)
             with open(temp, "wb") as f:
@@ -261,7 +273,7 @@ class StoreWriter:
                 camera, shard, start, stop, nbytes, checksum, now(), list(quarantined),
                 replaces={"checksum": previous.checksum, "nbytes": previous.nbytes} if previous else None,
                 store_id=self.provenance.store_id, sources=dict(sources or {}),
-                quantiser=self._quantiser_digest(camera, features),
+                quantiser=self._state_digest(camera, features),
             )  # fmt: skip
             pending = self.path / self.layout.pending_record_path(camera, shard)
             if previous is not None:
@@ -279,7 +291,7 @@ class StoreWriter:
         invalid = encoding.invalid_rows(rows)
         if not invalid.any():
             return
-        episodes = self.store.episode_index(camera, start, start + len(rows))
+        episodes = self._reader.episode_index(camera, start, start + len(rows))
         invalid &= ~np.isin(episodes, [int(q["episode"]) for q in quarantined])
         if invalid.any():
             frames = (start + np.flatnonzero(invalid)).tolist()
@@ -293,9 +305,9 @@ class StoreWriter:
         still in place: drop the pending record). Run under the store's lock, before anything else writes."""
         for camera in self.layout.cameras:
             folder = self.path / self.layout.records_dir(camera)
-            for pending_path in folder.glob("*.next.json") if folder.is_dir() else ():
+            for pending_path in folder.glob(f"*{PENDING_SUFFIX}") if folder.is_dir() else ():
                 shard = int(pending_path.name.split(".")[0])
-                pending = self.store.pending_record(camera, shard)
+                pending = self.book.pending_record(camera, shard)
                 shard_file = self.path / self.layout.shard_key(camera, shard)
                 if pending is not None and shard_file.exists() and checksum_file(shard_file) == (
                     pending.checksum, pending.nbytes
@@ -310,7 +322,7 @@ class StoreWriter:
         its record is written, and never written in place)."""
         damaged: dict[str, list[int]] = {}
         for camera in self.layout.cameras:
-            for shard, record in sorted(self.store.records(camera).items()):
+            for shard, record in sorted(self.book.records(camera).items()):
                 shard_file = self.path / self.layout.shard_key(camera, shard)
                 if not still_holds(shard_file, record.versions, self.path / self.layout.record_path(camera, shard)):
                     damaged.setdefault(camera, []).append(shard)
@@ -370,10 +382,10 @@ class StoreWriter:
 
     def publish(self) -> Published:
         """Let readers see the store as it is now. Callers publish only a complete, verified store."""
-        if not self.store.layout_complete():
+        if not self.book.layout_complete():
             raise StoreError(f"store {self.path} is not complete; it cannot be published")
         dataset = self.provenance.dataset
-        checks = {camera: metadata_checks(self.store, camera, self.layout.num_frames) for camera in self.layout.cameras}
+        checks = {camera: self._reader.index_digests(camera, self.layout.num_frames) for camera in self.layout.cameras}
         published = Published(self.layout.num_frames, dataset.num_episodes, dataset.fingerprint, now(), checks)
         self._set_provenance(replace(self.provenance, published=published))
         return published

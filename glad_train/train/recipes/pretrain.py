@@ -163,7 +163,7 @@ def build_data(cfg: RunConfig, env: DistEnv, checkpoint: dict[str, Any] | None,
                                 with_epoch=augment is not None or samples.drawn_per_epoch)  # fmt: skip
     train_data = GladDataset(spec, train_frames, tokenizer, samples.actions, with_targets=False, augment=augment,
                              **samples.item_extras)  # fmt: skip
-    read_targets = TargetReader(paired.cache, paired.camera, cfg.verify_checksums, pin, cfg.target_array)
+    read_targets = TargetReader(paired.cache, paired.camera, cfg.verify_checksums, pin, array=cfg.target_array)
     loader = make_loader(train_data, sampler, collate, cfg.num_workers, pin)
     val_loader = None
     if len(val_frames):
