@@ -104,6 +104,19 @@ def test_layer_output_is_one_blocks_output_without_the_rest(reference, trunk):
         trunk(images[..., :60, :])
 
 
+def test_sequences_are_apart_and_only_the_first_frame_is_special(trunk):
+    # No positions across frames: swapping two frames after the first swaps their outputs, and nothing else.
+    frames = torch.rand(2, 3, 3, 48, 64, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        together = trunk(frames)
+        alone = trunk(frames[1:])
+        swapped = trunk(frames[:, [0, 2, 1]])
+    for both, second, other_order in zip(together, alone, swapped, strict=True):
+        torch.testing.assert_close(both[1:], second, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(other_order, both[:, [0, 2, 1]], rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(swapped[-1][:, 0], trunk(frames[:, [1, 0, 2]])[-1][:, 1], atol=1e-3)
+
+
 @pytest.mark.parametrize("size", SIZES)
 @pytest.mark.parametrize("mode", ["balanced", "max_size"])
 @pytest.mark.parametrize("resolution", [256, 512])
