@@ -108,17 +108,20 @@ def main() -> None:
             params = sum(p.numel() for p in model.parameters())
             with torch.inference_mode():
                 model.layer_output(images, -1)  # warm-up: allocator, kernels
-                began = time.perf_counter()
+                began, cpu_began = time.perf_counter(), time.process_time()
                 for _ in range(args.repeats):
                     model.layer_output(images, -1)
                 seconds = (time.perf_counter() - began) / args.repeats
-            row += [f"{params / 1e6:,.0f} M", f"{built:.0f} s", 1 / seconds, f"{seconds:.2f}",
-                    teacher.flops / seconds / 1e9]  # fmt: skip
+                cpu_seconds = (time.process_time() - cpu_began) / args.repeats
+            row += [f"{params / 1e6:,.0f} M", f"{built:.0f} s", 1 / seconds, f"{seconds:.2f}", f"{cpu_seconds:.1f}",
+                    teacher.flops / seconds / 1e9, teacher.flops / cpu_seconds / 1e9]  # fmt: skip
             del model
+            print(f"{teacher.name}: {seconds:.2f} s/frame, {cpu_seconds:.1f} CPU s/frame", file=sys.stderr, flush=True)
         rows.append(row)
     header = ["teacher", "input", "TFLOP/frame", "torch's count"]
     if args.measure:
-        header += ["trunk parameters", "built in", "frames/s", "s/frame", "GFLOP/s"]
+        # CPU seconds (all threads) as well as wall-clock ones: on a shared machine the wall clock measures the load.
+        header += ["trunk parameters", "built in", "frames/s", "s/frame", "CPU s/frame", "GFLOP/s", "GFLOP/CPU s"]
         print(f"one 256x256 frame per forward pass, {args.repeats} timed after one warm-up, "
               f"{torch.get_num_threads()} threads\n")  # fmt: skip
     table(header, rows)

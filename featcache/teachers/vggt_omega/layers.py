@@ -72,8 +72,9 @@ class MaskedBiasLinear(nn.Linear):
     """DINOv3's ``LinearKMaskedBias``: the bias multiplied by the stored ``bias_mask`` buffer (1 on the query and
     value thirds, 0 on the key third in the released weights), so a trained key bias never reaches the keys.
 
-    Upstream starts the mask as NaN and relies on the checkpoint to set it; here it starts as the released mask, so
-    a random-weight model (tests, benchmarks) behaves as a loaded one; a loaded model takes the checkpoint's."""
+    Upstream's aggregator never sets the mask: it comes from the checkpoint, and so it does here (strictly: a
+    checkpoint without it is refused). It starts as the released mask so that a random-weight model (tests,
+    benchmarks) computes as a loaded one."""
 
     def __init__(self, in_features: int, out_features: int) -> None:
         super().__init__(in_features, out_features)
