@@ -14,9 +14,9 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from featcache.errors import TeacherError, WeightsMismatchError
-from featcache.teachers.checkpoints import file_sha256
-from featcache.teachers.dinov2 import imagenet_normalize
-from featcache.teachers.vggt.teacher import pool_patch_tokens
+from featcache.teachers.common.checkpoints import file_sha256
+from featcache.teachers.common.dinov2 import imagenet_normalize
+from featcache.teachers.common.pooled import pool_patch_tokens
 from featcache.teachers.vggt_omega import (
     DinoV3Config,
     VGGTOmegaConfig,

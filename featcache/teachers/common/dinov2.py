@@ -26,6 +26,7 @@ __all__ = [
     "IMAGENET_STD",
     "LayerScale",
     "Mlp",
+    "PatchConv",
     "imagenet_normalize",
 ]
 
@@ -126,7 +127,7 @@ class Block(nn.Module):
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 
-class _PatchConv(nn.Module):
+class PatchConv(nn.Module):
     def __init__(self, patch_size: int, dim: int) -> None:
         super().__init__()
         self.proj = nn.Conv2d(3, dim, kernel_size=patch_size, stride=patch_size)
@@ -157,7 +158,7 @@ class DinoV2ViT(nn.Module):
         super().__init__()
         self.patch_size = patch_size
         self.num_register_tokens = num_register_tokens
-        self.patch_embed = _PatchConv(patch_size, embed_dim)
+        self.patch_embed = PatchConv(patch_size, embed_dim)
         side = img_size // patch_size
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + side * side, embed_dim))

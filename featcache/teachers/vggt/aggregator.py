@@ -15,16 +15,10 @@ from featcache.teachers.common.rope import (
     pair_output,
     rope_tables,
 )
+from featcache.teachers.common.tokens import first_frame_apart
 from featcache.teachers.vggt.config import VGGTConfig
 
 __all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD"]
-
-
-def _first_frame_apart(tokens: nn.Parameter, batch: int, frames: int) -> torch.Tensor:
-    """Special tokens ``[1, 2, k, C]``: entry 0 for each sequence's first frame, entry 1 for the rest."""
-    first = tokens[:, :1].expand(batch, 1, *tokens.shape[2:])
-    rest = tokens[:, 1:].expand(batch, frames - 1, *tokens.shape[2:])
-    return torch.cat((first, rest), dim=1).reshape(batch * frames, *tokens.shape[2:])
 
 
 class Aggregator(nn.Module):
@@ -85,8 +79,8 @@ class Aggregator(nn.Module):
         # bound to a name: each is freed once used, rather than held through all the blocks.
         tokens = torch.cat(
             (
-                _first_frame_apart(self.camera_token, batch, frames),
-                _first_frame_apart(self.register_token, batch, frames),
+                first_frame_apart(self.camera_token, batch, frames),
+                first_frame_apart(self.register_token, batch, frames),
                 self.patch_embed(
                     imagenet_normalize(images).reshape(batch * frames, 3, height, width).to(self.camera_token.dtype)
                 ),

@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
 from featcache.errors import TeacherError
-from featcache.teachers.vggt.config import block_shapes
+from featcache.teachers.common.shapes import block_shapes
 
 __all__ = ["HEADS", "PREFIX", "DinoV3Config", "VGGTOmegaConfig"]
 

@@ -21,8 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from featcache.teachers.dinov2 import Block
-from featcache.teachers.vggt.layers import RopeTables
+from featcache.teachers.common.dinov2 import Block
+from featcache.teachers.common.rope import RopeTables
 
 __all__ = ["HalfRotation", "MaskedBiasLinear", "RopeEmbedding", "omega_block"]
 

@@ -11,8 +11,8 @@ import torch
 from torch import nn
 
 from featcache.errors import TeacherError
-from featcache.teachers.dinov2 import _PatchConv, imagenet_normalize
-from featcache.teachers.vggt.aggregator import _first_frame_apart
+from featcache.teachers.common.dinov2 import PatchConv, imagenet_normalize
+from featcache.teachers.common.tokens import first_frame_apart
 from featcache.teachers.vggt_omega.config import DinoV3Config, VGGTOmegaConfig
 from featcache.teachers.vggt_omega.layers import HalfRotation, RopeEmbedding, omega_block
 
@@ -33,7 +33,7 @@ class DinoV3PatchEmbed(nn.Module):
         self.patch_size = patch_size
         self.prefix = vit.prefix_tokens
         dim = vit.embed_dim
-        self.patch_embed = _PatchConv(patch_size, dim)
+        self.patch_embed = PatchConv(patch_size, dim)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
         self.storage_tokens = nn.Parameter(torch.zeros(1, vit.n_storage_tokens, dim))
         self.mask_token = nn.Parameter(torch.zeros(1, dim))
@@ -62,7 +62,7 @@ class VGGTOmegaAggregator(nn.Module):
     the cached ones. ``layer_output`` gives any one block's output, computing no block after it.
 
     Per frame the tokens are ``[camera, 16 registers, patches]``; the camera and register tokens have one entry for
-    each sequence's first frame and one for every other frame, as VGGT's (``_first_frame_apart``). Unlike VGGT, the
+    each sequence's first frame and one for every other frame, as VGGT's (``first_frame_apart``). Unlike VGGT, the
     RoPE is DINOv3's (``featcache.teachers.vggt_omega.layers``) and the inter-frame blocks have none: they see no
     positions at all."""
 
@@ -111,8 +111,8 @@ class VGGTOmegaAggregator(nn.Module):
         pixels = imagenet_normalize(images).reshape(batch * frames, 3, height, width).to(self.camera_token.dtype)
         tokens = torch.cat(
             (
-                _first_frame_apart(self.camera_token, batch, frames),
-                _first_frame_apart(self.register_token, batch, frames),
+                first_frame_apart(self.camera_token, batch, frames),
+                first_frame_apart(self.register_token, batch, frames),
                 self.patch_embed(pixels),
             ),
             dim=1,

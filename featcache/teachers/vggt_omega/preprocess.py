@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 
 from featcache.errors import TeacherError
-from featcache.teachers.vggt.preprocess import to_unit_range
+from featcache.teachers.common.pooled import to_unit_range
 
 __all__ = ["MODES", "Mode", "crop_box", "preprocess", "resize_frame", "target_size"]
 

@@ -12,9 +12,9 @@ from typing import Any
 import torch
 
 from featcache.errors import WeightsMismatchError
-from featcache.teachers.fit import refuse_misfit
-from featcache.teachers.frozen import checkpoint_state, frozen_from, frozen_random
-from featcache.teachers.vggt.fit import checkpoint_shapes, read_state_dict
+from featcache.teachers.common.checkpoints import checkpoint_shapes, read_state_dict
+from featcache.teachers.common.fit import refuse_misfit
+from featcache.teachers.common.frozen import checkpoint_state, frozen_from, frozen_random
 from featcache.teachers.vggt_omega.config import HEADS, PREFIX, VGGTOmegaConfig
 from featcache.teachers.vggt_omega.model import VGGTOmegaAggregator
 
