@@ -30,6 +30,7 @@ demo: $(STAMP)
 	  --out $(DEMO)/posttrain --steps 6 --batch-size 2 --lora-rank 4 --decoder-width 64 --no-progress
 
 test: $(STAMP)
+	$(VENV)/bin/lint-imports --no-cache
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 # Benchmarks (docs/benchmarks.md): each script prints Markdown tables of ratios measured side by side in one run.

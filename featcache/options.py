@@ -19,6 +19,7 @@ from featcache.teachers.kinds import teacher_kind
 from featcache.teachers.options import TeacherOptions, parse_grid
 
 __all__ = [
+    "DEFAULT_WORKER_FAILURES",
     "ON_ERROR",
     "TARGET_DTYPES",
     "VERIFY_LEVELS",

@@ -49,6 +49,7 @@ __all__ = [
     "check_device",
     "extract",
     "make_executor",
+    "store_layout",
     "wanted_provenance",
 ]
 

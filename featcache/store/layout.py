@@ -11,7 +11,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from featcache.arrays import COMPRESSORS, FEATURES, ArrayKind, RowEncoding, array_kind
+from featcache.arrays import COMPRESSORS, FEATURES, ArrayKind, array_kind
+from featcache.encodings import RowEncoding
 from featcache.errors import StoreError
 from featcache.fsutil import TEMP_SUFFIX
 
@@ -21,10 +22,14 @@ __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "FRAME_INDEX",
+    "INDEX_CHUNK",
     "METADATA",
     "OLD_SUFFIX",
     "PARTIAL_SUFFIX",
+    "PENDING_SUFFIX",
     "PROVENANCE_ATTR",
+    "READABLE_VERSIONS",
+    "RECORDS",
     "STAGING_SUFFIX",
     "TEMP_SUFFIX",
     "StoreLayout",

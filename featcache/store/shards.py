@@ -26,7 +26,7 @@ from zarr.core.buffer import default_buffer_prototype
 from featcache.errors import StoreError
 from featcache.store.layout import METADATA, StoreLayout
 
-__all__ = ["ShardCodec", "ShardFile", "direct_layout"]
+__all__ = ["ShardCodec", "ShardFile", "ShardFiles", "direct_layout"]
 
 _ENTRY = np.dtype("<u8")
 _MISSING = np.iinfo(np.uint64).max

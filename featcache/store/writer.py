@@ -45,7 +45,7 @@ from featcache.store.book import ShardBook
 from featcache.store.reader import FeatureStore, read_provenance
 from featcache.store.records import ShardRecord, VerifiedRecord, still_holds
 
-__all__ = ["StoreWriter", "add_array", "build_store", "write_store_attribute"]
+__all__ = ["StoreWriter", "add_array", "build_store", "storage_error", "write_store_attribute"]
 
 
 def storage_error(action: str, path: Path, err: OSError) -> StoreError:

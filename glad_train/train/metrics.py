@@ -15,7 +15,7 @@ from typing import Any
 
 from glad_train.errors import ConfigError
 
-__all__ = ["MetricsLog", "plot_loss_curve", "read_metrics", "tensorboard_writer"]
+__all__ = ["TENSORBOARD_DIR", "MetricsLog", "plot_loss_curve", "read_metrics", "tensorboard_writer"]
 
 log = logging.getLogger("glad_train")
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from featcache.errors import SourceError
 
-__all__ = ["Record", "iter_records", "parse_example", "read_record"]
+__all__ = ["Record", "iter_records", "masked_crc", "parse_example", "read_record"]
 
 _MASK_DELTA = 0xA282EAD8
 _HEADER = struct.Struct("<QI")
