@@ -33,7 +33,7 @@ __all__ = [
 # The teacher options that only some kinds take (``TeacherKind.options``), with their flags; every kind takes the
 # others (name, config, weights, random_init, seed).
 OPTION_FLAGS = {"layer": "--layer", "grid": "--grid", "window": "--window", "compile": "--compile",
-                "precision": "--precision", "lam_window": "--lam-window"}  # fmt: skip
+                "precision": "--precision", "preprocess": "--preprocess", "lam_window": "--lam-window"}  # fmt: skip
 
 
 class TeacherSettings(Protocol):
@@ -44,6 +44,7 @@ class TeacherSettings(Protocol):
     window: int
     precision: str | None
     compile: bool
+    preprocess: str
     lam_window: int | None
 
 

@@ -75,6 +75,13 @@ class TeacherOptions(Options):
     )  # fmt: skip
     compile: bool = option(False, "torch.compile the teacher's blocks (faster after a slow first batch).",
                            "--compile", "teacher", is_flag=True)  # fmt: skip
+    preprocess: str = option(
+        "cpu",
+        "Where frames are resized: cpu (Pillow, in the worker's threads) or device (uint8 frames sent to the "
+        "teacher's device and resized there by featcache.resample, equal to Pillow value for value, so the store is "
+        "the same either way).",
+        "--preprocess", "teacher", choices=("cpu", "device"),
+    )  # fmt: skip
     lam_window: int | None = option(
         None,
         "univla-lam: frame t is paired with frame t + window - 1 (the episode's last, near its end). Default: the "

@@ -75,8 +75,8 @@ class ToySpec(PooledPatchSpec):
     def patch_grid(self, frame_hw: tuple[int, int]) -> tuple[int, int]:
         return SIDE // self.config.patch_size, SIDE // self.config.patch_size
 
-    def trunk(self) -> tuple[Any, Any, Any]:
-        return random_toy, None, resize_toy
+    def trunk(self) -> tuple[Any, Any, Any, Any]:
+        return random_toy, None, resize_toy, None  # no resize on the device: --preprocess cpu only
 
 
 TOY = pooled_kind(

@@ -41,7 +41,9 @@ class PooledPatchTeacher:
     ``config.patch_size``, ``config.depth``, ``config.feature_dim``): VGGT's aggregator, Pi3's trunk. It is moved to
     ``device`` (and, with ``precision="bf16"``, cast to bfloat16) in place. ``resize_frames``: the kind's
     preprocessing, ``[N, H, W, 3]`` uint8 → ``[N, 3, H', W']`` uint8, the trunk's input before the division to
-    [0, 1] (on the device).
+    [0, 1] (on the device). ``resize_on_device``: where given, the same resize on torch tensors, run by ``encode`` on
+    the device instead (``--preprocess device``): ``prepare`` then only stacks the decoded uint8 frames, so the CPU
+    side of a batch is the decode alone, and the device step is the resize and the network in one call.
     ``precision``: see ``Precision``; by default ``default_precision(device)``. ``compile``: compile the trunk's
     transformer blocks with ``torch.compile`` (the first batches of each shape then take a while; CUDA only pays
     that back).
@@ -54,6 +56,7 @@ class PooledPatchTeacher:
         device: str | torch.device = "cpu",
         *,
         resize_frames: Callable[[np.ndarray], torch.Tensor],
+        resize_on_device: Callable[[torch.Tensor], torch.Tensor] | None = None,
         precision: Precision | None = None,
         compile: bool = False,
     ) -> None:
@@ -66,6 +69,7 @@ class PooledPatchTeacher:
         self.trunk = trunk.to(device=self.device, dtype=dtype).eval()
         self.spec = spec
         self.resize_frames = resize_frames
+        self.resize_on_device = resize_on_device
         self.compiled = compile
         if compile:
             # Each block on its own ("regional compilation"): the 72 blocks share their code, so this compiles about
@@ -85,9 +89,14 @@ class PooledPatchTeacher:
 
     @torch.inference_mode()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """``[N, T, 3, H, W]`` preprocessed windows (``prepare``'s uint8, or float32 in [0, 1]) → ``[N, Np, D]``
-        float32 targets of each window's last frame, on the device."""
+        """``[N, T, 3, H, W]`` preprocessed windows (``prepare``'s uint8, or float32 in [0, 1]; with
+        ``resize_on_device``, ``prepare``'s ``[N, T, H, W, 3]`` uint8 frames) → ``[N, Np, D]`` float32 targets of each
+        window's last frame, on the device."""
         images = images.to(self.device, non_blocking=True)
+        if self.resize_on_device is not None:
+            n, window = images.shape[:2]
+            images = self.resize_on_device(images.reshape(n * window, *images.shape[2:]))
+            images = images.reshape(n, window, *images.shape[1:])
         if images.dtype == torch.uint8:
             images = to_unit_range(images)
         patch = self.trunk.config.patch_size
@@ -101,13 +110,17 @@ class PooledPatchTeacher:
 
     def prepare(self, windows: np.ndarray) -> torch.Tensor:
         """``[N, T, H, W, 3]`` uint8 RGB windows (T = spec.window) → ``[N, T, 3, H', W']`` uint8 resized, on the CPU
-        (pinned where the teacher is on CUDA, so ``encode`` copies it without blocking). Needs no device: a worker
-        prepares the next batches while the device runs this one."""
+        (pinned where the teacher is on CUDA, so ``encode`` copies it without blocking); with ``resize_on_device``,
+        the windows as they are, resized by ``encode``. Needs no device: a worker prepares the next batches while the
+        device runs this one."""
         if windows.ndim != 5 or windows.shape[1] != self.spec.window:
             raise TeacherError(f"expected windows [N, {self.spec.window}, H, W, 3], got {list(windows.shape)}")
-        n, window = windows.shape[:2]
-        images = self.resize_frames(windows.reshape(n * window, *windows.shape[2:]))
-        images = images.reshape(n, window, *images.shape[1:])
+        if self.resize_on_device is not None:
+            images = torch.from_numpy(np.ascontiguousarray(windows))
+        else:
+            n, window = windows.shape[:2]
+            images = self.resize_frames(windows.reshape(n * window, *windows.shape[2:]))
+            images = images.reshape(n, window, *images.shape[1:])
         return images.pin_memory() if self.device.type == "cuda" else images
 
     def targets(self, windows: np.ndarray) -> torch.Tensor:

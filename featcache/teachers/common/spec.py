@@ -38,6 +38,9 @@ class PooledPatchSpec(ABC):
     # rows of two precisions differ by up to ~0.5 % (docs/teacher.md).
     precision: str | None = None
     compile: bool = False  # torch.compile each block: the same values, faster after the first batch
+    # Where frames are resized ("cpu": Pillow; "device": featcache.resample on the teacher's device). The same values
+    # either way, so not part of a store's identity.
+    preprocess: str = "cpu"
 
     array: ClassVar[str]
     config_kind: ClassVar[type]
@@ -48,9 +51,9 @@ class PooledPatchSpec(ABC):
         """(rows, cols) of patches the trunk sees in a ``frame_hw`` (height, width) frame."""
 
     @abstractmethod
-    def trunk(self) -> tuple[Any, Any, Any]:
-        """(random init, checkpoint loader, frame resize) of this kind's trunk, imported by the call: torch only
-        where a teacher is built."""
+    def trunk(self) -> tuple[Any, Any, Any, Any]:
+        """(random init, checkpoint loader, frame resize, the same resize on torch tensors on any device) of this
+        kind's trunk, imported by the call: torch only where a teacher is built."""
 
     @classmethod
     def from_options(cls, name: str, config: Any, options: TeacherSettings) -> PooledPatchSpec:
@@ -59,7 +62,8 @@ class PooledPatchSpec(ABC):
             raise TeacherError(f"--precision must be one of {listed(PRECISIONS)}, got {options.precision!r}")
         target = TargetSpec(layer=options.layer, grid=tuple(options.grid), window=options.window)
         check_layer(options.layer, config.depth, "--layer")
-        return cls(name, config, target, precision=options.precision, compile=options.compile)
+        return cls(name, config, target, precision=options.precision, compile=options.compile,
+                   preprocess=options.preprocess)
 
     @property
     def row_shape(self) -> tuple[int, int]:
@@ -89,10 +93,13 @@ class PooledPatchSpec(ABC):
         from featcache.teachers.common.frozen import frozen_pinned
         from featcache.teachers.common.pooled import PooledPatchTeacher
 
-        random_trunk, load_trunk, resize_frames = self.trunk()
+        random_trunk, load_trunk, resize_frames, resize_on_device = self.trunk()
         trunk = frozen_pinned(self, random_trunk, load_trunk)
-        return PooledPatchTeacher(trunk, self.target, device, resize_frames=resize_frames, precision=self.precision,
-                                  compile=self.compile)  # fmt: skip
+        if self.preprocess == "device" and resize_on_device is None:
+            raise TeacherError(f"--preprocess device: teacher {self.name} has no resize on the device")
+        resize = resize_on_device if self.preprocess == "device" else None
+        return PooledPatchTeacher(trunk, self.target, device, resize_frames=resize_frames, resize_on_device=resize,
+                                  precision=self.precision, compile=self.compile)  # fmt: skip
 
     def compute(
         self,
@@ -138,7 +145,7 @@ def pooled_kind(**fields: Any) -> TeacherKind:
     """The record of a kind of ``PooledPatchSpec``: what every such kind says alike (the options it takes, its
     checkpoint's file in a hub repository), then its own ``fields``."""
     return TeacherKind(**{
-        "options": frozenset({"layer", "grid", "window", "compile", "precision"}),
+        "options": frozenset({"layer", "grid", "window", "compile", "precision", "preprocess"}),
         "fixed": {},
         "refusal": "{flags} applies to the latent action model (--teacher univla-lam), not {name}",
         "checkpoint_file": HUB_CHECKPOINT_FILE,

@@ -11,8 +11,9 @@ import torch
 from PIL import Image
 
 from featcache.crop import RESIZE_255000PX
+from featcache.resample import pillow_resize
 
-__all__ = ["PIXEL_LIMIT", "PREPROCESSING", "preprocess_frame", "resize_frames", "target_size"]
+__all__ = ["PIXEL_LIMIT", "PREPROCESSING", "preprocess_frame", "resize_frames", "resize_frames_on_device", "target_size"]
 
 PREPROCESSING = RESIZE_255000PX.id  # recorded in a store's provenance
 PIXEL_LIMIT = 255_000
@@ -49,3 +50,10 @@ def resize_frames(frames: np.ndarray) -> torch.Tensor:
 def preprocess_frame(frame: np.ndarray) -> torch.Tensor:
     """``[H, W, 3]`` uint8 RGB → ``[3, H', W']`` float32 in [0, 1], as ``load_images_as_tensor`` gives it."""
     return _resize(frame).float().div_(255.0)
+
+
+def resize_frames_on_device(frames: torch.Tensor) -> torch.Tensor:
+    """``[N, H, W, 3]`` uint8 on any device → ``[N, 3, H', W']`` uint8 there: ``resize_frames``' values exactly (the
+    same Pillow LANCZOS arithmetic, featcache.resample)."""
+    height, width = target_size(*frames.shape[1:3])
+    return pillow_resize(frames, (width, height), "lanczos")

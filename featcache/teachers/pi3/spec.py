@@ -29,11 +29,11 @@ class Pi3Spec(PooledPatchSpec):
         height, width = target_size(*frame_hw)
         return height // self.config.patch_size, width // self.config.patch_size
 
-    def trunk(self) -> tuple[Any, Any, Any]:
-        from featcache.teachers.pi3.preprocess import resize_frames
+    def trunk(self) -> tuple[Any, Any, Any, Any]:
+        from featcache.teachers.pi3.preprocess import resize_frames, resize_frames_on_device
         from featcache.teachers.pi3.weights import load_pi3, random_pi3
 
-        return random_pi3, load_pi3, resize_frames
+        return random_pi3, load_pi3, resize_frames, resize_frames_on_device
 
 
 PI3 = pooled_kind(

@@ -7,9 +7,10 @@ import torch
 from PIL import Image
 
 from featcache.crop import CROP_518, TARGET_WIDTH, resized_height
+from featcache.resample import pillow_resize
 from featcache.teachers.common.pooled import to_unit_range
 
-__all__ = ["PREPROCESSING", "preprocess_frame", "preprocess_frames", "resize_frames"]
+__all__ = ["PREPROCESSING", "preprocess_frame", "preprocess_frames", "resize_frames", "resize_frames_on_device"]
 
 PREPROCESSING = CROP_518.id  # recorded in a store's provenance
 
@@ -44,3 +45,15 @@ def resize_frames(frames: np.ndarray) -> torch.Tensor:
 def preprocess_frames(frames: np.ndarray) -> torch.Tensor:
     """``[N, H, W, 3]`` uint8 → ``[N, 3, H', W']`` float32."""
     return to_unit_range(resize_frames(frames))
+
+
+def resize_frames_on_device(frames: torch.Tensor) -> torch.Tensor:
+    """``[N, H, W, 3]`` uint8 on any device → ``[N, 3, H', W']`` uint8 there: ``resize_frames``' values exactly (the
+    same Pillow bicubic arithmetic, featcache.resample), then the same crop."""
+    height, width = frames.shape[1:3]
+    new_height = resized_height(height, width)
+    pixels = pillow_resize(frames, (TARGET_WIDTH, new_height), "bicubic")
+    if new_height > TARGET_WIDTH:
+        top = (new_height - TARGET_WIDTH) // 2
+        pixels = pixels[:, :, top : top + TARGET_WIDTH]
+    return pixels

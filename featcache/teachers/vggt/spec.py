@@ -27,11 +27,11 @@ class VGGTSpec(PooledPatchSpec):
     def patch_grid(self, frame_hw: tuple[int, int]) -> tuple[int, int]:
         return patch_grid(self.config, frame_hw)
 
-    def trunk(self) -> tuple[Any, Any, Any]:
-        from featcache.teachers.vggt.preprocess import resize_frames
+    def trunk(self) -> tuple[Any, Any, Any, Any]:
+        from featcache.teachers.vggt.preprocess import resize_frames, resize_frames_on_device
         from featcache.teachers.vggt.weights import load_aggregator, random_aggregator
 
-        return random_aggregator, load_aggregator, resize_frames
+        return random_aggregator, load_aggregator, resize_frames, resize_frames_on_device
 
 
 VGGT = pooled_kind(
