@@ -1,7 +1,22 @@
-"""Evaluating a post-trained policy as UniVLA's LIBERO evaluation does: its image path (``policy_image``), its
-action ensembling (``ActionEnsemble``)."""
+"""Evaluating a post-trained policy in LIBERO as UniVLA's evaluation does: its image path (``policy_image``), its
+action ensembling (``ActionEnsemble``), the policy (``LiberoPolicy``) and the evaluation run (``evaluate``).
 
-from glad_train.eval.ensemble import ActionEnsemble, env_gripper
-from glad_train.eval.image import policy_image
+Each name is loaded from its submodule on first use: ``glad-train eval`` checks its options before torch is imported.
+"""
 
-__all__ = ["ActionEnsemble", "env_gripper", "policy_image"]
+from featcache.lazy import lazy_exports
+
+_EXPORTS = {
+    "ActionEnsemble": "ensemble",
+    "env_gripper": "ensemble",
+    "policy_image": "image",
+    "LiberoPolicy": "policy",
+    "Sampling": "policy",
+    "EvalOptions": "run",
+    "EvalResult": "run",
+    "evaluate": "run",
+    "LiberoEnv": "env",
+    "SUITES": "suites",
+}
+
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)
