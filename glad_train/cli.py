@@ -12,6 +12,7 @@ from featcache.errors import BadInputError, FeatcacheError
 from featcache.logs import configure_logging
 from glad_train.config import PosttrainConfig, PretrainConfig, click_options
 from glad_train.errors import ConfigError
+from glad_train.eval.command import eval_command
 
 __all__ = ["main"]
 
@@ -73,6 +74,8 @@ def posttrain(**options: Any) -> None:
     """
     _run(PosttrainConfig, "posttrain", options)
 
+
+main.add_command(eval_command)
 
 if __name__ == "__main__":
     main()
