@@ -16,12 +16,14 @@ generator on the CPU, so its tokens do not depend on which episodes it shares a 
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+from transformers import LlamaForCausalLM
 
 from glad_train.eval.ensemble import ActionEnsemble
 from glad_train.eval.errors import EvalConfigError
@@ -35,6 +37,8 @@ __all__ = ["LiberoPolicy", "Sampling"]
 
 LATENT_TOKENS = 4
 DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
+# transformers 5 renamed the KV cache's argument and output field (``past_key_values`` → ``cache``).
+CACHE = "cache" if "cache" in inspect.signature(LlamaForCausalLM.forward).parameters else "past_key_values"
 
 
 @dataclass(frozen=True)
@@ -193,7 +197,7 @@ class LiberoPolicy:
         last = out.hidden_states[-1]
         visual = torch.stack([last[i, pad[i] : pad[i] + patches] for i in range(len(prompts))])
         states, generated = [last[:, -1]], [[] for _ in prompts]
-        past, logits = out.past_key_values, out.logits[:, -1]
+        past, logits = getattr(out, CACHE), out.logits[:, -1]
         steps = LATENT_TOKENS + (self.latent_reading == "training-consistent")
         for step in range(steps):
             if step < LATENT_TOKENS:
@@ -205,9 +209,9 @@ class LiberoPolicy:
             mask = torch.cat([mask, mask.new_ones(len(prompts), 1)], dim=1)
             positions = positions[:, -1:] + 1
             ids = torch.tensor([row[-1] for row in generated], device=self.device)[:, None]
-            out = lm(inputs_embeds=embed(ids), attention_mask=mask, position_ids=positions, past_key_values=past,
-                     use_cache=True, output_hidden_states=True)  # fmt: skip
-            past, logits = out.past_key_values, out.logits[:, -1]
+            out = lm(inputs_embeds=embed(ids), attention_mask=mask, position_ids=positions, use_cache=True,
+                     output_hidden_states=True, **{CACHE: past})  # fmt: skip
+            past, logits = getattr(out, CACHE), out.logits[:, -1]
             states.append(out.hidden_states[-1][:, -1])
         latent = torch.stack(states[-LATENT_TOKENS:], dim=1)
         return generated, latent, visual
