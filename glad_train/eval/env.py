@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import traceback
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,6 +45,17 @@ def _render_hint(err: BaseException) -> str:
     backend = os.environ.get("MUJOCO_GL", "")
     return (f"MuJoCo's renderer (MUJOCO_GL={backend or 'unset'}) cannot start: {' '.join(str(err).split())}; set "
             "MUJOCO_GL=egl (headless; needs libEGL, Debian's libegl1) or MUJOCO_GL=glfw on a display")  # fmt: skip
+
+
+_RENDERER_CODE = ("/OpenGL/", "/mujoco/egl/", "/mujoco/osmesa/", "/mujoco/glfw/")
+
+
+def _from_renderer(err: BaseException) -> bool:
+    """Whether ``err`` came out of the OpenGL context MuJoCo's renderer makes (PyOpenGL, mujoco's EGL, OSMesa or
+    GLFW bindings), not out of the task or the physics."""
+    if type(err).__module__.startswith("OpenGL"):
+        return True
+    return any(part in frame.filename for frame in traceback.extract_tb(err.__traceback__) for part in _RENDERER_CODE)
 
 
 @dataclass(frozen=True)
@@ -88,7 +100,7 @@ class LiberoEnv:
             self.env = offscreen_env(bddl_file_name=bddl, camera_heights=FRAME_SIZE, camera_widths=FRAME_SIZE,
                                      camera_names=[CAMERA])  # fmt: skip
         except Exception as err:
-            if any(word in str(err) for word in ("GL", "gl", "display", "Display")):
+            if _from_renderer(err):
                 raise SimulatorError(_render_hint(err)) from None
             raise
         self.env.seed(0)

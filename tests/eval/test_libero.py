@@ -14,6 +14,7 @@ import pytest
 from click.testing import CliRunner
 
 pytest.importorskip("libero.libero", reason="LIBERO is the libero extra (make test installs it)")
+pytestmark = pytest.mark.slow  # each test builds LIBERO environments (10-50 s each)
 
 from glad_train.cli import main  # noqa: E402
 from glad_train.eval.env import LiberoEnv  # noqa: E402
