@@ -35,6 +35,9 @@ demo: $(STAMP)
 	  --val-episodes 1 --no-progress
 	$(VENV)/bin/glad-train posttrain --cache $(DEMO)/store.zarr --init-from $(DEMO)/train/checkpoints/step_00000030 \
 	  --out $(DEMO)/posttrain --steps 6 --batch-size 2 --lora-rank 4 --decoder-width 64 --no-progress
+	@# The third stage, in LIBERO itself: a few policy steps of one task (docs/evaluation.md runs whole suites).
+	$(VENV)/bin/glad-train eval --export $(DEMO)/posttrain/checkpoints/step_00000006 --suite libero_spatial \
+	  --tasks 0 --trials 1 --max-steps 3 --num-steps-wait 1 --device cpu --video all --no-progress --out $(DEMO)/eval
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
