@@ -127,12 +127,10 @@ class LiberoPolicy:
         self.episodes = [self._new_episode(seed, statistics) for seed in seeds]
 
     def start(self, slot: int, seed: int, statistics: Statistics | None = None) -> None:
-        """Start a new episode in ``slot`` (appended when ``slot`` is the next one)."""
-        episode = self._new_episode(seed, statistics)
-        if slot == len(self.episodes):
-            self.episodes.append(episode)
-        else:
-            self.episodes[slot] = episode
+        """Start a new episode in ``slot`` (the slots before it made first, where there are fewer)."""
+        while len(self.episodes) <= slot:
+            self.episodes.append(self._new_episode(seed, statistics))
+        self.episodes[slot] = self._new_episode(seed, statistics)
 
     def _new_episode(self, seed: int, statistics: Statistics | None) -> EpisodeState:
         stats = statistics or self.statistics
