@@ -12,7 +12,7 @@ from featcache.errors import BadInputError, FeatcacheError
 from featcache.logs import configure_logging
 from glad_train.config import PosttrainConfig, PretrainConfig, click_options
 from glad_train.errors import ConfigError
-from glad_train.eval.command import eval_command
+from glad_train.eval.command import eval_command, serve_command
 
 __all__ = ["main"]
 
@@ -76,6 +76,7 @@ def posttrain(**options: Any) -> None:
 
 
 main.add_command(eval_command)
+main.add_command(serve_command)
 
 if __name__ == "__main__":
     main()
