@@ -79,14 +79,15 @@ def plot_results(summary: dict[str, Any], path: Path) -> Path | None:
     rates = [100 * summary["suites"][n]["rate"] for n in names]
     errors = [[r - 100 * summary["suites"][n]["wilson95"][0] for n, r in zip(names, rates, strict=True)],
               [100 * summary["suites"][n]["wilson95"][1] - r for n, r in zip(names, rates, strict=True)]]
-    figure, axes = plt.subplots(figsize=(max(4, 1.2 * len(names) + 2), 3.5))
-    axes.bar(names, rates, yerr=errors, capsize=4, color="#4c72b0")
-    axes.set_ylim(0, 100)
+    figure, axes = plt.subplots(figsize=(max(5, 1.2 * len(names) + 2), 3.5))
+    bars = axes.bar(names, rates, yerr=errors, capsize=4, color="#4c72b0")
+    axes.bar_label(bars, labels=[f"{r:.1f}" for r in rates], padding=2, fontsize=8)
+    axes.set_ylim(0, 105)
     axes.set_ylabel("success rate (%)")
-    title = "LIBERO success, 95 % Wilson intervals"
+    title = "success rate, 95 % Wilson interval"
     if summary["average"] is not None:
         title += f"; average {100 * summary['average']:.1f} %"
-    axes.set_title(title, fontsize=10)
+    axes.set_title(title, fontsize=9)
     axes.tick_params(axis="x", labelrotation=20)
     figure.tight_layout()
     figure.savefig(path, dpi=100)
