@@ -62,6 +62,7 @@ bench: $(STAMP)
 	$(PY) bench/pi3_speed.py
 	$(PY) bench/start_time.py
 	$(PY) bench/gpu_aggregator.py --optional
+	$(PY) bench/eval_workers.py --export $(DEMO)/posttrain/checkpoints/step_00000006
 
 clean:
 	rm -rf $(VENV) $(DEMO) .pytest_cache
