@@ -68,7 +68,8 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=8)
     args = parser.parse_args()
     if not Path(args.export).is_dir():
-        sys.exit(f"--export {args.export}: no such folder (make demo writes it)")
+        print(f"bench/eval_workers.py skipped: --export {args.export} is no folder (make demo writes it)")
+        return
     machine_header("glad-train eval: environment workers in lockstep, N = 1 and 2 (bench/eval_workers.py)")
     results = [run(args.export, n, args.trials, args.max_steps) for n in (1, 2)]
     table(["workers", "policy steps", "steps/s", "episodes/h", "wall s"],
