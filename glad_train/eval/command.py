@@ -52,6 +52,8 @@ def _tasks(value: str | None) -> list[int] | None:
 @click.option("--greedy", is_flag=True, help="Argmax latent tokens instead of UniVLA's sampling.")
 @click.option("--latent-reading", type=click.Choice(LATENT_READINGS), default="evaluation", show_default=True,
               help="evaluation: the states UniVLA's evaluation decodes; training-consistent: those training reads.")
+@click.option("--scheduler", metavar="ADDRESS", help="A dask scheduler (tcp://host:8786): each episode a task on "
+              "its workers, each worker with its own policy copy (default: --workers processes here).")
 @click.option("--progress/--no-progress", default=None, help="A progress bar (default: on a terminal).")
 def eval_command(**options: Any) -> None:
     """Run a post-trained policy in LIBERO (and LIBERO-PRO) by UniVLA's evaluation protocol, offline.

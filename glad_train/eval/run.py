@@ -62,6 +62,7 @@ class EvalOptions:
     center_crop: bool | None = None  # default: as the export trained
     greedy: bool = False
     latent_reading: str = "evaluation"
+    scheduler: str | None = None  # a dask scheduler's address: episodes as tasks on its workers
 
 
 @dataclass
@@ -208,16 +209,24 @@ def evaluate(options: EvalOptions, env_class: type = LiberoEnv,
     kept = [finished[spec.key] for spec in wanted if spec.key in finished]
     result = EvalResult(out=str(out), results={}, kept=len(kept))
     if pending:
+        from glad_train.eval.cluster import PolicySettings
         from glad_train.eval.policy import LiberoPolicy  # torch and the model: only once there is work
 
-        policy = LiberoPolicy.load(export.folder, options.device, options.precision, center_crop=crop,
-                                   greedy=options.greedy, latent_reading=options.latent_reading,
-                                   suite=suites[0].name, export=export)  # fmt: skip
+        policy = None if options.scheduler else LiberoPolicy.load(
+            export.folder, options.device, options.precision, center_crop=crop, greedy=options.greedy,
+            latent_reading=options.latent_reading, suite=suites[0].name, export=export)  # fmt: skip
         progress = _Progress(len(wanted), len(kept), sum(r["success"] for r in kept),
                              sys.stderr.isatty() if options.progress is None else options.progress)  # fmt: skip
+        episode_log = _EpisodeLog(options, export.digest, progress, result)
         try:
-            _run_episodes(options, policy, pending, statistics, export.digest, env_class, observer, progress, result)
+            if options.scheduler:
+                settings = PolicySettings(str(export.folder), options.device, options.precision, crop,
+                                          options.greedy, options.latent_reading, suites[0].name)  # fmt: skip
+                _run_on_cluster(options, settings, pending, statistics, env_class, episode_log)
+            else:
+                _run_episodes(options, policy, pending, statistics, env_class, observer, episode_log, result)
         finally:
+            episode_log.close()
             progress.close()
     finished = _finished(out)
     done = [finished[spec.key] for spec in wanted if spec.key in finished]
@@ -238,8 +247,37 @@ def evaluate(options: EvalOptions, env_class: type = LiberoEnv,
     return result
 
 
+class _EpisodeLog:
+    """Appends each finished episode to episodes.jsonl (flushed, synced) and writes its video as ``--video`` asks."""
+
+    def __init__(self, options: EvalOptions, digest: str, progress: _Progress, result: EvalResult) -> None:
+        self.options, self.digest, self.progress, self.result = options, digest, progress, result
+        self.file = open(Path(options.out) / EPISODES_FILE, "a")  # noqa: SIM115 (closed by close)
+
+    def write(self, spec: EpisodeSpec, success: bool, steps: int, seconds: float, error: str | None,
+              frames: Sequence[np.ndarray] | None) -> None:
+        record = {"suite": spec.suite, "task": spec.task, "trial": spec.trial, "init_state": spec.trial,
+                  "instruction": spec.instruction, "success": success, "steps": steps, "seconds": round(seconds, 3),
+                  "seed": spec.seed, "export": self.digest}  # fmt: skip
+        if error:
+            record["error"] = error
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        os.fsync(self.file.fileno())
+        video = self.options.video
+        if frames and (video == "all" or (video == "failures" and not success)):
+            name = f"{spec.suite}/task{spec.task:02d}_trial{spec.trial:02d}_{'success' if success else 'failure'}.mp4"
+            write_video(Path(self.options.out) / VIDEO_DIR / name, frames)
+        self.result.ran += 1
+        self.progress.add(success)
+
+    def close(self) -> None:
+        self.file.close()
+        fsync_path(Path(self.options.out) / EPISODES_FILE)
+
+
 def _run_episodes(options: EvalOptions, policy: Any, pending: list[EpisodeSpec], statistics: dict[str, Any],
-                  digest: str, env_class: type, observer: Callable[[Lockstep], None] | None, progress: _Progress,
+                  env_class: type, observer: Callable[[Lockstep], None] | None, episode_log: _EpisodeLog,
                   result: EvalResult) -> None:
     """The lockstep loop: each free worker takes the next pending episode; every step, one batched policy call
     for all workers whose episode goes on."""
@@ -252,32 +290,12 @@ def _run_episodes(options: EvalOptions, policy: Any, pending: list[EpisodeSpec],
     steps: dict[int, int] = {}
     started: dict[int, float] = {}
     frames: dict[int, list[np.ndarray]] = {}
-    episodes_file = open(Path(options.out) / EPISODES_FILE, "a")  # noqa: SIM115 (closed below)
 
     def begin(index: int) -> None:
         spec = queue.pop()
         running[index], steps[index], started[index], frames[index] = spec, 0, time.monotonic(), []
         policy.start(index, spec.seed, statistics[spec.suite])
         workers.send(index, "begin", spec)
-
-    def finish(index: int, success: bool, error: str | None) -> None:
-        spec = running.pop(index)
-        record = {"suite": spec.suite, "task": spec.task, "trial": spec.trial, "init_state": spec.trial,
-                  "instruction": spec.instruction, "success": success, "steps": steps[index],
-                  "seconds": round(time.monotonic() - started[index], 3), "seed": spec.seed, "export": digest}
-        if error:
-            record["error"] = error
-        episodes_file.write(json.dumps(record) + "\n")
-        episodes_file.flush()
-        os.fsync(episodes_file.fileno())
-        if options.video == "all" or (options.video == "failures" and not success):
-            outcome = "success" if success else "failure"
-            name = f"{spec.suite}/task{spec.task:02d}_trial{spec.trial:02d}_{outcome}.mp4"
-            if frames[index]:
-                write_video(Path(options.out) / VIDEO_DIR / name, frames[index])
-        frames.pop(index, None)
-        result.ran += 1
-        progress.add(success)
 
     try:
         for index in range(count):
@@ -296,7 +314,9 @@ def _run_episodes(options: EvalOptions, policy: Any, pending: list[EpisodeSpec],
                     continue
                 spec = running[index]
                 if reply.kind == "done" or reply.kind == "error" or steps[index] >= spec.max_steps:
-                    finish(index, reply.kind == "done", reply.message if reply.kind == "error" else None)
+                    running.pop(index)
+                    episode_log.write(spec, reply.kind == "done", steps[index], time.monotonic() - started[index],
+                                      reply.message if reply.kind == "error" else None, frames.pop(index))
                     if queue and index in workers.alive:
                         begin(index)
                     continue
@@ -316,6 +336,22 @@ def _run_episodes(options: EvalOptions, policy: Any, pending: list[EpisodeSpec],
         for spec in reversed(queue):  # left when every worker died
             result.unfinished.append(f"{spec.suite} task {spec.task} trial {spec.trial}: not started")
     finally:
-        episodes_file.close()
-        fsync_path(Path(options.out) / EPISODES_FILE)
         workers.close()
+
+
+def _run_on_cluster(options: EvalOptions, settings: Any, pending: list[EpisodeSpec], statistics: dict[str, Any],
+                    env_class: type, episode_log: _EpisodeLog) -> None:
+    """Each episode a task on the dask cluster at ``options.scheduler``; finished ones logged as they come."""
+    from distributed import Client, as_completed
+
+    from glad_train.eval.cluster import run_episode
+
+    with Client(options.scheduler, timeout="30s") as client:
+        futures = {client.submit(run_episode, settings, statistics[spec.suite], env_class, spec,
+                                 options.num_steps_wait, options.video != "none", pure=False,
+                                 key=f"glad-eval-{episode_log.digest[7:19]}-{spec.suite}-{spec.task}-{spec.trial}"): spec
+                   for spec in pending}  # fmt: skip
+        for future in as_completed(futures):
+            outcome = future.result()
+            episode_log.write(futures[future], outcome.success, outcome.steps, outcome.seconds, outcome.error,
+                              outcome.frames)

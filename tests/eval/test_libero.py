@@ -139,3 +139,14 @@ def test_a_killed_worker_is_reported_and_its_episode_reruns_on_resume(tiny_expor
     assert [e["trial"] for e in episodes(out)] == [0] and killed == [("libero_spatial", 0, 1)]
     result = evaluate(options(tiny_export, out, trials=2, workers=1))
     assert (result.kept, result.ran) == (1, 1) and sorted(e["trial"] for e in episodes(out)) == [0, 1]
+
+
+def test_episodes_on_a_dask_cluster_are_those_of_a_local_run(tiny_export, tmp_path):
+    """--scheduler: each episode a task on a dask worker with its own policy copy; the same seeds, steps and
+    outcome as the lockstep loop here."""
+    from distributed import LocalCluster
+
+    evaluate(options(tiny_export, tmp_path / "local"))
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        result = evaluate(options(tiny_export, tmp_path / "cluster", scheduler=cluster.scheduler_address))
+    assert _comparable(tmp_path / "cluster") == _comparable(tmp_path / "local") and result.ran == 1
