@@ -2,8 +2,9 @@
 the tiny post-trained policy, real LIBERO (libero_spatial task 0, 256² agentview rendered through EGL).
 
 Each run is a fresh output folder with the same episodes (``--trials`` init states, ``--max-steps`` policy steps
-each, so every episode has the same length whatever it does). Steps per second count the lockstep loop only (from
-the first batched policy call to the last); episodes per hour the whole run, env builds included (one per worker).
+each, so every episode has the same length whatever it does). Steps per second count the lockstep loop (from the
+first batched policy call to the last: the env resets between episodes included); episodes per hour the whole run,
+env builds included (one per worker).
 Then what one H100 gives per suite for UniVLA-7B, from FLOPs, beside the simulator's cost.
 
 Usage: python bench/eval_workers.py [--export demo-output/posttrain/checkpoints/step_00000006] [--trials 4]
