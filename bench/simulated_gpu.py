@@ -3,12 +3,15 @@
     python bench/simulated_gpu.py [--fps 60 120] [--episodes 4 8]
 
 The teacher's network is replaced by a wait of 1000/fps ms per frame that releases the GIL, as a CUDA kernel does;
-its input preparation (VGGT's Pillow resize to 518x518) and its VGGT-1B-shaped output ([256, 2048] per frame) are
-real, and so is everything else: decoding, the float16 cast, the shard encoding, sha256, fsync, records, scheduling.
+its input preparation and its VGGT-1B-shaped output ([256, 2048] per frame) are real, and so is everything else:
+decoding, the float16 cast, the shard encoding, sha256, fsync, records, scheduling. Two preprocessings side by side:
+``--preprocess cpu`` (VGGT's Pillow resize to 518x518 in the worker's threads) and ``--preprocess device`` (the
+uint8 frames handed over as decoded; the device's resize and network are one call, so one wait stands for both).
 ``featcache extract`` runs with its default settings (in-process on a CPU machine, ``--threads-per-worker`` 3) and,
-side by side, with one task thread (the serial path). The rate is marginal: (frames of the large dataset - frames of
-the small one) / (difference of their wall times), so start-up does not blur it. Also: the CPU cost per frame of
-each stage, measured alone in one thread.
+for the CPU preprocessing, with one task thread (the serial path). The rate is marginal: (frames of the large
+dataset - frames of the small one) / (difference of their wall times), so start-up does not blur it; the simulated
+GPU is busy for 1/fps of each frame, so rate / fps is the fraction of the time it is kept busy. Also: the CPU cost
+per frame of each stage, measured alone in one thread.
 """
 
 from __future__ import annotations
@@ -28,16 +31,19 @@ TARGET = 0.9
 
 
 class SimulatedTeacher:
-    """VGGT-1B's input preparation (as ``VGGTTeacher.prepare``) and output shape; the network is a GIL-free wait of ``seconds_per_frame``."""
+    """VGGT-1B's input preparation (as ``PooledPatchTeacher.prepare``, on the CPU or left to the device) and output
+    shape; the device step (with ``device``: the resize too) is a GIL-free wait of ``seconds_per_frame``."""
 
-    def __init__(self, spec, seconds_per_frame: float) -> None:
+    def __init__(self, spec, seconds_per_frame: float, preprocess: str = "cpu") -> None:
         from featcache.teachers.vggt.preprocess import resize_frames
 
         self.spec, self.seconds_per_frame = spec, seconds_per_frame
         self.feature_dim = spec.feature_dim
-        self._preprocess = resize_frames
+        self._preprocess = resize_frames if preprocess == "cpu" else None
 
     def prepare(self, windows: np.ndarray) -> torch.Tensor:
+        if self._preprocess is None:
+            return torch.from_numpy(np.ascontiguousarray(windows))
         n, window = windows.shape[:2]
         images = self._preprocess(windows.reshape(n * window, *windows.shape[2:]))
         return images.reshape(n, window, *images.shape[1:])
@@ -113,15 +119,18 @@ def main() -> None:
     small, large = (sample_dataset(f"simgpu-{n}", [64] * n) for n in args.episodes)
     frames = 64 * (args.episodes[1] - args.episodes[0])
     rows = []
+    runs = (("cpu", "default (3 task threads)", None), ("cpu", "serial (1 task thread)", 1),
+            ("device", "default (3 task threads)", None))  # fmt: skip
     for fps in args.fps:
-        teacher = SimulatedTeacher(spec, 1.0 / fps)
-        task.load_teacher = lambda spec, device, teacher=teacher: teacher  # what every task of this process gets
-        for label, threads in (("default (3 task threads)", None), ("serial (1 task thread)", 1)):
+        for preprocess, label, threads in runs:
+            teacher = SimulatedTeacher(spec, 1.0 / fps, preprocess)
+            task.load_teacher = lambda spec, device, teacher=teacher: teacher  # what every task of this process gets
             seconds = {root: run_extract(root, spec, BENCH_DIR / "stores" / "simgpu.zarr", threads)
                        for root in (small, large)}  # fmt: skip
             rate = frames / (seconds[large] - seconds[small])
-            rows.append([f"{fps:g}", label, rate, rate / fps, verdict(rate / fps, TARGET, True) if threads is None else ""])
-    table(["teacher frames/s", "extract", "marginal frames/s", "of the teacher's speed", ""], rows)
+            rows.append([f"{fps:g}", preprocess, label, rate, rate / fps,
+                         verdict(rate / fps, TARGET, True) if threads is None else ""])  # fmt: skip
+    table(["teacher frames/s", "preprocess", "extract", "marginal frames/s", "GPU-busy fraction", ""], rows)
     costs = stage_costs(small, spec)
     table(["stage", "CPU ms per frame"], [[k, v] for k, v in costs.items()] + [["all", sum(costs.values())]])
     total = sum(costs.values())

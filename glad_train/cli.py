@@ -9,6 +9,7 @@ import click
 
 from featcache import FeatcacheError, __version__, click_options, configure_logging, log_format_option, reported
 from glad_train.config import PosttrainConfig, PretrainConfig
+from glad_train.eval.command import eval_command, serve_command
 
 __all__ = ["main"]
 
@@ -68,6 +69,9 @@ def posttrain(**options: Any) -> None:
     """
     _run(PosttrainConfig, "posttrain", options)
 
+
+main.add_command(eval_command)
+main.add_command(serve_command)
 
 if __name__ == "__main__":
     main()
