@@ -52,3 +52,37 @@ def test_every_name_imported_across_modules_is_exported():
             if exports is None or imported not in exports:
                 unexported.append(f"{path.relative_to(ROOT)}:{line} imports {imported} from {module}")
     assert not unexported, "names imported but not in their module's __all__:\n" + "\n".join(unexported)
+
+
+# Names outside code imports (issue 31 kept each where it was): a move must leave them importable from here.
+OUTSIDE_NAMES = {
+    "featcache.store": ["open_store"],
+    "featcache.sources": ["SourceSpec", "open_source"],
+    "featcache.teachers.vggt": ["VGGTConfig", "load_aggregator"],
+    "featcache.teachers.lam": ["LAMConfig", "load_lam"],
+    "featcache.teachers.pi3": ["Pi3Config", "load_pi3", "preprocess"],
+    "glad_train.model.univla": ["build_univla", "load_univla", "apply_lora", "pixel_values", "resize_frame"],
+    "glad_train.model.action_decoder": ["ActionDecoder", "load_action_decoder"],
+    "glad_train.model.posttrain": ["action_losses"],
+    "glad_train.data.tokens": ["ACT_TOKENS", "load_tokenizer"],
+    "glad_train.data.chunks": ["GRIPPER", "ActionStatistics", "read_actions", "univla_gripper"],
+    "glad_train.data": ["crop_targets"],
+    "glad_train.eval": ["policy_image", "ActionEnsemble"],
+}
+
+
+def _importable(module: str, name: str) -> bool:
+    """Whether ``from module import name`` works: a name of the module, or a submodule of that name."""
+    if hasattr(importlib.import_module(module), name):
+        return True
+    try:
+        importlib.import_module(f"{module}.{name}")
+    except ModuleNotFoundError:
+        return False
+    return True
+
+
+def test_the_names_outside_code_imports_are_where_they_were():
+    missing = [f"{module}.{name}" for module, names in OUTSIDE_NAMES.items()
+               for name in names if not _importable(module, name)]  # fmt: skip
+    assert not missing
