@@ -41,6 +41,8 @@ _EXPORTS = {
     # files, logs, lazy packages
     "checksum_file": "fsutil",
     "fsync_path": "fsutil",
+    "now": "fsutil",
+    "write_json_atomic": "fsutil",
     "configure_logging": "logs",
     "lazy_exports": "lazy",
     # errors

@@ -4,7 +4,7 @@ action ensembling (``ActionEnsemble``), the policy (``LiberoPolicy``) and the ev
 Each name is loaded from its submodule on first use: ``glad-train eval`` checks its options before torch is imported.
 """
 
-from featcache.lazy import lazy_exports
+from featcache import lazy_exports
 
 _EXPORTS = {
     "ActionEnsemble": "ensemble",

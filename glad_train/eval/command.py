@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from featcache.errors import BadInputError, FeatcacheError
+from featcache import BadInputError, FeatcacheError
 from glad_train.errors import ConfigError
 from glad_train.eval.protocol import LATENT_READINGS, NUM_STEPS_WAIT, PRECISIONS, TRIALS, UNIVLA_SEED, VIDEO_MODES
 from glad_train.eval.suites import SUITES

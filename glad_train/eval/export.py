@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from featcache.fsutil import checksum_file
+from featcache import checksum_file
 from glad_train.data.tokens import UniVLATokenizer, load_tokenizer
 from glad_train.eval.errors import EvalConfigError
 

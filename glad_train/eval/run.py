@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from featcache.fsutil import fsync_path, now, write_json_atomic
+from featcache import fsync_path, now, write_json_atomic
 from glad_train.eval.env import LiberoEnv, libero_modules, suite_tasks
 from glad_train.eval.errors import EvalConfigError, EvalError, SimulatorError
 from glad_train.eval.export import read_export
