@@ -5,12 +5,14 @@ No TensorFlow: the protobuf wire format of ``Example`` is small enough to write 
 
 from __future__ import annotations
 
+import io
 import json
 import struct
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from featcache.sample.episodes import SampleEpisode
 from featcache.sources.rlds.tfrecord import masked_crc
@@ -58,9 +60,10 @@ def write_tfrecord(path: Path, records: Iterable[bytes]) -> None:
 
 
 def _jpeg(frame: np.ndarray) -> bytes:
-    import cv2
-
-    return cv2.imencode(".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    """TensorFlow's ``encode_jpeg`` at its default quality, as Pillow's quality-95 encoder reproduces it."""
+    encoded = io.BytesIO()
+    Image.fromarray(frame).save(encoded, format="JPEG", quality=95)
+    return encoded.getvalue()
 
 
 def write_rlds_episodes(root: Path, episodes: Iterable[SampleEpisode], cameras: Sequence[str], name: str,

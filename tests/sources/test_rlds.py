@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import simplejpeg
 from click.testing import CliRunner
 from PIL import Image
 
@@ -21,6 +22,7 @@ from featcache.sources import SourceSpec, open_source
 from featcache.sources.rlds import RLDSSource
 from featcache.sources.rlds.tfrecord import iter_records, parse_example
 from featcache.store import open_store
+from tests.conftest import REFERENCE_DIR
 from tests.helpers import v2_frame, write_rlds_dataset, write_v2_dataset
 
 SHARDS = [[5, 3], [7]]  # two shards, episodes of different lengths
@@ -31,9 +33,8 @@ def rlds(tmp_path_factory) -> Path:
     return write_rlds_dataset(tmp_path_factory.mktemp("rlds") / "sample_rlds" / "1.0.0", SHARDS)
 
 
-def _pillow(data: bytes) -> np.ndarray:
-    with Image.open(io.BytesIO(data)) as image:
-        return np.asarray(image.convert("RGB"))
+def _as_tensorflow_decodes(data: bytes) -> np.ndarray:
+    return simplejpeg.decode_jpeg(bytes(data), colorspace="RGB", fastdct=True, fastupsample=False)
 
 
 def test_episodes_in_tfds_order_frames_in_step_order(rlds):
@@ -45,9 +46,45 @@ def test_episodes_in_tfds_order_frames_in_step_order(rlds):
     # Independently: the second shard's only record, its camera's JPEGs decoded one by one.
     shard = sorted(rlds.glob("*.tfrecord-*"))[1]
     (_, data), = list(iter_records(shard))
-    expected = np.stack([_pillow(b) for b in parse_example(data)["steps/observation/wrist_image"]])
+    expected = np.stack([_as_tensorflow_decodes(b) for b in parse_example(data)["steps/observation/wrist_image"]])
     assert np.array_equal(source.frames("wrist_image", source.info.episodes[2], 0, 7), expected)
     assert np.array_equal(source.frames("wrist_image", source.info.episodes[2], 2, 5), expected[2:5])
+
+
+def test_jpeg_frames_are_the_frames_tensorflow_decodes(tmp_path):
+    """LIBERO renders stored as TFDS stores them (TensorFlow's quality-95 JPEG, which Pillow's encoder reproduces):
+    the frames are TensorFlow's own round trip of the render, so resized as UniVLA resizes them they are the policy
+    images TensorFlow made (``libero_eval_images_ref_a``), to a level."""
+    from safetensors.numpy import load_file
+
+    from featcache.sample.episodes import SampleEpisode
+    from featcache.sample.rlds import write_rlds_episodes
+    from glad_train.eval.image import jpeg_round_trip, tf_resize
+
+    reference = load_file(REFERENCE_DIR / "libero_eval_images_ref_a.safetensors")
+    stored = np.ascontiguousarray(reference["agentview_uint8"][:, ::-1, ::-1])  # LIBERO's RLDS frames: rotated 180°
+    steps = len(stored)
+    episode = SampleEpisode(0, "put the bowl on the plate", {"agentview": stored},
+                            np.zeros((steps, 8), np.float32), np.zeros((steps, 7), np.float32))  # fmt: skip
+    root = write_rlds_episodes(tmp_path / "libero" / "1.0.0", [episode], ["agentview"], "libero_reference")
+    source = open_source(SourceSpec(root=str(root)))
+    frames = source.frames("agentview", source.info.episodes[0], 0, steps)
+    for frame, render, policy_image in zip(frames, stored, reference["policy_image_uint8"], strict=True):
+        assert np.array_equal(frame, jpeg_round_trip(render))
+        assert np.abs(tf_resize(frame).astype(np.int16) - policy_image).max() <= 1
+
+
+def test_a_store_decoded_another_way_is_refused_as_a_changed_dataset(rlds, tiny_teacher, tmp_path, monkeypatch):
+    import featcache.sources.rlds.source as module
+
+    store = str(tmp_path / "s.zarr")
+    options = dict(frames_per_shard=4, progress=False)
+    with monkeypatch.context() as before:  # as featcache decoded before: Pillow's decoder
+        before.setattr(module, "JPEG_DECODER", "Pillow", raising=False)
+        before.setattr(simplejpeg, "decode_jpeg", lambda data, **_: np.asarray(Image.open(io.BytesIO(data))))
+        extract(SourceSpec(root=str(rlds)), tiny_teacher, ExtractOptions(out=store, **options))
+    with pytest.raises(FeatcacheError, match=r"its first 3 episodes are no longer those store"):
+        extract(SourceSpec(root=str(rlds)), tiny_teacher, ExtractOptions(out=store, **options))
 
 
 def test_the_index_is_read_once_and_kept_while_the_shards_stay(rlds, monkeypatch):

@@ -6,6 +6,11 @@ nested keys flattened with ``/``: ``steps/observation/<camera>`` a bytes list of
 frames, ``steps/action``, ``steps/language_instruction``, ``steps/is_first``/``is_last``. Episodes are in TFDS order
 (shards in order, records in order), frames in step order, and the global frame index is the running step count.
 
+JPEG frames are decoded as TensorFlow's ``decode_jpeg`` decodes them, which is what the policies trained on these
+folders saw: libjpeg-turbo with its fast integer IDCT (Pillow's decoder differs by about one level in 255 on average,
+up to 13 on LIBERO frames); PNG frames by Pillow, which is exact. The decoder is part of the dataset's fingerprint, so
+a store decoded another way is a changed dataset, refused, never extended.
+
 Opening reads every record once to index the episodes (where each record is, its step count, its instruction); the
 index is kept in featcache's cache folder under the shards' names, sizes and mtimes, so later opens read no shard.
 """
@@ -23,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import simplejpeg
 from PIL import Image
 
 from featcache.cache import cache_dir
@@ -38,7 +44,10 @@ CODEBASE = "rlds"
 STEPS = "steps/"
 CAMERA_PREFIX = "steps/observation/"
 _SHARD = re.compile(r"^(?P<name>.+)-(?P<split>[a-z]+)\.tfrecord-(?P<index>\d+)-of-(?P<count>\d+)$")
-_IMAGE_MAGIC = (b"\xff\xd8\xff", b"\x89PNG")
+_JPEG_MAGIC, _PNG_MAGIC = b"\xff\xd8\xff", b"\x89PNG"
+_IMAGE_MAGIC = (_JPEG_MAGIC, _PNG_MAGIC)
+# How frames are decoded, in the dataset's fingerprint: another decoding of the same bytes is other frames.
+JPEG_DECODER = "libjpeg-turbo fast integer IDCT (TensorFlow's decode_jpeg)"
 
 
 def is_rlds(root: Path) -> bool:
@@ -119,14 +128,17 @@ def _cached_index(root: Path, shards: list[Path]) -> list[list[_Indexed]]:
 
 def _decode_image(data: bytes, what: str) -> np.ndarray:
     try:
+        if data.startswith(_JPEG_MAGIC):
+            return simplejpeg.decode_jpeg(data, colorspace="RGB", fastdct=True, fastupsample=False)
         with Image.open(io.BytesIO(data)) as image:
             return np.asarray(image.convert("RGB"))
-    except Exception as err:  # Pillow's errors for broken bytes vary
+    except Exception as err:  # the decoders' errors for broken bytes vary
         raise SourceError(f"{what}: the image bytes cannot be decoded ({err})") from None
 
 
 class RLDSSource(FrameSource):
-    """Frames of an RLDS folder (``SourceSpec.root``), decoded with Pillow, one episode record at a time."""
+    """Frames of an RLDS folder (``SourceSpec.root``), decoded as TensorFlow decodes them, one episode record at a
+    time."""
 
     declared_shape = "the dataset's first are"
 
@@ -166,7 +178,8 @@ class RLDSSource(FrameSource):
             cameras=cameras, camera_storage=dict.fromkeys(cameras, "image"), episodes=tuple(episodes),
             # The shards' bytes are the content check's; their names, each episode's place, length and task are the
             # episodes' own fingerprints, so a shard added at the end is growth.
-            header_fingerprint=fingerprint({"format": CODEBASE, "cameras": list(available)}),
+            header_fingerprint=fingerprint({"format": CODEBASE, "cameras": list(available),
+                                            "jpeg_decoder": JPEG_DECODER}),
             episode_fingerprints=tuple(fingerprint({"shard": w.shard, "offset": w.record.offset,
                                                     "length": w.record.length, "steps": w.steps, "task": w.task})
                                        for w in flat),
