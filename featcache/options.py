@@ -33,6 +33,14 @@ __all__ = [
 ON_ERROR = ("fail", "skip-episode")
 TARGET_DTYPES = (OWN_DTYPE, *ENCODINGS)
 DEFAULT_WORKER_FAILURES = 3
+# Sane bounds of the counts a run takes: past them a value is a typo or an attack (a shard of 2**63 frames is a
+# store no run can fill), refused before anything is created.
+MAX_FRAMES_PER_SHARD = 1 << 16
+MAX_BATCH_SIZE = 4096
+MAX_WORKERS = 1024
+MAX_THREADS_PER_WORKER = 256
+MAX_IN_FLIGHT = 1 << 16
+MAX_WORKER_FAILURES = 1000
 _LAYOUT_DEFAULTS = {f.name: f.default for f in fields(StoreLayout)}
 
 
@@ -73,7 +81,7 @@ class ExtractOptions(_Options):
     out: str = _option("", "The store to create or resume (a .zarr folder).", "--out", "store", key="path", path=True,
                        required=True)  # fmt: skip
     frames_per_shard: int = _option(_LAYOUT_DEFAULTS["frames_per_shard"], "Frames per shard (the write unit).",
-                                    "--frames-per-shard", "store")  # fmt: skip
+                                    "--frames-per-shard", "store", bounds=(1, MAX_FRAMES_PER_SHARD))  # fmt: skip
     compressor: str = _option(_LAYOUT_DEFAULTS["compressor"], "Codec of the array extracted (none, zstd, blosc).",
                               "--compressor", "store", choices=COMPRESSORS)  # fmt: skip
     target_dtype: str = _option(
@@ -82,28 +90,30 @@ class ExtractOptions(_Options):
         "a fixed randomized Hadamard rotation, int8 codes with one float16 scale per token; docs/store-format.md).",
         "--target-dtype", "store", choices=TARGET_DTYPES,
     )  # fmt: skip
-    batch_size: int = _option(8, "Windows per teacher forward pass.", "--batch-size", "cluster")
+    batch_size: int = _option(8, "Windows per teacher forward pass.", "--batch-size", "cluster",
+                              bounds=(1, MAX_BATCH_SIZE))  # fmt: skip
     workers: int | None = _option(
         None,
         "Worker processes of a local dask cluster; 0 runs in-process. Default: one per GPU with --device cuda, "
         "in-process on the CPU.",
-        "--workers", "cluster",
+        "--workers", "cluster", bounds=(0, MAX_WORKERS),
     )  # fmt: skip
     threads_per_worker: int = _option(
         3,
         "Shards each worker (or the in-process run) works on at once: while one runs the teacher, the others decode, "
         "prepare and write.",
-        "--threads-per-worker", "cluster",
+        "--threads-per-worker", "cluster", bounds=(1, MAX_THREADS_PER_WORKER),
     )  # fmt: skip
     scheduler: str | None = _option(None, "Join an existing dask cluster: tcp://HOST:PORT.", "--scheduler", "cluster")
     device: str = _option("cpu", "cpu, cuda or cuda:N.", "--device", "cluster")
-    max_in_flight: int | None = _option(None, "Tasks in flight at once (default: two per task thread).", None, "cluster")
+    max_in_flight: int | None = _option(None, "Tasks in flight at once (default: two per task thread).", None, "cluster",
+                                        bounds=(1, MAX_IN_FLIGHT))  # fmt: skip
     worker_failures: int | None = _option(
         None,
         f"Times a task may lose its worker before the run gives up on it (default {DEFAULT_WORKER_FAILURES}). On an "
         "existing cluster (scheduler) that is the scheduler's own setting (distributed.scheduler.allowed-failures): "
         "a value here that differs from it is refused.",
-        None, "cluster",
+        None, "cluster", bounds=(0, MAX_WORKER_FAILURES),
     )  # fmt: skip
     on_error: str = _option(
         "fail", "fail: stop at the first bad episode; skip-episode: quarantine it (recorded in the store) and go on.",
@@ -122,15 +132,8 @@ class ExtractOptions(_Options):
     publish: bool = _option(True, "Publish the store for readers once it is complete.")
 
     def __post_init__(self) -> None:
+        self.check_bounds()
         checks = [
-            (self.batch_size >= 1, f"--batch-size must be >= 1, got {self.batch_size}"),
-            (self.threads_per_worker >= 1, f"--threads-per-worker must be >= 1, got {self.threads_per_worker}"),
-            (self.frames_per_shard >= 1, f"--frames-per-shard must be >= 1, got {self.frames_per_shard}"),
-            (self.workers is None or self.workers >= 0, f"--workers must be >= 0, got {self.workers}"),
-            (self.max_in_flight is None or self.max_in_flight >= 1,
-             f"cluster.max_in_flight must be >= 1, got {self.max_in_flight}"),
-            (self.worker_failures is None or self.worker_failures >= 0,
-             f"cluster.worker_failures must be >= 0, got {self.worker_failures}"),
             (self.device in ("cpu", "cuda") or self.device.startswith("cuda:"),
              f"--device must be cpu, cuda or cuda:N, got {self.device!r}"),
             (self.on_error in ON_ERROR, f"--on-error must be one of {', '.join(ON_ERROR)}, got {self.on_error!r}"),

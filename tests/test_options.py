@@ -89,3 +89,33 @@ def test_every_precision_the_cli_offers_builds_a_teacher(tiny_teacher):
     assert result.exit_code == 2 and choices == ["fp32", "bf16-autocast", "bf16"]
     for precision in choices:
         assert VGGTTeacher(tiny_teacher.build().trunk, tiny_teacher.target, precision=precision).precision == precision
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--frames-per-shard", str(2**63 - 1)], f"--frames-per-shard must be <= 65536, got {2**63 - 1}"),
+    (["--seed", str(2**64)], f"--seed must be <= {2**63 - 1}, got {2**64}"),
+    (["--seed", "-1"], "--seed must be >= 0, got -1"),
+    (["--batch-size", str(10**9)], f"--batch-size must be <= 4096, got {10**9}"),
+    (["--workers", str(10**6)], f"--workers must be <= 1024, got {10**6}"),
+    (["--threads-per-worker", str(10**6)], f"--threads-per-worker must be <= 256, got {10**6}"),
+    (["--window", str(2**31)], f"--window must be <= 1024, got {2**31}"),
+    (["--grid", "100000x4"], "--grid '100000x4': at most 1024 rows and columns"),
+])  # fmt: skip
+def test_integers_past_their_range_are_one_line_exit_2_before_any_store(sample_dataset, tmp_path, args, message):
+    store = tmp_path / "s.zarr"
+    result = CliRunner().invoke(main, ["extract", "--root", str(sample_dataset), "--teacher", "vggt-tiny",
+                                       "--random-init", "--grid", "4x4", "--out", str(store), *args])  # fmt: skip
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert not store.exists() and "Traceback" not in result.output
+
+
+def test_the_python_api_checks_the_same_bounds():
+    with pytest.raises(BadInputError, match=f"--frames-per-shard must be <= 65536, got {2**63 - 1}"):
+        ExtractOptions(out="s.zarr", frames_per_shard=2**63 - 1)
+    with pytest.raises(BadInputError, match="cluster.worker_failures must be <= 1000, got 1000000"):
+        ExtractOptions(out="s.zarr", worker_failures=10**6)
+    with pytest.raises(BadInputError, match="--workers must be a whole number, got True"):
+        ExtractOptions(out="s.zarr", workers=True)
+    with pytest.raises(BadInputError, match=f"--seed must be <= {2**63 - 1}, got {2**64}"):
+        TeacherOptions(seed=2**64)
+    assert ExtractOptions(out="s.zarr", frames_per_shard=65536, workers=0).frames_per_shard == 65536

@@ -84,7 +84,7 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
     ``JobFailed`` (nothing new published; every finished shard kept) where shards or verification fail."""
     began = time.perf_counter()
     result = JobResult(spec=spec.path, store=spec.store)
-    check_device(spec.extract)
+    check_device(spec.extract, '[cluster] device = "{}"')
     teacher = resolve_teacher(spec.source.teacher_defaults(spec.teacher)).for_device(spec.extract.device)
     source = spec.source.resolve()
     options = replace(spec.extract, overwrite=rebuild, rebuild_identical=rebuild, progress=progress, publish=False)

@@ -124,9 +124,10 @@ def store_layout(info: DatasetInfo, teacher: TeacherRecipe, options: ExtractOpti
     )
 
 
-def check_device(options: ExtractOptions) -> None:
+def check_device(options: ExtractOptions, setting: str = "--device {}") -> None:
     """Refuse, before any work and before anything is recorded, a CUDA device this machine does not have (a run on
-    an existing cluster, ``--scheduler``, is its workers' business)."""
+    an existing cluster, ``--scheduler``, is its workers' business). ``setting`` is how the user set the device,
+    ``{}`` its value (a job spec's ``[cluster] device = "{}"``): the refusal names it, and the fix."""
     device = options.device
     if not device.startswith("cuda") or options.scheduler is not None:
         return
@@ -134,9 +135,10 @@ def check_device(options: ExtractOptions) -> None:
 
     count, index = torch.cuda.device_count(), int(device.partition(":")[2] or 0)
     if count == 0:
-        raise BadInputError(f"--device {device}: no CUDA device is visible here; use --device cpu")
+        raise BadInputError(f"{setting.format(device)}: no CUDA device is visible here; use {setting.format('cpu')}")
     if index >= count:
-        raise BadInputError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+        raise BadInputError(f"{setting.format(device)}: this machine has {count} CUDA device(s), cuda:0 to "
+                            f"cuda:{count - 1}")  # fmt: skip
 
 
 def make_executor(options: ExtractOptions) -> Executor:

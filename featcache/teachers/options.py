@@ -16,6 +16,11 @@ from featcache.teachers.kinds import TEACHER_KINDS
 
 __all__ = ["Grid", "TeacherOptions", "parse_grid"]
 
+MAX_GRID = 1024  # rows or columns of the student's patch grid
+MAX_SEED = 2**63 - 1  # a seed is recorded as a signed 64-bit integer
+MAX_WINDOW = 1024  # frames
+MAX_LAYER = 1024
+
 
 def parse_grid(value: str | tuple[int, int] | list[int]) -> tuple[int, int]:
     """``"16x16"``, ``"16"`` or ``[16, 16]`` → ``(16, 16)``."""
@@ -27,6 +32,8 @@ def parse_grid(value: str | tuple[int, int] | list[int]) -> tuple[int, int]:
         parts *= 2
     if len(parts) != 2 or min(parts) < 1:
         raise BadInputError(f"--grid {value!r}: expected ROWSxCOLS or N, e.g. 16x16")
+    if max(parts) > MAX_GRID:
+        raise BadInputError(f"--grid {value!r}: at most {MAX_GRID} rows and columns")
     return parts[0], parts[1]
 
 
@@ -62,11 +69,12 @@ class TeacherOptions(Options):
     )  # fmt: skip
     random_init: bool = option(False, "Random weights (demos only; recorded as not a real teacher).", "--random-init",
                                "teacher", is_flag=True)  # fmt: skip
-    seed: int = option(0, "Seed of --random-init.", "--seed", "teacher")
+    seed: int = option(0, "Seed of --random-init.", "--seed", "teacher", bounds=(0, MAX_SEED))
     grid: tuple[int, int] = option((16, 16), "Student patch grid the features are pooled to.", "--grid", "teacher",
                                    type=Grid())  # fmt: skip
-    layer: int = option(-1, "Aggregator layer (-1 = last).", "--layer", "teacher")
-    window: int = option(1, "Frames per window, ending at the target frame.", "--window", "teacher")
+    layer: int = option(-1, "Aggregator layer (-1 = last).", "--layer", "teacher", bounds=(-MAX_LAYER, MAX_LAYER))
+    window: int = option(1, "Frames per window, ending at the target frame.", "--window", "teacher",
+                         bounds=(1, MAX_WINDOW))  # fmt: skip
     precision: str | None = option(
         None,
         "fp32, bf16-autocast or bf16 (bf16 weights). Default: fp32 on the CPU, bf16-autocast on CUDA (docs/teacher.md "
@@ -80,8 +88,9 @@ class TeacherOptions(Options):
         "univla-lam: frame t is paired with frame t + window - 1 (the episode's last, near its end). Default: the "
         "--dataset preset's window (12 for LIBERO, UniVLA's post-training), else 10, UniVLA's pretraining window; it "
         "uses 3 for low-frequency datasets, 15 for high-frequency ones.",
-        "--lam-window", "teacher",
+        "--lam-window", "teacher", bounds=(1, MAX_WINDOW),
     )  # fmt: skip
 
     def __post_init__(self) -> None:
+        self.check_bounds()
         object.__setattr__(self, "grid", parse_grid(self.grid))
