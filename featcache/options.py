@@ -13,6 +13,7 @@ from featcache.encodings import ENCODINGS, OWN_DTYPE
 from featcache.errors import BadInputError
 from featcache.option_fields import Options as _Options
 from featcache.option_fields import option as _option
+from featcache.sources.registry import dataset_preset, dataset_presets, resolve_source
 from featcache.store.layout import StoreLayout
 from featcache.store.records import VERIFY_LEVELS
 from featcache.teachers.kinds import teacher_kind
@@ -44,10 +45,17 @@ MAX_WORKER_FAILURES = 1000
 _LAYOUT_DEFAULTS = {f.name: f.default for f in fields(StoreLayout)}
 
 
+def _dataset_help() -> str:
+    """``--dataset``'s help, naming every preset of ``featcache/datasets.toml``."""
+    presets = dataset_presets().values()
+    found = ", ".join(p.name for p in presets if p.format != "rlds")
+    on_disk = ", ".join(p.name for p in presets if p.format == "rlds")
+    return f"A preset from `featcache datasets`: {found}; an RLDS folder given with --rlds DIR: {on_disk}."
+
+
 @dataclass(frozen=True)
 class SourceOptions(_Options):
-    dataset: str | None = _option(None, "A preset from `featcache datasets` (bridge, bridge-orig, libero, "
-                                  "libero-spatial|object|goal|10).", "--dataset", "source")  # fmt: skip
+    dataset: str | None = _option(None, _dataset_help(), "--dataset", "source")
     root: str | None = _option(None, "A local dataset folder: LeRobot (v2.0, v2.1 or v3.0), or RLDS as --rlds.",
                                "--root", "source", path=True)  # fmt: skip
     rlds: str | None = _option(None, "A local RLDS folder as TFDS writes it (dataset_info.json beside "
@@ -59,8 +67,6 @@ class SourceOptions(_Options):
     cameras: tuple[str, ...] = _option((), "Camera feature key; repeat for several.", "--camera", "source", multiple=True)
 
     def resolve(self):
-        from featcache.sources.registry import resolve_source
-
         return resolve_source(self.dataset, self.root, self.repo_id, tuple(self.cameras), self.revision, self.rlds)
 
     def teacher_defaults(self, teacher: TeacherOptions) -> TeacherOptions:
@@ -70,8 +76,6 @@ class SourceOptions(_Options):
         takes = kind is not None and "lam_window" in kind.options and teacher.name in kind.presets
         if self.dataset is None or teacher.lam_window is not None or not takes:
             return teacher
-        from featcache.sources.registry import dataset_preset
-
         window = dataset_preset(self.dataset).lam_window
         return teacher if window is None else replace(teacher, lam_window=window)
 

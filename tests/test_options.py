@@ -119,3 +119,14 @@ def test_the_python_api_checks_the_same_bounds():
     with pytest.raises(BadInputError, match=f"--seed must be <= {2**63 - 1}, got {2**64}"):
         TeacherOptions(seed=2**64)
     assert ExtractOptions(out="s.zarr", frames_per_shard=65536, workers=0).frames_per_shard == 65536
+
+
+def test_extract_help_names_every_dataset_preset_and_each_teachers_weights():
+    from featcache.sources import dataset_presets
+    from featcache.teachers.kinds import TEACHER_KINDS
+
+    result = CliRunner().invoke(main, ["extract", "--help"], terminal_width=10_000, max_content_width=10_000)
+    lines = {line.split()[0]: line for line in result.output.splitlines() if line.strip().startswith("--")}
+    assert all(name in lines["--dataset"] for name in dataset_presets())
+    assert "bridge-oxe" in lines["--dataset"] and "libero-10-rlds" in lines["--dataset"]
+    assert all(kind.weights_hint in lines["--teacher-weights"] for kind in TEACHER_KINDS.values())

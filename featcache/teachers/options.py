@@ -56,17 +56,17 @@ def _teacher_help() -> str:
             "ones are for demos and tests, with --random-init.")  # fmt: skip
 
 
+def _weights_help() -> str:
+    hints = [f"{kind.name}, {kind.weights_hint}" for kind in TEACHER_KINDS.values()]
+    return f"The teacher's checkpoint: for {'; for '.join(hints)}."
+
+
 @dataclass(frozen=True)
 class TeacherOptions(Options):
     name: str = option("vggt-1b", _teacher_help(), "--teacher", "teacher")
     config: str | None = option(None, "A config JSON of the teacher's kind (any size).", "--teacher-config", "teacher",
                                 path=True)  # fmt: skip
-    weights: str | None = option(
-        None,
-        "Checkpoint: local .safetensors/.pt or a hub id (facebook/VGGT-1B); for univla-lam, lam-stage-2.ckpt or "
-        "qwbu/univla-latent-action-model.",
-        "--teacher-weights", "teacher",
-    )  # fmt: skip
+    weights: str | None = option(None, _weights_help(), "--teacher-weights", "teacher")
     random_init: bool = option(False, "Random weights (demos only; recorded as not a real teacher).", "--random-init",
                                "teacher", is_flag=True)  # fmt: skip
     seed: int = option(0, "Seed of --random-init.", "--seed", "teacher", bounds=(0, MAX_SEED))
