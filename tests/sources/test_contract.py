@@ -185,6 +185,7 @@ def test_a_registered_format_is_extracted_and_verified_with_nothing_else_changed
                                                                                  tmp_path):  # fmt: skip
     from featcache.runner import ExtractOptions, extract
     from featcache.store import open_store
+    from featcache.arrays import FEATURES
     from featcache.verify import verify_store
 
     root = folders("npy")
@@ -193,7 +194,7 @@ def test_a_registered_format_is_extracted_and_verified_with_nothing_else_changed
     assert summary.frames == sum(LENGTHS)
     store = open_store(tmp_path / "s.zarr")
     assert store.provenance.dataset.repo_id == "npy/npy" and store.is_complete
-    assert verify_store(tmp_path / "s.zarr", recompute=2).ok  # reopens the folder by its format
+    assert verify_store(tmp_path / "s.zarr", recompute=2, array=FEATURES).ok  # reopens the folder by its format
 
 
 def test_the_sources_import_nothing_of_the_store(folders):
