@@ -37,6 +37,7 @@ SCALE_BYTES = 2  # one float16 per token
 UNWRITTEN_CODE = -128  # the fill value: no code takes it (codes are clipped to ±127)
 _LEVELS = 127
 QUANTISER_FORMAT = "featcache-int8-hadamard-1"
+_FLOAT16_MAX = float(np.finfo(np.float16).max)  # rows are served as float16: so is a mean of them
 
 
 def rotation_signs(seed: int, dim: int) -> np.ndarray:
@@ -151,25 +152,44 @@ class Int8Quantiser:
         return codes, scales
 
     def decode(self, stored: np.ndarray) -> np.ndarray:
-        """Stored rows → the rows, float16."""
+        """Stored rows → the rows, float16 (Inf where damaged codes overflow it: readers and verify refuse those)."""
         codes, scales = self.split(stored)
-        return self.unrotate(per_token_dequantise(codes, scales)).astype(np.float16)
+        with np.errstate(over="ignore"):
+            return self.unrotate(per_token_dequantise(codes, scales)).astype(np.float16)
 
     def to_dict(self) -> dict[str, Any]:
         return {"format": QUANTISER_FORMAT, "seed": self.seed, "mean": self.mean.astype(np.float32).tolist(),
                 "signs": np.packbits(self.signs > 0).tobytes().hex(), "digest": self.digest}  # fmt: skip
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], where: str) -> Int8Quantiser:
+    def from_dict(cls, data: Any, where: str, width: int | None = None) -> Int8Quantiser:
+        """The quantiser a file holds, checked for sense (a mean of ``width`` finite channels within float16's
+        range, its signs and seed) as well as its digest; ``ValueError`` naming ``where`` otherwise."""
+        if not isinstance(data, dict):
+            raise ValueError(f"{where}: not a quantiser (a JSON {type(data).__name__}, not an object)")
         if data.get("format") != QUANTISER_FORMAT:
             raise ValueError(f"{where}: quantiser format {data.get('format')!r}, this featcache reads "
                              f"{QUANTISER_FORMAT!r}")  # fmt: skip
+        mean, seed, signs = data.get("mean"), data.get("seed"), data.get("signs")
+        if not isinstance(mean, list) or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in mean):
+            raise ValueError(f"{where}: not a quantiser (its mean is not a list of numbers)")
+        dim = len(mean)
+        if dim < 1 or dim & (dim - 1) or (width is not None and dim != width):
+            wanted = f"the rows' width, {width}" if width is not None else "a power of two"
+            raise ValueError(f"{where}: not a quantiser (its mean has {dim} channels, not {wanted})")
+        values = np.asarray(mean, dtype=np.float64)
+        if not (np.isfinite(values).all() and np.abs(values).max() <= _FLOAT16_MAX):
+            raise ValueError(f"{where}: not a quantiser (its mean holds values that are not finite float16 values)")
+        if not isinstance(seed, int) or isinstance(seed, bool) or not -(2**63) <= seed < 2**63:
+            raise ValueError(f"{where}: not a quantiser (its seed {seed!r} is not a 64-bit integer)")
         try:
-            mean = np.asarray(data["mean"], dtype=np.float32)
-            bits = np.unpackbits(np.frombuffer(bytes.fromhex(data["signs"]), dtype=np.uint8))[: len(mean)]
-            quantiser = cls(mean, int(data["seed"]), np.where(bits == 1, 1.0, -1.0).astype(np.float32))
-        except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"{where}: not a quantiser ({err})") from None
+            packed = bytes.fromhex(signs) if isinstance(signs, str) else None
+        except ValueError:
+            packed = None
+        if packed is None or len(packed) != -(-dim // 8):
+            raise ValueError(f"{where}: not a quantiser (its signs are not {-(-dim // 8)} bytes of hex)")
+        bits = np.unpackbits(np.frombuffer(packed, dtype=np.uint8))[:dim]
+        quantiser = cls(values.astype(np.float32), seed, np.where(bits == 1, 1.0, -1.0).astype(np.float32))
         if quantiser.digest != data.get("digest"):
             raise ValueError(f"{where}: its mean and seed do not match its digest (the file is damaged)")
         return quantiser

@@ -81,10 +81,19 @@ def check_shard(job: VerifyJob, unit: ShardUnit) -> ShardCheck:
     start, stop = record.start, record.stop
     quarantined = {q["episode"] for q in record.quarantined} | {q.episode for q in store.quarantine if q.camera == camera}
     expected = ~np.isin(store.episode_index(camera, start, stop), list(quarantined))
-    bad = store.layout.encoding.invalid_rows(rows) & expected
+    encoding, array = store.layout.encoding, store.layout.array
+    bad = encoding.invalid_rows(rows) & expected
     if bad.any():
-        return ShardCheck(camera, shard, None, f"camera {camera}: shard {shard} of {store.layout.array} holds "
-                          f"{store.layout.encoding.invalid} at frames {(start + np.flatnonzero(bad)).tolist()[:8]}")  # fmt: skip
+        return ShardCheck(camera, shard, None, f"camera {camera}: shard {shard} of {array} holds "
+                          f"{encoding.invalid} at frames {(start + np.flatnonzero(bad)).tolist()[:8]}")  # fmt: skip
+    if not encoding.stores_rows_as_served and expected.any():
+        # The rows as a reader is served them: valid codes may still decode to Inf (a scale or a state out of range).
+        decoded = encoding.decode(rows[expected], store.book.encoding_state(camera))
+        nonfinite = ~np.isfinite(decoded.reshape(len(decoded), -1)).all(axis=1)
+        if nonfinite.any():
+            frames = (start + np.flatnonzero(expected)[nonfinite]).tolist()
+            return ShardCheck(camera, shard, None, f"camera {camera}: shard {shard} of {array} decodes to non-finite "
+                              f"rows at frames {frames[:8]} (its codes, scales or {encoding.state_name} are damaged)")  # fmt: skip
     return ShardCheck(camera, shard, record)
 
 

@@ -65,8 +65,9 @@ class RowEncoding(ABC):
         None where the encoding keeps none, or where no row is valid yet."""
         return None
 
-    def read_state(self, data: dict[str, Any], where: str) -> EncodingState:
-        """The state a ``state_file`` holds; ``ValueError`` naming ``where`` if it is not one."""
+    def read_state(self, data: Any, where: str, row_shape: tuple[int, ...]) -> EncodingState:
+        """The state a ``state_file`` holds (parsed JSON, of any type), for rows of ``row_shape``, checked for sense;
+        ``ValueError`` naming ``where`` if it is not one."""
         raise ValueError(f"{where}: the {self.name} encoding keeps no state")
 
     @abstractmethod

@@ -48,8 +48,8 @@ class Int8Encoding(RowEncoding):
         valid = _valid(rows)
         return Int8Quantiser.fit(rows[valid], ROTATION_SEED) if valid.any() else None
 
-    def read_state(self, data: dict[str, Any], where: str) -> Int8Quantiser:
-        return Int8Quantiser.from_dict(data, where)
+    def read_state(self, data: Any, where: str, row_shape: tuple[int, ...]) -> Int8Quantiser:
+        return Int8Quantiser.from_dict(data, where, width=row_shape[-1])
 
     def encode(self, rows: np.ndarray, state: Int8Quantiser | None) -> np.ndarray:
         valid = _valid(rows)

@@ -146,7 +146,7 @@ class ShardBook:
         if camera not in self._states:
             path = self._file(self.layout.state_path(camera))
             try:
-                self._states[camera] = encoding.read_state(json.loads(path.read_text()), str(path))
+                self._states[camera] = encoding.read_state(json.loads(path.read_text()), str(path), self.layout.row_shape)
             except FileNotFoundError:
                 raise StoreError(f"store {self.path}: camera {camera} has no {encoding.state_name} ({path} is "
                                  "missing)") from None  # fmt: skip

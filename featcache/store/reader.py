@@ -373,6 +373,10 @@ class FeatureStore:
         if as_stored:
             return stored
         decoded = encoding.decode(stored, self.book.encoding_state(camera))
+        nonfinite = ~np.isfinite(decoded.reshape(len(decoded), -1)).all(axis=1)
+        if nonfinite.any():  # valid codes that decode to Inf: a scale or a state out of range, never served
+            raise StoreError(f"store {self.path}: camera {camera}: frames {listed(rows[nonfinite].tolist())} decode to "
+                             "non-finite rows; check the store with featcache verify")  # fmt: skip
         if out is None:
             return decoded
         out[...] = decoded

@@ -154,6 +154,65 @@ def test_a_quantiser_that_is_not_the_one_a_shard_was_encoded_with_is_refused(sto
         open_store(copy).targets(TOP, [0])
 
 
+def _rewrite_quantiser(store: Path, text: str) -> None:
+    """The camera's quantiser file replaced by ``text``, and every record of the camera edited to name its digest
+    (what an attacker who edits the records too does)."""
+    (store / TOP / "features" / "_quantiser.json").write_text(text)
+    try:
+        digest = json.loads(text)["digest"]
+    except (TypeError, KeyError, ValueError):
+        return
+    for path in (store / TOP / "features").glob("_records/*.json"):
+        record = json.loads(path.read_text())
+        if record["quantiser"] is not None:
+            path.write_text(json.dumps(record | {"quantiser": digest}))
+
+
+@pytest.mark.parametrize("junk", [
+    "[]", "7", '"quantiser"', '{"format": "featcache-int8-hadamard-1"}',
+    Int8Quantiser(np.full(128, np.nan, dtype=np.float32), ROTATION_SEED).to_json(),
+    Int8Quantiser(np.full(128, np.inf, dtype=np.float32), ROTATION_SEED).to_json(),
+    Int8Quantiser(np.full(128, 1e30, dtype=np.float32), ROTATION_SEED).to_json(),
+    Int8Quantiser(np.zeros(64, dtype=np.float32), ROTATION_SEED).to_json(),
+])  # fmt: skip
+def test_a_quantiser_that_makes_no_sense_is_refused_in_one_line_and_fails_verify(stores, junk, tmp_path):
+    import shutil
+
+    copy = Path(shutil.copytree(stores["int8"], tmp_path / "s.zarr"))
+    _rewrite_quantiser(copy, junk)
+    with pytest.raises(StoreError, match=r"_quantiser.json: (not a quantiser|quantiser format)") as refused:
+        open_store(copy).targets(TOP, [0])
+    assert "\n" not in str(refused.value)
+    result = CliRunner().invoke(main, ["verify", str(copy)])
+    assert result.exit_code != 0 and json.loads(result.stdout)["ok"] is False
+    assert "_quantiser.json" in result.stderr and "Traceback" not in result.output
+
+
+def test_rows_that_decode_to_inf_fail_verify_and_are_never_served(stores, tmp_path):
+    """Valid codes with a huge finite scale, the shard's record edited to match: every byte-level check passes."""
+    import shutil
+
+    from featcache.fsutil import checksum_file
+
+    copy = Path(shutil.copytree(stores["int8"], tmp_path / "s.zarr"))
+    store = open_store(copy)
+    _, rows = store.recorded_rows(TOP, 1)
+    rows = rows.copy()
+    rows[0, :, :-2] = 127
+    rows[0, :, -2:] = np.array([np.finfo(np.float16).max], dtype="<f2").view(np.int8)
+    shard_file = copy / store.layout.shard_key(TOP, 1)
+    shard_file.write_bytes(store.codec(TOP).encode(1, rows))
+    record_path = copy / store.layout.record_path(TOP, 1)
+    checksum, nbytes = checksum_file(shard_file)
+    record_path.write_text(json.dumps(json.loads(record_path.read_text()) | {"checksum": checksum, "nbytes": nbytes}))
+    result = CliRunner().invoke(main, ["verify", str(copy)])
+    assert result.exit_code != 0, result.output
+    assert "shard 1 of features decodes to non-finite rows at frames [4]" in result.stderr
+    with pytest.raises(StoreError, match="frames 4 decode to non-finite rows"):
+        open_store(copy).targets(TOP, [3, 4])
+    assert open_store(copy).targets(TOP, [3, 5]).dtype == np.float16
+
+
 def test_mixed_dtypes_are_refused(stores, sample_dataset, tmp_path):
     args = ["extract", "--root", str(sample_dataset), "--teacher", "vggt-tiny", "--random-init", "--seed", "1",
             "--grid", "4x4", "--frames-per-shard", "4"]  # fmt: skip
