@@ -22,6 +22,7 @@ from featcache.options import (
     VerifyOptions,
     parse_grid,
 )
+from featcache.store.records import MAX_RECOMPUTE_FRAMES
 from featcache.teachers.kinds import TEACHER_KINDS
 
 
@@ -185,7 +186,7 @@ def _summary_text(name: str, store: Any) -> str:
 @click.option("--level", type=click.Choice(VERIFY_LEVELS[1:]), default=VerifyOptions.level, show_default=True,
               help="checksums: every shard's bytes against its record, its rows valid; recompute: also --recompute "
               "random frames recomputed with the teacher and compared.")  # fmt: skip
-@click.option("--recompute", type=click.IntRange(min=1), default=VerifyOptions.recompute, show_default=True,
+@click.option("--recompute", type=click.IntRange(min=1, max=MAX_RECOMPUTE_FRAMES), default=VerifyOptions.recompute, show_default=True,
               help="Frames recomputed at --level recompute (giving it implies that level).")  # fmt: skip
 @click.option("--seed", default=0, show_default=True, help="Seed choosing the --recompute frames.")
 @click.option("--device", default="cpu", show_default=True)

@@ -13,13 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from featcache.errors import DatasetChangedError, StoreError
+from featcache.errors import BadInputError, DatasetChangedError, StoreError
 from featcache.runner.executors import Executor, InProcess
 from featcache.runner.plan import ShardUnit
 from featcache.spec import fingerprint
 from featcache.store import FeatureStore, ShardRecord, open_store
+from featcache.store.records import MAX_RECOMPUTE_FRAMES
 
-__all__ = ["ShardCheck", "VerifyJob", "VerifyReport", "check_shard", "verify_store"]
+__all__ = ["ShardCheck", "VerifyJob", "VerifyReport", "check_recompute", "check_shard", "verify_store"]
 
 _THREADS = 4  # shard checks at once in this process: hashing releases the GIL, reading waits on the disk
 
@@ -62,6 +63,13 @@ class ShardCheck:
     record: ShardRecord | None  # the shard's record, where every check passed
     problem: str | None = None
     damaged: bool = False  # its bytes do not match its record
+
+
+def check_recompute(frames: int, where: str = "--recompute") -> None:
+    """Refuse, naming ``where``, a number of frames to recompute that is not a whole number up to
+    ``MAX_RECOMPUTE_FRAMES`` (each is a teacher forward pass made while the store's lock is held)."""
+    if isinstance(frames, bool) or not isinstance(frames, int) or not 0 <= frames <= MAX_RECOMPUTE_FRAMES:
+        raise BadInputError(f"{where} must be a whole number of frames, at most {MAX_RECOMPUTE_FRAMES}, got {frames!r}")
 
 
 @lru_cache(maxsize=4)
@@ -111,7 +119,9 @@ def verify_store(
     """Check one array of a store; ``shards`` limits the checks (and the recomputed frames) to some shards, say those
     not yet verified. ``root``: the dataset's folder for ``recompute``, where it moved since the store was made.
     ``executor``: where the shard checks run (``featcache run`` uses the extraction's cluster); default: threads of
-    this process."""
+    this process. At most ``recompute`` distinct frames are recomputed (fewer where the shards hold fewer:
+    ``VerifyReport.recomputed`` says how many)."""
+    check_recompute(recompute)
     store = open_store(path, array=array)
     report = VerifyReport(store=str(path), array=array)
     layout = store.layout
@@ -159,27 +169,38 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
             "cannot recompute (give the dataset's folder with --root)"
         )
     teacher = teacher_spec.build(device)
-    rng = np.random.default_rng(seed)
+    # Distinct frames, at most every frame of the checked shards outside quarantined episodes, in store order, each
+    # shard's rows read (and its bytes checked again) once.
     quarantined = {(q.camera, q.episode) for q in store.quarantine}
+    candidates = []
+    for position, record in enumerate(report.passed):
+        frames = np.arange(record.start, record.stop)
+        episodes = store.episode_index(record.camera, record.start, record.stop)
+        left_out = [episode for camera, episode in quarantined if camera == record.camera]
+        frames = frames[~np.isin(episodes, left_out)]
+        candidates.append(np.stack([np.full(len(frames), position), frames], axis=1))
+    candidates = np.concatenate(candidates) if candidates else np.empty((0, 2), dtype=np.int64)
+    rng = np.random.default_rng(seed)
+    chosen = candidates[np.sort(rng.choice(len(candidates), size=min(count, len(candidates)), replace=False))]
+    encoding = store.layout.encoding
     worst = 0.0
-    for _ in range(count):
-        record = report.passed[int(rng.integers(len(report.passed)))]
-        camera, frame = record.camera, int(rng.integers(record.start, record.stop))
-        if (camera, int(store.episode_index(camera, frame, frame + 1)[0])) in quarantined:
-            continue
-        inputs = teacher_spec.decode(source, camera, frame, frame + 1)
-        fresh = teacher_spec.compute(teacher, inputs, 1, np.array([frame]), camera)[0]
+    for position in np.unique(chosen[:, 0]).tolist():
+        record = report.passed[position]
+        camera, state = record.camera, store.book.encoding_state(record.camera)
         # From the verified shard bytes: rows of a store not yet published are checked before readers may see them.
         _, rows = store.recorded_rows(camera, record.shard)
-        # Both as a reader is served them: the recomputation encoded as the store encodes it, then decoded. For int8,
-        # 0 where the bytes are equal, and otherwise the codes a recomputation on another device rounded the other
-        # way, measured as features.
-        encoding, state = store.layout.encoding, store.book.encoding_state(camera)
-        fresh = encoding.decode(encoding.encode(fresh[None], state), state)[0]
-        stored = encoding.decode(rows[frame - record.start][None], state)[0]
-        error = store.layout.kind.difference(fresh, stored)
-        worst = max(worst, error)
-        if error > store.layout.kind.recompute_tolerance:
-            report.problems.append(f"camera {camera}: frame {frame} differs from a recomputation (relative error {error:.3g})")
-        report.recomputed += 1
+        for frame in chosen[chosen[:, 0] == position, 1].tolist():
+            inputs = teacher_spec.decode(source, camera, frame, frame + 1)
+            fresh = teacher_spec.compute(teacher, inputs, 1, np.array([frame]), camera)[0]
+            # Both as a reader is served them: the recomputation encoded as the store encodes it, then decoded. For
+            # int8, 0 where the bytes are equal, and otherwise the codes a recomputation on another device rounded
+            # the other way, measured as features.
+            fresh = encoding.decode(encoding.encode(fresh[None], state), state)[0]
+            stored = encoding.decode(rows[frame - record.start][None], state)[0]
+            error = store.layout.kind.difference(fresh, stored)
+            worst = max(worst, error)
+            if error > store.layout.kind.recompute_tolerance:
+                report.problems.append(f"camera {camera}: frame {frame} differs from a recomputation (relative error "
+                                       f"{error:.3g})")  # fmt: skip
+            report.recomputed += 1
     report.recompute_max_error = worst

@@ -30,7 +30,7 @@ from featcache.store import (
 )
 from featcache.store.layout import DATASET_FILES
 from featcache.teachers.registry import resolve_teacher
-from featcache.verify import verify_store
+from featcache.verify import check_recompute, verify_store
 
 __all__ = ["JobResult", "JobFailed", "run_job", "EXIT_CODES", "status_of"]
 
@@ -85,6 +85,7 @@ def run_job(spec: JobSpec, rebuild: bool = False, progress: bool | None = None) 
     began = time.perf_counter()
     result = JobResult(spec=spec.path, store=spec.store)
     check_device(spec.extract)
+    check_recompute(spec.verify.recompute_frames, f"{spec.path}: verify.recompute")
     teacher = resolve_teacher(spec.source.teacher_defaults(spec.teacher)).for_device(spec.extract.device)
     source = spec.source.resolve()
     options = replace(spec.extract, overwrite=rebuild, rebuild_identical=rebuild, progress=progress, publish=False)

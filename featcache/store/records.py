@@ -11,6 +11,7 @@ from pathlib import Path
 from featcache.fsutil import checksum_file
 
 __all__ = [
+    "MAX_RECOMPUTE_FRAMES",
     "VERIFY_LEVELS",
     "ShardRecord",
     "VerifiedRecord",
@@ -22,6 +23,8 @@ __all__ = [
 # What a verification record vouches for, weakest first: nothing; the bytes against the shard's record and every row
 # valid; also some rows recomputed with the teacher.
 VERIFY_LEVELS = ("none", "checksums", "recompute")
+# The most frames one verification recomputes: each is a teacher forward pass made while the store's lock is held.
+MAX_RECOMPUTE_FRAMES = 100_000
 log = logging.getLogger("featcache")
 
 

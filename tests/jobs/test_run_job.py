@@ -270,6 +270,8 @@ def test_a_byte_flipped_in_a_published_verified_shard_is_found_and_repaired_by_t
     ('[store]\npath = 5\n', "store.path must be a string, got 5"),
     ('[store]\npath = "s"\n[verify]\nlevel = "recompute"\nrecompute = "4"\n', "verify.recompute must be a whole number, got '4'"),
     ('[store]\npath = "s"\n[verify]\nlevel = "recompute"\nrecompute = 0\n', "verify.recompute must be a whole number >= 1"),
+    ('[store]\npath = "s"\n[verify]\nlevel = "recompute"\nrecompute = 1000000\n',
+     "verify.recompute must be a whole number of frames, at most 100000, got 1000000"),
     ('[store]\npath = "s"\n[source]\nroot = 3\n', "source.root must be a string, got 3"),
     ('[store]\npath = "s"\n[teacher]\nseed = "abc"\n', "teacher.seed must be a whole number, got 'abc'"),
     ('[store]\npath = "s"\n[source]\ncameras = "top"\n', "source.cameras must be a list of strings, got 'top'"),

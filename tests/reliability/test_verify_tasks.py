@@ -39,3 +39,32 @@ def test_verification_runs_as_tasks_of_the_executor_given(dataset, tiny_teacher,
     assert [(r.camera, r.shard) for r in report.passed] == [(TOP, s) for s in range(shards)] + [
         (WRIST, s) for s in range(1, shards)]  # store order
     assert verify_store(out, array="features").ok  # in threads of this process, every shard
+
+
+def test_recompute_takes_distinct_frames_at_most_the_stores_and_refuses_an_unbounded_count(dataset, tiny_teacher,
+                                                                                           monkeypatch, tmp_path):  # fmt: skip
+    import pytest
+    from click.testing import CliRunner
+
+    from featcache.cli import main
+    from featcache.errors import BadInputError
+    from featcache.teachers.registry import spec_from_provenance
+
+    out = tmp_path / "s.zarr"
+    run_extract(dataset, tiny_teacher, out)
+    frames = open_store(out).num_frames * 2  # two cameras
+    decoded = []
+    recipe = type(spec_from_provenance(open_store(out).provenance.teacher.to_dict()))
+    original = recipe.decode
+
+    def counted(self, source, camera, start, stop):
+        decoded.append((camera, start))
+        return original(self, source, camera, start, stop)
+
+    monkeypatch.setattr(recipe, "decode", counted)
+    report = verify_store(out, recompute=frames + 4, array="features")
+    assert report.ok and report.recomputed == frames and len(set(decoded)) == len(decoded) == frames
+    with pytest.raises(BadInputError, match="at most 100000, got 1000000"):
+        verify_store(out, recompute=1_000_000, array="features")
+    refused = CliRunner().invoke(main, ["verify", str(out), "--recompute", "1000000"])
+    assert refused.exit_code == 2 and "1000000 is not in the range 1<=x<=100000" in refused.output
