@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from featcache.arrays import array_kind
-from featcache.errors import BadInputError
+from featcache.errors import BadInputError, StoreError
 from featcache.fsutil import now
 from featcache.store import (
     QuarantineEntry,
@@ -104,6 +104,8 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, *, arra
         writer.add_quarantine([QuarantineEntry(q.camera, q.episode, q.error) for q in provenance.quarantine])
         carried = sorted(set(source.arrays) - {array} - set(open_store(out, array=array).arrays))
         if carried:
+            for name in carried:
+                _check_carried(store, out, name)
             carry_other_arrays(out, store)
         summary.carried_arrays = carried
         writer.publish()
@@ -112,3 +114,17 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, *, arra
              target_dtype, summary.shards_converted, summary.shards_skipped, summary.bytes_before / 2**20,
              summary.bytes_after / 2**20)  # fmt: skip
     return summary
+
+
+def _check_carried(store: Path, out: Path, array: str) -> None:
+    """Refuse to carry an array whose shard files are not the bytes their records name: a hard link carries damage
+    as it is, and the conversion would publish it under a new store's name."""
+    carried = open_store(store, array=array)
+    for camera in carried.cameras:
+        for shard in sorted(carried.book.complete_records(camera)):
+            try:
+                carried.verify_shard(camera, shard)
+            except StoreError as err:
+                raise StoreError(f"convert: the {array} array carried from {store} fails verification ({err}); "
+                                 f"nothing is published: repair {store} (featcache verify {store} says how), then "
+                                 f"convert again into {out}") from None  # fmt: skip

@@ -289,3 +289,29 @@ def test_convert_carries_the_other_arrays_and_refuses_what_is_not_finished(store
                                                                       progress=False, publish=False))  # fmt: skip
     with pytest.raises(BadInputError, match="is not complete .* finish it"):
         convert_store(unfinished, tmp_path / "u8.zarr", "uint8", array="latent_actions")
+
+
+def test_convert_refuses_to_carry_a_damaged_array_and_publishes_nothing(stores, lam_config_file, sample_dataset,
+                                                                       tmp_path):  # fmt: skip
+    import shutil
+
+    from featcache.teachers.registry import resolve_teacher
+
+    store = Path(shutil.copytree(stores["float16"], tmp_path / "both.zarr"))
+    lam = resolve_teacher("univla-lam", config=str(lam_config_file), random_init=True, lam_window=3)
+    extract(SourceSpec(root=str(sample_dataset)), lam, ExtractOptions(out=str(store), frames_per_shard=4, progress=False))
+    codes = open_store(store, array="latent_actions")
+    shard_file = store / codes.layout.shard_key(TOP, 2)
+    data = bytearray(shard_file.read_bytes())
+    data[3] ^= 0x01
+    shard_file.write_bytes(bytes(data))
+    out = tmp_path / "n.zarr"
+    result = CliRunner().invoke(main, ["convert", str(store), "--target-dtype", "int8", "--out", str(out)])
+    assert result.exit_code == 1, result.output
+    message = result.stderr.strip()
+    assert "\n" not in message and "the latent_actions array carried from" in message, message
+    assert f"shard 2 of {TOP}" in message and "fails its checksum" in message and "nothing is published" in message
+    assert open_store(out).published is None
+    shard_file.write_bytes(bytes(data[:3] + bytes([data[3] ^ 0x01]) + data[4:]))  # repaired: the conversion resumes
+    result = CliRunner().invoke(main, ["convert", str(store), "--target-dtype", "int8", "--out", str(out)])
+    assert result.exit_code == 0 and json.loads(result.stdout)["carried_arrays"] == ["latent_actions"], result.output
