@@ -19,7 +19,7 @@ from featcache.errors import BadInputError, FeatcacheError, StoreError
 from featcache.fsutil import now
 from featcache.options import ExtractOptions
 from featcache.runner.executors import DaskExecutor, Executor, InProcess
-from featcache.runner.plan import ExtractJob, ShardReceipt, plan_units
+from featcache.runner.plan import ExtractJob, ShardReceipt, ShardUnit, plan_units
 from featcache.sources.base import DatasetInfo, FrameSource, SourceSpec, segments
 from featcache.sources.content import content_check
 from featcache.sources.formats import open_source
@@ -32,6 +32,7 @@ from featcache.store import (
     StoreLayout,
     StoreLock,
     TeacherIdentity,
+    open_existing_store,
     prepare_store,
     publish_and_swap,
     recorded_sources,
@@ -203,6 +204,22 @@ def extract(
     return summary
 
 
+def _written(book: ShardBook, layout: StoreLayout) -> dict[str, dict[int, tuple[int, int]]]:
+    """The rows each shard recorded in ``book`` covers, per camera of ``layout``."""
+    return {camera: {shard: (r.start, r.stop) for shard, r in book.records(camera).items()}
+            for camera in layout.cameras if camera in book.cameras}  # fmt: skip
+
+
+def _check_episodes(dataset: FrameSource, layout: StoreLayout,
+                    written: dict[str, dict[int, tuple[int, int]]]) -> list[ShardUnit]:  # fmt: skip
+    """The shards left to compute; each episode they read holds the rows its metadata says (checked once per
+    process), before any shard is computed."""
+    units = plan_units(layout, written)
+    for episode in sorted({s.episode.index for u in units for s in segments(dataset.info.episodes, u.first_new, u.stop)}):
+        dataset.check_episode(episode)
+    return units
+
+
 def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions,
                    dataset: FrameSource, summary: ExtractSummary, began: float) -> PreparedStore:  # fmt: skip
     """Prepare ``teacher``'s array of the store and compute its shards left, adding to ``summary``."""
@@ -211,6 +228,9 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     teacher.check_frames(info.frame_shapes)
     layout = store_layout(info, teacher, options)
     summary.frames_total += layout.num_frames * len(layout.cameras)
+    # Before the store is created, added to, grown or rebuilt: a plan the dataset refuses leaves nothing behind.
+    existing = None if options.overwrite else open_existing_store(options.out, array=teacher.array)
+    _check_episodes(dataset, layout, {} if existing is None else _written(existing.book, layout))
     prepared = prepare_store(
         options.out, wanted_provenance(info, teacher, layout), info.frame_indices(), info.fingerprint_of,
         rebuild=options.overwrite, rebuild_identical=options.rebuild_identical,
@@ -224,14 +244,7 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
         log.warning("extract: recomputing shards whose bytes no longer match their records: %s", damaged)
     for camera, shards in damaged.items():
         summary.recomputed_damaged[camera] = sorted({*summary.recomputed_damaged.get(camera, []), *shards})
-    written = {
-        camera: {shard: (r.start, r.stop) for shard, r in prepared.writer.book.records(camera).items()}
-        for camera in layout.cameras
-    }
-    units = plan_units(layout, written)
-    # Each episode the run reads holds the rows its metadata says, before any shard is computed.
-    for episode in sorted({s.episode.index for u in units for s in segments(info.episodes, u.first_new, u.stop)}):
-        dataset.check_episode(episode)
+    units = _check_episodes(dataset, layout, _written(prepared.writer.book, layout))  # and those of damaged shards
     summary.shards_skipped += layout.num_shards * len(layout.cameras) - len(units)
     job = ExtractJob(
         source=source,

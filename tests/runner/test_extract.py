@@ -286,3 +286,28 @@ def test_a_joined_cluster_keeps_its_own_worker_failures_and_another_value_is_ref
         joined = tmp_path / "joined.zarr"
         run(sample_dataset, tiny_teacher, joined, scheduler=cluster.scheduler_address, worker_failures=5)
     assert shard_bytes(joined) == shard_bytes(reference_store)
+
+
+def test_a_dataset_refused_by_its_plan_leaves_no_store_and_its_corrected_copy_extracts(tmp_path):
+    """A v2.1 episodes.jsonl that disagrees with a parquet: refused before the store is created, so the corrected
+    dataset then extracts without --overwrite."""
+    import pyarrow.parquet as pq
+    from click.testing import CliRunner
+
+    from featcache.cli import main
+    from tests.helpers import write_v2_dataset
+
+    root = write_v2_dataset(tmp_path / "v21", "v2.1", [5, 7, 4], {"observation.images.top": "video"})
+    data = root / "data" / "chunk-000" / "episode_000001.parquet"
+    whole = pq.read_table(data)
+    pq.write_table(whole.slice(0, 6), data)
+    out = tmp_path / "s.zarr"
+    args = ["extract", "--root", str(root), "--teacher", "vggt-tiny", "--random-init", "--grid", "4x4", "--out",
+            str(out)]  # fmt: skip
+    refused = CliRunner().invoke(main, args)
+    assert refused.exit_code == 2 and "episode 1 has 6 rows" in refused.output, refused.output
+    assert not out.exists()  # (its lock stays beside it, as after every run)
+    pq.write_table(whole, data)
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert open_store(out).is_complete
