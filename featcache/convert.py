@@ -85,6 +85,14 @@ def convert_store(store: str | Path, out: str | Path, target_dtype: str, *, arra
         if out.exists() and (existing is None or existing.provenance.software.get("converted_from") != origin):
             raise BadInputError(f"--out {out} holds a store that is not a conversion of {store} cut short; choose a "
                                 "new --out")  # fmt: skip
+        if existing is not None and existing.provenance.dataset.fingerprint != provenance.dataset.fingerprint:
+            # The source grew (or was rebuilt) since the conversion was cut short: its rows are not those converted.
+            before, after = existing.provenance.dataset, provenance.dataset
+            raise BadInputError(
+                f"--out {out} holds a conversion of {store} cut short when {store} held {before.num_episodes} "
+                f"episodes (dataset fingerprint {before.fingerprint}); it holds {after.num_episodes} now (fingerprint "
+                f"{after.fingerprint}): remove the unfinished {out} and convert again, or convert into another --out"
+            )
         prepared = prepare_store(out, wanted, indices, lambda episodes: known.get(episodes, ""))
         writer = prepared.writer
         for camera in layout.cameras:

@@ -146,7 +146,7 @@ def _dataset_change(store: FeatureStore, wanted: Provenance, fingerprint_of: Cal
         return None
     now = fingerprint_of(min(known, wanted.dataset.num_episodes))
     return (f"dataset {wanted.dataset.root}: its first {known} episodes are no longer those store {store.path} was "
-            f"made from (fingerprint {store.provenance.dataset.fingerprint[:19]}…, now {now[:19]}…)")  # fmt: skip
+            f"made from (fingerprint {store.provenance.dataset.fingerprint}, now {now})")  # fmt: skip
 
 
 def _held(store: FeatureStore, wanted: Provenance, fingerprint_of: Callable[[int], str],
@@ -191,7 +191,7 @@ def _other_arrays(path: Path, wanted: Provenance, fingerprint_of: Callable[[int]
             of_an_unrelated_dataset=unrelated,
             refusal=f"dataset {wanted.dataset.root} ({wanted.dataset.num_episodes} episodes) is not the one the "
             f"{name} array of store {path} was made from ({recorded.num_episodes} episodes, fingerprint "
-            f"{recorded.fingerprint[:19]}…): a store's arrays are of one dataset; rebuild them with --rebuild "
+            f"{recorded.fingerprint}): a store's arrays are of one dataset; rebuild them with --rebuild "
             "(featcache run) or --overwrite (featcache extract), which recompute every array of the store, or "
             "choose another --out",
         )

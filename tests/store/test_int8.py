@@ -315,3 +315,30 @@ def test_convert_refuses_to_carry_a_damaged_array_and_publishes_nothing(stores, 
     shard_file.write_bytes(bytes(data[:3] + bytes([data[3] ^ 0x01]) + data[4:]))  # repaired: the conversion resumes
     result = CliRunner().invoke(main, ["convert", str(store), "--target-dtype", "int8", "--out", str(out)])
     assert result.exit_code == 0 and json.loads(result.stdout)["carried_arrays"] == ["latent_actions"], result.output
+
+
+def test_a_conversion_resumed_after_its_source_grew_says_what_to_do(tiny_teacher, monkeypatch, tmp_path):
+    from featcache.sample import append_sample_episodes, write_sample_dataset
+    from featcache.store import StoreWriter
+
+    dataset = write_sample_dataset(tmp_path / "dataset", lengths=[5, 3], cameras={TOP: "video"}, image_size=(48, 64))
+    source, out = tmp_path / "s.zarr", tmp_path / "int8.zarr"
+    options = ExtractOptions(out=str(source), frames_per_shard=4, progress=False)
+    extract(SourceSpec(root=str(dataset)), tiny_teacher, options)
+    original = StoreWriter.write_shard
+
+    def interrupted(self, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(StoreWriter, "write_shard", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        convert_store(source, out, "int8", array="features")
+    monkeypatch.setattr(StoreWriter, "write_shard", original)
+    append_sample_episodes(dataset, [4], seed=5)
+    extract(SourceSpec(root=str(dataset)), tiny_teacher, options)  # the source grows by an episode
+    result = CliRunner().invoke(main, ["convert", str(source), "--target-dtype", "int8", "--out", str(out)])
+    message = result.stderr.strip()
+    assert result.exit_code == 2 and "\n" not in message, result.output
+    assert f"remove the unfinished {out} and convert again" in message and "held 2 episodes" in message
+    assert "--overwrite" not in message and "…" not in message
+    assert open_store(source).provenance.dataset.fingerprint in message
