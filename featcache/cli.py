@@ -190,11 +190,15 @@ def _summary_text(name: str, store: Any) -> str:
               help="Frames recomputed at --level recompute (giving it implies that level).")  # fmt: skip
 @click.option("--seed", default=0, show_default=True, help="Seed choosing the --recompute frames.")
 @click.option("--device", default="cpu", show_default=True)
-@click.option("--root", type=click.Path(file_okay=False), help="The dataset's folder for --recompute, if it moved.")
+@click.option("--content", is_flag=True,
+              help="Also re-hash every dataset file the store's rows were decoded from (extract's and run's content "
+              "check trusts a file whose size and modification time are unchanged).")  # fmt: skip
+@click.option("--root", type=click.Path(file_okay=False),
+              help="The dataset's folder for --recompute and --content, if it moved.")  # fmt: skip
 @click.pass_context
 @reported()
 def verify(ctx: click.Context, store: str, array: str | None, level: str, recompute: int, seed: int, device: str,
-           root: str | None) -> None:  # fmt: skip
+           content: bool, root: str | None) -> None:  # fmt: skip
     """Check every shard of each array: recorded complete, bytes matching the checksum, rows valid (no NaN/Inf)."""
     from featcache.verify import verify_store
 
@@ -202,7 +206,7 @@ def verify(ctx: click.Context, store: str, array: str | None, level: str, recomp
         level = "recompute"
     frames = VerifyOptions(level=level, recompute=recompute).recompute_frames
     reports = [
-        verify_store(store, recompute=frames, seed=seed, device=device, root=root, array=name)
+        verify_store(store, recompute=frames, seed=seed, device=device, root=root, array=name, content=content)
         for name in _arrays_of(store, array)
     ]
     ok = all(report.ok for report in reports)

@@ -115,12 +115,15 @@ def verify_store(
     *,
     array: str,
     executor: Executor | None = None,
+    content: bool = False,
 ) -> VerifyReport:
     """Check one array of a store; ``shards`` limits the checks (and the recomputed frames) to some shards, say those
     not yet verified. ``root``: the dataset's folder for ``recompute``, where it moved since the store was made.
     ``executor``: where the shard checks run (``featcache run`` uses the extraction's cluster); default: threads of
     this process. At most ``recompute`` distinct frames are recomputed (fewer where the shards hold fewer:
-    ``VerifyReport.recomputed`` says how many)."""
+    ``VerifyReport.recomputed`` says how many). ``content``: also re-hash every dataset file the array's rows were
+    decoded from, whatever its size and mtime say (extract's and run's check trusts a file whose both are
+    unchanged)."""
     check_recompute(recompute)
     store = open_store(path, array=array)
     report = VerifyReport(store=str(path), array=array)
@@ -149,9 +152,28 @@ def verify_store(
                 report.damaged.setdefault(check.camera, []).append(check.shard)
         else:
             report.passed.append(check.record)
+    if content:
+        _check_content(store, report, root)
     if recompute and not report.problems and report.passed:
         _recompute(store, report, recompute, seed, device, root)
     return report
+
+
+def _check_content(store: FeatureStore, report: VerifyReport, root: str | None) -> None:
+    from featcache.sources import SourceSpec, open_source
+    from featcache.sources.content import changed_episodes, changed_units
+
+    recorded: dict[str, set[tuple]] = {}
+    for camera in store.cameras:
+        for record in store.book.records(camera).values():
+            for unit, entry in record.sources.items():
+                recorded.setdefault(unit, set()).add(tuple(entry))
+    info = open_source(SourceSpec.from_provenance(store.provenance.dataset, root)).info
+    changed = changed_episodes(info, changed_units(info.root, recorded, info.unit_files, full=True), len(info.episodes))
+    if changed is not None:
+        report.problems.append(f"dataset {info.root}: {changed} since store {store.path} was made from it (every "
+                               "recorded file re-hashed); recompute the store with --overwrite (featcache extract) "
+                               "or --rebuild (featcache run)")  # fmt: skip
 
 
 def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int, device: str, root: str | None) -> None:

@@ -95,12 +95,14 @@ def _read_cache(path: Path | None) -> dict[str, list]:
 
 
 def changed_units(root: str | Path, recorded: Mapping[str, set[tuple]], files: Mapping[str, str],
-                  cache: Path | None = None, update_cache: bool = False) -> dict[str, str]:  # fmt: skip
+                  cache: Path | None = None, update_cache: bool = False,
+                  full: bool = False) -> dict[str, str]:  # fmt: skip
     """Units of the dataset at ``root`` whose bytes are not the ones recorded (``recorded``: unit → the
     ``(size, mtime_ns, sha256)`` entries the store's records give it; ``files``: ``DatasetInfo.unit_files``), each
     with what is wrong. A unit is re-hashed
     only where its file's size and mtime are neither a record's nor what ``cache`` remembers of an earlier check;
-    ``update_cache`` (under the store's lock) remembers what this check hashed."""
+    ``update_cache`` (under the store's lock) remembers what this check hashed; ``full`` re-hashes every unit,
+    whatever its size and mtime say (``featcache verify --content``)."""
     root = Path(root)
     remembered = _read_cache(cache)
     changed, learned = {}, False
@@ -117,10 +119,10 @@ def changed_units(root: str | Path, recorded: Mapping[str, set[tuple]], files: M
             changed[unit] = "it is gone"
             continue
         now = [found.st_size, found.st_mtime_ns, digest]
-        if tuple(now) in {tuple(entry) for entry in entries} or remembered.get(unit) == now:
+        if not full and (tuple(now) in {tuple(entry) for entry in entries} or remembered.get(unit) == now):
             continue
         try:
-            sha = _unit_sha256(path, unit)
+            sha = _digest(path, unit) if full else _unit_sha256(path, unit)
         except (OSError, SourceError) as err:
             changed[unit] = f"it cannot be read: {err}"
             continue

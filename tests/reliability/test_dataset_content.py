@@ -103,3 +103,26 @@ def test_a_rebuild_of_either_array_rebuilds_every_array_of_a_changed_dataset(dat
         store = open_store(out, array=array)
         assert store.is_complete and store.published.fingerprint == fingerprint
     assert all(run_extract(dataset, teacher, out).shards_done == 0 for teacher in teachers.values())
+
+
+def test_a_video_edited_with_its_size_and_mtime_restored_is_found_by_verify_content(dataset, tiny_teacher, tmp_path):
+    """extract's check trusts an unchanged size and mtime (docs/reliability.md says so); ``verify --content``
+    re-hashes every recorded file and names the changed one and its episodes."""
+    from click.testing import CliRunner
+
+    from featcache.cli import main
+
+    out = tmp_path / "s.zarr"
+    run_extract(dataset, tiny_teacher, out)
+    info = open_source(SourceSpec(root=str(dataset))).info
+    video = dataset / info.episode_files[0][TOP]
+    found = video.stat()
+    data = bytearray(video.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    video.write_bytes(bytes(data))
+    os.utime(video, ns=(found.st_atime_ns, found.st_mtime_ns))  # as cp -p or rsync -a of a same-size file leaves it
+    assert run_extract(dataset, tiny_teacher, out).shards_done == 0  # unseen by the cheap check
+    assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
+    result = CliRunner().invoke(main, ["verify", str(out), "--content"])
+    assert result.exit_code == 1 and json.loads(result.stdout)["ok"] is False, result.output
+    assert f"the content of episodes 0, 1, 2, 3 ({info.episode_files[0][TOP]}: sha256" in result.stderr
