@@ -11,7 +11,7 @@ import click
 from featcache import __version__
 from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.cli_options import click_options, log_format_option, reported
-from featcache.errors import BadInputError, FeatcacheError
+from featcache.errors import BadInputError, FeatcacheError, StoreError
 from featcache.logs import configure_logging
 from featcache.options import (
     TARGET_DTYPES,
@@ -86,6 +86,8 @@ def _arrays_of(store: str, array: str | None) -> list[str]:
     from featcache.store.provenance import known_arrays
     from featcache.store.reader import read_provenance
 
+    if not Path(store).exists():
+        raise StoreError(f"{store}: no such folder (give the path of a store featcache made)")
     held = sorted(known_arrays(read_provenance(Path(store))[1]))
     if array and array not in held:
         open_store(store, array=array)  # raises, naming the arrays it holds
@@ -200,8 +202,10 @@ def _summary_text(name: str, store: Any) -> str:
 def verify(ctx: click.Context, store: str, array: str | None, level: str, recompute: int, seed: int, device: str,
            content: bool, root: str | None) -> None:  # fmt: skip
     """Check every shard of each array: recorded complete, bytes matching the checksum, rows valid (no NaN/Inf)."""
+    from featcache.runner.run import check_device
     from featcache.verify import verify_store
 
+    check_device(ExtractOptions(out=store, device=device))  # the device --recompute runs the teacher on
     if ctx.get_parameter_source("recompute") is click.core.ParameterSource.COMMANDLINE:
         level = "recompute"
     frames = VerifyOptions(level=level, recompute=recompute).recompute_frames

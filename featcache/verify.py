@@ -5,6 +5,7 @@ or on the extraction's cluster (``featcache run``)."""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
@@ -21,6 +22,8 @@ from featcache.store import FeatureStore, ShardRecord, open_store
 from featcache.store.records import MAX_RECOMPUTE_FRAMES
 
 __all__ = ["ShardCheck", "VerifyJob", "VerifyReport", "check_recompute", "check_shard", "verify_store"]
+
+log = logging.getLogger("featcache")
 
 _THREADS = 4  # shard checks at once in this process: hashing releases the GIL, reading waits on the disk
 
@@ -139,11 +142,14 @@ def verify_store(
     job = VerifyJob(str(Path(path).resolve()), array, fingerprint(store.provenance.to_dict()))
     order = {(unit.camera, unit.shard): position for position, unit in enumerate(units)}
     checks: list[ShardCheck] = []
+    log.info("verify: %s: %s array, %d shards to check", path, array, len(units))
     for unit, outcome in (executor or InProcess(_THREADS)).run(check_shard, job, units, lambda: False):
         if isinstance(outcome, Exception):  # the task itself failed (a lost worker, a bug): the shard is unchecked
             outcome = ShardCheck(unit.camera, unit.shard, None, f"shard {unit.shard} of {unit.camera}: not checked "
                                  f"({type(outcome).__name__}: {outcome})")  # fmt: skip
         checks.append(outcome)
+        log.info("verify: %s array: shard %d of %s %s (%d of %d)", array, unit.shard, unit.camera,
+                 "passed" if outcome.problem is None else "FAILED", len(checks), len(units))  # fmt: skip
     for check in sorted(checks, key=lambda c: order[c.camera, c.shard]):  # store order, whatever finished first
         report.shards_checked += 1
         if check.problem is not None:
@@ -169,6 +175,8 @@ def _check_content(store: FeatureStore, report: VerifyReport, root: str | None) 
             for unit, entry in record.sources.items():
                 recorded.setdefault(unit, set()).add(tuple(entry))
     info = open_source(SourceSpec.from_provenance(store.provenance.dataset, root)).info
+    log.info("verify: %s array: re-hashing the %d dataset files its rows were decoded from", store.layout.array,
+             len(recorded))  # fmt: skip
     changed = changed_episodes(info, changed_units(info.root, recorded, info.unit_files, full=True), len(info.episodes))
     if changed is not None:
         report.problems.append(f"dataset {info.root}: {changed} since store {store.path} was made from it (every "
@@ -225,4 +233,6 @@ def _recompute(store: FeatureStore, report: VerifyReport, count: int, seed: int,
                 report.problems.append(f"camera {camera}: frame {frame} differs from a recomputation (relative error "
                                        f"{error:.3g})")  # fmt: skip
             report.recomputed += 1
+            log.info("verify: %s array: frame %d of %s recomputed, relative error %.3g (%d of %d)",
+                     store.layout.array, frame, camera, error, report.recomputed, len(chosen))  # fmt: skip
     report.recompute_max_error = worst

@@ -66,7 +66,7 @@ def test_inspect_summarises_for_a_person(cli_store):
 def test_verify_passes_a_good_store_and_recomputes(cli_store):
     result = invoke("verify", str(cli_store), "--recompute", "3")
     assert result.exit_code == 0, result.output
-    report = json.loads(result.output)
+    report = json.loads(result.stdout)
     assert report["ok"] and list(report["arrays"]) == ["features"]
     assert report["arrays"]["features"]["recomputed"] == 3 and report["arrays"]["features"]["shards_checked"] == 6
 

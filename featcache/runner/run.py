@@ -62,8 +62,12 @@ _SOFTWARE = {"torch": "torch", "zarr": "zarr", "lerobot": "lerobot", "python_av"
 @dataclass
 class ExtractSummary:
     store: str
-    frames: int = 0  # frames computed in this run (all cameras)
-    frames_total: int = 0
+    frames: int = 0  # camera rows computed in this run: a frame's row on each camera (kept as named; camera_rows)
+    frames_total: int = 0  # camera rows of the store (kept as named; camera_rows_total)
+    array: str = ""  # the array this run fills (``rebuilt_arrays``: others it rebuilt)
+    teacher: str = ""  # the teacher that fills it
+    cameras: list[str] = field(default_factory=list)
+    dataset_frames: int = 0  # the dataset's frames: each has a row on every camera
     shards_done: int = 0
     shards_skipped: int = 0
     shards_failed: int = 0
@@ -81,7 +85,7 @@ class ExtractSummary:
     rebuilt_arrays: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return asdict(self) | {"camera_rows": self.frames, "camera_rows_total": self.frames_total}
 
 
 class ExtractFailed(FeatcacheError):
@@ -228,6 +232,9 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     teacher.check_frames(info.frame_shapes)
     layout = store_layout(info, teacher, options)
     summary.frames_total += layout.num_frames * len(layout.cameras)
+    if not summary.array:  # the run's own array, not one it rebuilds with it
+        summary.array, summary.teacher = teacher.array, teacher.provenance()["name"]
+        summary.cameras, summary.dataset_frames = list(layout.cameras), layout.num_frames
     # Before the store is created, added to, grown or rebuilt: a plan the dataset refuses leaves nothing behind.
     existing = None if options.overwrite else open_existing_store(options.out, array=teacher.array)
     _check_episodes(dataset, layout, {} if existing is None else _written(existing.book, layout))

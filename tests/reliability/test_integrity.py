@@ -100,7 +100,7 @@ def test_verify_recompute_finds_a_dataset_that_moved(sample_dataset, tmp_path):
     lost = CliRunner().invoke(main, ["verify", str(out), "--recompute", "2"])
     assert lost.exit_code == 2 and "dataset folder not found" in lost.output
     found = invoke("verify", str(out), "--recompute", "2", "--root", str(moved))
-    assert found.exit_code == 0 and json.loads(found.output)["arrays"]["features"]["recomputed"] == 2
+    assert found.exit_code == 0 and json.loads(found.stdout)["arrays"]["features"]["recomputed"] == 2
 
 
 def test_a_run_reports_bad_input_as_its_status(tmp_path, monkeypatch):

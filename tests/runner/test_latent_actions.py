@@ -132,7 +132,7 @@ def test_stored_codes_are_the_models_codes_of_univlas_pairs(both_store, sample_d
 def test_verify_and_inspect_cover_both_arrays(both_store):
     result = CliRunner().invoke(main, ["verify", str(both_store), "--recompute", "3"], catch_exceptions=False)
     assert result.exit_code == 0, result.output
-    report = json.loads(result.output)
+    report = json.loads(result.stdout)
     assert report["ok"] and sorted(report["arrays"]) == ["features", "latent_actions"]
     assert report["arrays"]["latent_actions"]["recomputed"] == 3
     assert report["arrays"]["latent_actions"]["recompute_max_error"] == 0.0
