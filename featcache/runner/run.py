@@ -214,6 +214,16 @@ def _written(book: ShardBook, layout: StoreLayout) -> dict[str, dict[int, tuple[
             for camera in layout.cameras if camera in book.cameras}  # fmt: skip
 
 
+def _written_before(path: str, array: str, layout: StoreLayout) -> dict[str, dict[int, tuple[int, int]]]:
+    """What the store at ``path`` holds of ``array`` before this run touches it; nothing where it cannot be opened
+    yet (a swap a crash cut short, finished by ``prepare_store``; a damaged store, refused by it)."""
+    try:
+        existing = open_existing_store(path, array=array)
+    except FeatcacheError:
+        return {}
+    return {} if existing is None else _written(existing.book, layout)
+
+
 def _check_episodes(dataset: FrameSource, layout: StoreLayout,
                     written: dict[str, dict[int, tuple[int, int]]]) -> list[ShardUnit]:  # fmt: skip
     """The shards left to compute; each episode they read holds the rows its metadata says (checked once per
@@ -236,8 +246,7 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
         summary.array, summary.teacher = teacher.array, teacher.provenance()["name"]
         summary.cameras, summary.dataset_frames = list(layout.cameras), layout.num_frames
     # Before the store is created, added to, grown or rebuilt: a plan the dataset refuses leaves nothing behind.
-    existing = None if options.overwrite else open_existing_store(options.out, array=teacher.array)
-    _check_episodes(dataset, layout, {} if existing is None else _written(existing.book, layout))
+    _check_episodes(dataset, layout, {} if options.overwrite else _written_before(options.out, teacher.array, layout))
     prepared = prepare_store(
         options.out, wanted_provenance(info, teacher, layout), info.frame_indices(), info.fingerprint_of,
         rebuild=options.overwrite, rebuild_identical=options.rebuild_identical,
