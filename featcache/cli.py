@@ -11,7 +11,7 @@ import click
 from featcache import __version__
 from featcache.arrays import ARRAY_KINDS, FEATURES
 from featcache.cli_options import click_options, log_format_option, reported
-from featcache.errors import BadInputError, FeatcacheError
+from featcache.errors import BadInputError, FeatcacheError, StoreError
 from featcache.logs import configure_logging
 from featcache.options import (
     TARGET_DTYPES,
@@ -22,6 +22,7 @@ from featcache.options import (
     VerifyOptions,
     parse_grid,
 )
+from featcache.store.records import MAX_RECOMPUTE_FRAMES
 from featcache.teachers.kinds import TEACHER_KINDS
 
 
@@ -85,6 +86,8 @@ def _arrays_of(store: str, array: str | None) -> list[str]:
     from featcache.store.provenance import known_arrays
     from featcache.store.reader import read_provenance
 
+    if not Path(store).exists():
+        raise StoreError(f"{store}: no such folder (give the path of a store featcache made)")
     held = sorted(known_arrays(read_provenance(Path(store))[1]))
     if array and array not in held:
         open_store(store, array=array)  # raises, naming the arrays it holds
@@ -185,23 +188,29 @@ def _summary_text(name: str, store: Any) -> str:
 @click.option("--level", type=click.Choice(VERIFY_LEVELS[1:]), default=VerifyOptions.level, show_default=True,
               help="checksums: every shard's bytes against its record, its rows valid; recompute: also --recompute "
               "random frames recomputed with the teacher and compared.")  # fmt: skip
-@click.option("--recompute", type=click.IntRange(min=1), default=VerifyOptions.recompute, show_default=True,
+@click.option("--recompute", type=click.IntRange(min=1, max=MAX_RECOMPUTE_FRAMES), default=VerifyOptions.recompute, show_default=True,
               help="Frames recomputed at --level recompute (giving it implies that level).")  # fmt: skip
 @click.option("--seed", default=0, show_default=True, help="Seed choosing the --recompute frames.")
 @click.option("--device", default="cpu", show_default=True)
-@click.option("--root", type=click.Path(file_okay=False), help="The dataset's folder for --recompute, if it moved.")
+@click.option("--content", is_flag=True,
+              help="Also re-hash every dataset file the store's rows were decoded from (extract's and run's content "
+              "check trusts a file whose size and modification time are unchanged).")  # fmt: skip
+@click.option("--root", type=click.Path(file_okay=False),
+              help="The dataset's folder for --recompute and --content, if it moved.")  # fmt: skip
 @click.pass_context
 @reported()
 def verify(ctx: click.Context, store: str, array: str | None, level: str, recompute: int, seed: int, device: str,
-           root: str | None) -> None:  # fmt: skip
+           content: bool, root: str | None) -> None:  # fmt: skip
     """Check every shard of each array: recorded complete, bytes matching the checksum, rows valid (no NaN/Inf)."""
+    from featcache.runner.run import check_device
     from featcache.verify import verify_store
 
+    check_device(ExtractOptions(out=store, device=device))  # the device --recompute runs the teacher on
     if ctx.get_parameter_source("recompute") is click.core.ParameterSource.COMMANDLINE:
         level = "recompute"
     frames = VerifyOptions(level=level, recompute=recompute).recompute_frames
     reports = [
-        verify_store(store, recompute=frames, seed=seed, device=device, root=root, array=name)
+        verify_store(store, recompute=frames, seed=seed, device=device, root=root, array=name, content=content)
         for name in _arrays_of(store, array)
     ]
     ok = all(report.ok for report in reports)

@@ -19,7 +19,7 @@ from featcache.errors import BadInputError, FeatcacheError, StoreError
 from featcache.fsutil import now
 from featcache.options import ExtractOptions
 from featcache.runner.executors import DaskExecutor, Executor, InProcess
-from featcache.runner.plan import ExtractJob, ShardReceipt, plan_units
+from featcache.runner.plan import ExtractJob, ShardReceipt, ShardUnit, plan_units
 from featcache.sources.base import DatasetInfo, FrameSource, SourceSpec, segments
 from featcache.sources.content import content_check
 from featcache.sources.formats import open_source
@@ -32,6 +32,7 @@ from featcache.store import (
     StoreLayout,
     StoreLock,
     TeacherIdentity,
+    open_existing_store,
     prepare_store,
     publish_and_swap,
     recorded_sources,
@@ -61,8 +62,12 @@ _SOFTWARE = {"torch": "torch", "zarr": "zarr", "lerobot": "lerobot", "python_av"
 @dataclass
 class ExtractSummary:
     store: str
-    frames: int = 0  # frames computed in this run (all cameras)
-    frames_total: int = 0
+    frames: int = 0  # camera rows computed in this run: a frame's row on each camera (kept as named; camera_rows)
+    frames_total: int = 0  # camera rows of the store (kept as named; camera_rows_total)
+    array: str = ""  # the array this run fills (``rebuilt_arrays``: others it rebuilt)
+    teacher: str = ""  # the teacher that fills it
+    cameras: list[str] = field(default_factory=list)
+    dataset_frames: int = 0  # the dataset's frames: each has a row on every camera
     shards_done: int = 0
     shards_skipped: int = 0
     shards_failed: int = 0
@@ -80,7 +85,7 @@ class ExtractSummary:
     rebuilt_arrays: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return asdict(self) | {"camera_rows": self.frames, "camera_rows_total": self.frames_total}
 
 
 class ExtractFailed(FeatcacheError):
@@ -205,6 +210,32 @@ def extract(
     return summary
 
 
+def _written(book: ShardBook, layout: StoreLayout) -> dict[str, dict[int, tuple[int, int]]]:
+    """The rows each shard recorded in ``book`` covers, per camera of ``layout``."""
+    return {camera: {shard: (r.start, r.stop) for shard, r in book.records(camera).items()}
+            for camera in layout.cameras if camera in book.cameras}  # fmt: skip
+
+
+def _written_before(path: str, array: str, layout: StoreLayout) -> dict[str, dict[int, tuple[int, int]]]:
+    """What the store at ``path`` holds of ``array`` before this run touches it; nothing where it cannot be opened
+    yet (a swap a crash cut short, finished by ``prepare_store``; a damaged store, refused by it)."""
+    try:
+        existing = open_existing_store(path, array=array)
+    except FeatcacheError:
+        return {}
+    return {} if existing is None else _written(existing.book, layout)
+
+
+def _check_episodes(dataset: FrameSource, layout: StoreLayout,
+                    written: dict[str, dict[int, tuple[int, int]]]) -> list[ShardUnit]:  # fmt: skip
+    """The shards left to compute; each episode they read holds the rows its metadata says (checked once per
+    process), before any shard is computed."""
+    units = plan_units(layout, written)
+    for episode in sorted({s.episode.index for u in units for s in segments(dataset.info.episodes, u.first_new, u.stop)}):
+        dataset.check_episode(episode)
+    return units
+
+
 def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecipe, options: ExtractOptions,
                    dataset: FrameSource, summary: ExtractSummary, began: float) -> PreparedStore:  # fmt: skip
     """Prepare ``teacher``'s array of the store and compute its shards left, adding to ``summary``."""
@@ -213,6 +244,11 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
     teacher.check_frames(info.frame_shapes)
     layout = store_layout(info, teacher, options)
     summary.frames_total += layout.num_frames * len(layout.cameras)
+    if not summary.array:  # the run's own array, not one it rebuilds with it
+        summary.array, summary.teacher = teacher.array, teacher.provenance()["name"]
+        summary.cameras, summary.dataset_frames = list(layout.cameras), layout.num_frames
+    # Before the store is created, added to, grown or rebuilt: a plan the dataset refuses leaves nothing behind.
+    _check_episodes(dataset, layout, {} if options.overwrite else _written_before(options.out, teacher.array, layout))
     prepared = prepare_store(
         options.out, wanted_provenance(info, teacher, layout), info.frame_indices(), info.fingerprint_of,
         rebuild=options.overwrite, rebuild_identical=options.rebuild_identical,
@@ -226,14 +262,7 @@ def _extract_array(executor: Executor, source: SourceSpec, teacher: TeacherRecip
         log.warning("extract: recomputing shards whose bytes no longer match their records: %s", damaged)
     for camera, shards in damaged.items():
         summary.recomputed_damaged[camera] = sorted({*summary.recomputed_damaged.get(camera, []), *shards})
-    written = {
-        camera: {shard: (r.start, r.stop) for shard, r in prepared.writer.book.records(camera).items()}
-        for camera in layout.cameras
-    }
-    units = plan_units(layout, written)
-    # Each episode the run reads holds the rows its metadata says, before any shard is computed.
-    for episode in sorted({s.episode.index for u in units for s in segments(info.episodes, u.first_new, u.stop)}):
-        dataset.check_episode(episode)
+    units = _check_episodes(dataset, layout, _written(prepared.writer.book, layout))  # and those of damaged shards
     summary.shards_skipped += layout.num_shards * len(layout.cameras) - len(units)
     job = ExtractJob(
         source=source,
