@@ -45,10 +45,11 @@ from glad_train.config.fields import backfilled, resume_fields
 from glad_train.errors import CheckpointError
 from glad_train.model import save_univla_state
 from glad_train.model.univla import write_univla_config
+from glad_train.model.univla.hf_io import INDEX_FILE, SINGLE_FILE
 from glad_train.train.distributed import DistEnv, barrier, gather_lists
 
 __all__ = ["CHECKPOINT_FORMAT", "MANIFEST_FILE", "STATE_FILE", "TRAIN_DIR", "Exporter", "check_resumable",
-           "checkpoint_dir", "export_student",
+           "check_init_from", "checkpoint_dir", "export_student",
            "load_checkpoint", "load_training_state", "prune_checkpoints", "resolve_resume", "save_checkpoint",
            "verify_checkpoint"]
 
@@ -106,6 +107,29 @@ def _write_manifest(folder: Path, step: int, hashed: list[str]) -> None:
         fsync_path(directory)
 
 
+@contextlib.contextmanager
+def _writing(staging: Path, what: Path, final: Path) -> Iterator[None]:
+    """A failed write of checkpoint ``final`` (a full disk, a file-size limit) as one line naming the file, its
+    staging folder removed: nothing of it appears under its final name."""
+    try:
+        yield
+    except (OSError, RuntimeError, CheckpointException) as err:
+        shutil.rmtree(staging, ignore_errors=True)
+        failed = getattr(err, "filename", None) or what
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else _failure_text(err)
+        raise CheckpointError(f"cannot write checkpoint {final}: writing {failed} failed ({reason}); nothing of "
+                              "it was kept") from err
+
+
+def _failure_text(err: BaseException) -> str:
+    """An error as one line: DCP's ``CheckpointException`` as each rank's failure, not its tracebacks."""
+    if isinstance(err, CheckpointException):
+        text = "; ".join(f"rank {rank}: {type(e).__name__}: {e}" for rank, (e, _) in sorted(err.failures.items()))
+    else:
+        text = str(err)
+    return " ".join(text.split())
+
+
 def _replace(staging: Path, final: Path) -> None:
     """Rename ``staging`` to ``final``, replacing a folder of that name (a rerun of a step) only once it is whole."""
     replaced = final.with_name(f".{final.name}.replaced")
@@ -142,7 +166,7 @@ def save_checkpoint(out: str | Path, step: int, model: nn.Module, optimizer: tor
         staging.mkdir(parents=True)
     barrier(env)
     model_state, optimizer_state = get_state_dict(model, optimizer)
-    with _single_process_quiet():
+    with _single_process_quiet(), _writing(staging, staging / TRAIN_DIR, final):
         dcp.save({"model": model_state, "optimizer": optimizer_state}, checkpoint_id=staging / TRAIN_DIR,
                  no_dist=not dist.is_initialized())
     # Each rank checksums the shards it wrote (a 7B's are ~90 GB in all): rank 0 gets the digests, not the work.
@@ -151,12 +175,15 @@ def save_checkpoint(out: str | Path, step: int, model: nn.Module, optimizer: tor
     if exporter is not None:  # collective: every rank sends its shards, rank 0 alone receives (into CPU memory)
         whole = get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
     if env.is_main:
-        torch.save(state | {"format": CHECKPOINT_FORMAT}, staging / STATE_FILE)
+        with _writing(staging, staging / STATE_FILE, final):
+            torch.save(state | {"format": CHECKPOINT_FORMAT}, staging / STATE_FILE)
         if whole is not None:
-            exporter(whole, staging)
-        if not (staging / "config.json").is_file():  # what a resumed run builds the model's layout from
-            write_univla_config(model.student.config, staging)
-        _write_manifest(staging, step, hashed)
+            with _writing(staging, staging, final):
+                exporter(whole, staging)
+        with _writing(staging, staging / MANIFEST_FILE, final):
+            if not (staging / "config.json").is_file():  # what a resumed run builds the model's layout from
+                write_univla_config(model.student.config, staging)
+            _write_manifest(staging, step, hashed)
         _replace(staging, final)
         prune_checkpoints(out, keep)
     barrier(env)  # no rank goes on (to train, or to exit) before the checkpoint is in place
@@ -202,24 +229,45 @@ def _check_file(folder: Path, name: str, entry: dict[str, Any]) -> str | None:
     return None
 
 
-def verify_checkpoint(folder: str | Path, env: DistEnv) -> None:
-    """Check every file of the checkpoint against its manifest before anything reads it; every process calls it
-    and checks a share of the files. Raises ``CheckpointError`` naming each damaged file."""
+def verify_checkpoint(folder: str | Path, env: DistEnv, advice: str = "resume from another checkpoint (--resume DIR)",
+                      read: Callable[[str], bool] = lambda name: True) -> None:
+    """Check every file of the checkpoint that will be ``read`` against its manifest before anything reads it;
+    every process calls it and checks a share of the files. Raises ``CheckpointError`` naming each damaged file,
+    then ``advice``."""
     folder = Path(folder)
     manifest = folder / MANIFEST_FILE
     try:
         files: dict[str, dict[str, Any]] = json.loads(manifest.read_text())["files"]
     except FileNotFoundError:
         raise CheckpointError(f"checkpoint {folder} has no {MANIFEST_FILE}: its save never finished, or an older "
-                              "glad-train wrote it; resume from another checkpoint") from None
+                              f"glad-train wrote it; {advice.split(' (')[0]}") from None
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"checkpoint {folder}: {MANIFEST_FILE} is damaged ({err})") from err
-    names = sorted(files)[env.rank :: env.world_size]
+    names = sorted(name for name in files if read(name))[env.rank :: env.world_size]
     problems = [problem for name in names if (problem := _check_file(folder, name, files[name])) is not None]
     problems = sorted(gather_lists(problems, env))
     if problems:
-        raise CheckpointError(f"checkpoint {folder} is damaged, refusing it: {'; '.join(problems)}; resume from "
-                              "another checkpoint (--resume DIR)")
+        raise CheckpointError(f"checkpoint {folder} is damaged, refusing it: {'; '.join(problems)}; {advice}")
+
+
+def check_init_from(folder: str | Path, env: DistEnv) -> None:
+    """Refuse an ``--init-from`` folder that cannot start a run before a tensor of it is read: a glad-train
+    checkpoint is checked against its manifest (a published UniVLA folder has none), and an intermediate one,
+    which holds the training state but no exported student, is named for what it is."""
+    folder = Path(folder)
+    if not (folder / STATE_FILE).is_file():  # not glad-train's: a published UniVLA folder, read as it is
+        return
+    if not (folder / SINGLE_FILE).is_file() and not (folder / INDEX_FILE).is_file():
+        exported = [p for p in sorted(folder.parent.glob("step_*")) if (p / SINGLE_FILE).is_file()
+                    or (p / INDEX_FILE).is_file()]  # fmt: skip
+        instead = f"start from {exported[-1]}, the run's newest checkpoint that holds one" if exported else (
+            "start from the checkpoint at the end of an invocation, the only ones that hold one")
+        raise CheckpointError(f"--init-from {folder} is an intermediate checkpoint: it holds the training state but "
+                              f"no exported student ({SINGLE_FILE}); continue that run with --resume {folder}, or "
+                              f"{instead}")
+    # The student's files alone: the training state (a 7B's ~90 GB of optimizer shards) is not read.
+    verify_checkpoint(folder, env, advice="start from another checkpoint (--init-from DIR)",
+                      read=lambda name: not name.startswith(f"{TRAIN_DIR}/") and name != STATE_FILE)
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -244,11 +292,8 @@ def load_training_state(path: str | Path, model: nn.Module, optimizer: torch.opt
     try:
         with _single_process_quiet():
             dcp.load(tensors, checkpoint_id=Path(path) / TRAIN_DIR, no_dist=not dist.is_initialized())
-    except CheckpointException as err:  # each rank's failure, in a BaseException that `except Exception` misses
-        failures = "; ".join(f"rank {rank}: {type(e).__name__}: {e}" for rank, (e, _) in sorted(err.failures.items()))
-        raise CheckpointError(f"cannot load the training state of {path}: {' '.join(failures.split())}") from err
-    except Exception as err:
-        raise CheckpointError(f"cannot load the training state of {path}: {' '.join(str(err).split())}") from err
+    except (Exception, CheckpointException) as err:  # DCP's is a BaseException, which `except Exception` misses
+        raise CheckpointError(f"cannot load the training state of {path}: {_failure_text(err)}") from err
     set_state_dict(model, optimizer, model_state_dict=tensors["model"], optim_state_dict=tensors["optimizer"])
 
 

@@ -104,3 +104,61 @@ def test_a_training_state_dcp_cannot_load_is_a_checkpoint_error(one_step, monkey
                        "mismatch for student.align$"):
         layer = torch.nn.Linear(1, 1)
         load_training_state(one_step / "checkpoints" / "step_00000001", layer, torch.optim.AdamW(layer.parameters()))
+
+
+def test_an_init_from_export_is_checked_against_its_manifest_before_loading(one_step, train_store, tmp_path):
+    export = tmp_path / "export"
+    shutil.copytree(one_step / STEP_1, export)
+    _truncate(export / "model.safetensors")
+    with pytest.raises(CheckpointError, match=r"model\.safetensors is truncated: \d+ bytes, \d+ were written; "
+                       r"start from another checkpoint \(--init-from DIR\)$"):
+        pretrain(tiny_config(train_store, tmp_path / "a", steps=1, batch_size=2, init_from=str(export)))
+    (export / "manifest.json").unlink()  # no manifest to consult: the reader's failure, still one line
+    with pytest.raises(CheckpointError, match=r"has no manifest\.json"):
+        pretrain(tiny_config(train_store, tmp_path / "b", steps=1, batch_size=2, init_from=str(export)))
+    (export / "state.pt").unlink()  # a folder not glad-train's: read as it is
+    with pytest.raises(CheckpointError, match=r"cannot read .*model\.safetensors: "):
+        pretrain(tiny_config(train_store, tmp_path / "c", steps=1, batch_size=2, init_from=str(export)))
+
+
+def test_an_intermediate_checkpoint_as_init_from_says_how_to_continue_it(train_store, tmp_path):
+    run = tmp_path / "run"
+    pretrain(tiny_config(train_store, run, steps=2, batch_size=2, checkpoint_every=1))
+    intermediate = run / STEP_1
+    assert not (intermediate / "model.safetensors").exists()
+    with pytest.raises(CheckpointError, match=rf"intermediate checkpoint: .*continue that run with --resume "
+                       rf"{intermediate}, or start from {run / 'checkpoints' / 'step_00000002'}, "):
+        pretrain(tiny_config(train_store, tmp_path / "a", steps=1, batch_size=2, init_from=str(intermediate)))
+
+
+@pytest.mark.parametrize("failing", ["train", "state.pt", "model.safetensors"])
+def test_a_failed_checkpoint_save_is_one_line_naming_the_file_and_leaves_nothing(train_store, tmp_path,
+                                                                               monkeypatch, failing):
+    import errno
+
+    import glad_train.train.checkpoint as checkpoint
+
+    real_save = torch.save
+
+    def full_disk(obj, path, *args, **kwargs):
+        if not isinstance(path, (str, Path)):  # DCP's own serialisation into memory
+            return real_save(obj, path, *args, **kwargs)
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    if failing == "train":
+        import torch.distributed.checkpoint.filesystem as dcp_files
+
+        def fails(*args, **kwargs):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(dcp_files, "_write_item", fails)
+    elif failing == "state.pt":
+        monkeypatch.setattr(checkpoint.torch, "save", full_disk)
+    else:
+        import glad_train.model.univla.hf_io as hf_io
+        monkeypatch.setattr(hf_io, "save_file", lambda tensors, path, *a, **k: full_disk(tensors, path))
+    out = tmp_path / "out"
+    with pytest.raises(CheckpointError, match=rf"cannot write checkpoint .*step_00000001: writing .*{failing} "
+                       r"failed \((rank 0: OSError: \[Errno 28\] )?No space left on device\); nothing of it was kept$"):
+        pretrain(tiny_config(train_store, out, steps=1, batch_size=2))
+    assert list((out / "checkpoints").iterdir()) == []

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from featcache import listed
@@ -55,7 +55,7 @@ def _read_tensors(folder: Path, dtype: torch.dtype | None) -> dict[str, torch.Te
                 for key in keys:
                     tensor = shard.get_tensor(key)
                     tensors[key] = tensor if dtype is None else tensor.to(dtype)
-        except (OSError, RuntimeError) as err:  # a missing or truncated shard, or not safetensors
+        except (OSError, RuntimeError, SafetensorError) as err:  # a missing or truncated shard, or not safetensors
             raise CheckpointError(f"cannot read {folder / file}: {err}") from err
         absent = sorted(indexed - keys)
         if absent:

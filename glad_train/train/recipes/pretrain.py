@@ -49,7 +49,7 @@ from glad_train.data import (
 )
 from glad_train.errors import ConfigError, DataMismatchError
 from glad_train.model import PATCH_GRID, GladModel, GladOutput, UniVLA, make_student, rebuild_buffers
-from glad_train.train.checkpoint import Exporter, check_resumable, export_student
+from glad_train.train.checkpoint import Exporter, check_init_from, check_resumable, export_student
 from glad_train.train.distributed import DistEnv
 from glad_train.train.parallel import Parallel
 from glad_train.train.trainer import DataParts, ModelParts, Recipe, RunResult, Trainer
@@ -202,9 +202,11 @@ def build_student_objective(cfg: RunConfig, env: DistEnv, checkpoint_path: Path 
         raise ConfigError(f"--init-from {cfg.init_from} is an early-fusion student ({EARLY_FUSION_FILE}): its "
                           "forward is not UniVLA's, so its export cannot start another run (continue it with "
                           "--resume)")  # fmt: skip
+    resuming = checkpoint_path is not None
+    if cfg.init_from is not None and not resuming:
+        check_init_from(cfg.init_from, env)
     # A resumed run's tensors are in its checkpoint's sharded training state: only the layout is built here (on
     # the meta device, from the checkpoint's config.json), sharded, then filled by load_training_state.
-    resuming = checkpoint_path is not None
     student = make_student(cfg.preset, checkpoint_path or cfg.init_from, tokenizer.size, tokenizer.pad_id,
                            layout_only=resuming)  # fmt: skip
     with torch.device("meta") if resuming else contextlib.nullcontext():
