@@ -48,7 +48,7 @@ def pretrain(**options: Any) -> None:
     Example:
       glad-train pretrain --cache store.zarr --steps 200 --batch-size 8 --out runs/tiny
       torchrun --nproc-per-node 8 -m glad_train pretrain --cache store.zarr --preset univla-7b \\
-        --init-from univla-7b/ --tokenizer llama2-tokenizer/ --action-column latent_action \\
+        --init-from univla-7b/ --tokenizer llama2-tokenizer/ \\
         --optim-preset paper --strategy fsdp --activation-checkpointing --batch-size 32 --out runs/7b
     """
     _run(PretrainConfig, "pretrain", options)

@@ -18,7 +18,7 @@ from glad_train.config.fields import check_fields, option
 from glad_train.config.presets import IMAGE_AUG_DEFAULT, OptimName, OptimPreset, Schedule, optim_preset
 from glad_train.errors import ConfigError
 
-__all__ = ["TARGET_ARRAYS", "ActionMode", "RunConfig", "Strategy"]
+__all__ = ["TARGET_ARRAYS", "ActionMode", "Fusion", "RunConfig", "Strategy"]
 
 Preset = Literal["tiny", "univla-7b"]
 DistillLoss = Literal["mse", "cosine"]

@@ -13,7 +13,7 @@ from typing import Any, Literal
 from featcache import choices_of, type_hints
 from glad_train.errors import ConfigError
 
-__all__ = ["ResumeRule", "backfilled", "check_fields", "option", "resume_fields"]
+__all__ = ["ResumeRule", "backfilled", "check_fields", "not_offered", "option", "resume_fields"]
 
 # safe: a resumed run may change it; checked: it may change as long as what it stands for stays (the run checks
 # that itself); absent: it must be the checkpoint's.
@@ -31,6 +31,14 @@ def option(default: Any, help: str, flag: str, *, choices: Sequence[str] | None 
     metadata = {"flag": flag, "help": help, "click": click_kwargs, "minimum": minimum, "resume": resume,
                 "before": before} | ({} if choices is None else {"choices": tuple(choices)})  # fmt: skip
     return field(metadata=metadata) if default is MISSING else field(default=default, metadata=metadata)
+
+
+def not_offered(cls: type, name: str) -> Any:
+    """Field ``name`` of ``cls`` as it is, its option hidden from a subclass's ``--help``: a subclass that cannot
+    honour it lists only what it accepts, and still refuses the option, given, with its reason."""
+    inherited = next(f for f in fields(cls) if f.name == name)
+    metadata = dict(inherited.metadata) | {"click": inherited.metadata["click"] | {"hidden": True}}
+    return field(default=inherited.default, metadata=metadata)
 
 
 def check_fields(config: Any) -> None:

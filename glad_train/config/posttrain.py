@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from glad_train.config.base import RunConfig
-from glad_train.config.fields import option
+from glad_train.config.base import ActionMode, Fusion, RunConfig
+from glad_train.config.fields import not_offered, option
 from glad_train.config.presets import OptimName
 from glad_train.errors import ConfigError
 
@@ -36,6 +36,14 @@ class PosttrainConfig(RunConfig):
     decoder and the alignment head trained in full) from a store holding the dataset's features and its latent
     actions of window ``window``."""
 
+    # The shared options post-training cannot honour: hidden from its --help (_REFUSED says why, given one).
+    actions: ActionMode | None = not_offered(RunConfig, "actions")
+    align_layer: int | None = not_offered(RunConfig, "align_layer")
+    fusion: Fusion = not_offered(RunConfig, "fusion")
+    freeze_vision: bool = not_offered(RunConfig, "freeze_vision")
+    action_column: str | None = option(None, "Dataset column of the continuous actions the decoder learns (default "
+                                       "'action'); the codes come from the store's latent actions.",
+                                       "--action-column", metavar="COLUMN")  # fmt: skip
     optim_preset: OptimName = option("univla-libero", "univla-libero: UniVLA's post-training (AdamW 3.5e-4, weight "
                                      "decay 1e-3, x0.1 at 80 % of the steps); glad-libero: the paper's 3.5e-5.",
                                      "--optim-preset")  # fmt: skip

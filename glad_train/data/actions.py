@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from featcache import LATENT_ACTIONS, FeatureStore, open_store
+from featcache import LATENT_ACTIONS, FeatureStore, SourceSpec, open_source, open_store
 from glad_train.data.tokens import NUM_BINS
 from glad_train.errors import ConfigError
 
@@ -63,6 +63,14 @@ class ColumnCodes:
     def codes(self, index: int, row: Mapping[str, Any]) -> np.ndarray:
         return _column(row, self.column)
 
+    def check(self, root: str) -> None:
+        """Refuse, before training, a column of the dataset at ``root`` that holds continuous actions, not codes."""
+        values = np.asarray(open_source(SourceSpec(root=root)).column(self.column))
+        if values.dtype.kind == "f" and not np.array_equal(values, np.round(values)):
+            raise ConfigError(f"--action-column {self.column!r} of the dataset at {root} holds float values, not "
+                              f"latent codes ({CODES_PER_FRAME} integers per frame): continuous actions: add "
+                              "--actions bins")  # fmt: skip
+
 
 @lru_cache(maxsize=4)
 def _codes_of(cache: str, verify_checksums: bool) -> FeatureStore:
@@ -95,9 +103,10 @@ class LatentActions:
         codes = raw.astype(np.int64)
         valid = raw.size == CODES_PER_FRAME and np.array_equal(codes, raw)
         if not valid or codes.min() < 0 or codes.max() >= len(self.act_ids):
+            continuous = raw.size and not np.array_equal(codes, raw)
             raise ConfigError(
                 f"frame {index}: latent actions are {CODES_PER_FRAME} integer codes in 0..{len(self.act_ids) - 1}, "
-                f"got {raw.tolist()}"
+                f"got {raw.tolist()}" + ("; continuous actions: add --actions bins" if continuous else "")
             )
         return np.asarray(self.act_ids, dtype=np.int64)[codes]
 

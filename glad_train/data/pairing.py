@@ -155,7 +155,8 @@ def split_episodes(num_episodes: int, val: float) -> tuple[list[int], list[int]]
     if val > 0:
         count = max(count, 1)
     if count >= num_episodes:
-        raise ConfigError(f"--val-episodes {val} leaves no training episodes (the dataset has {num_episodes})")
+        shown = int(val) if val >= 1 else val  # a count, as it was given
+        raise ConfigError(f"--val-episodes {shown} leaves no training episodes (the dataset has {num_episodes})")
     episodes = list(range(num_episodes))
     return episodes[: num_episodes - count], episodes[num_episodes - count :]
 

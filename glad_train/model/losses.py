@@ -46,16 +46,17 @@ def distill_loss(aligned: torch.Tensor, target: torch.Tensor, kind: str = "mse")
     raise ValueError(f"unknown distill loss {kind!r}")
 
 
-def term(loss: bool) -> Any:
-    """A field of an objective's output: a term reported by its name, ``loss`` if it is one to plot."""
-    return field(metadata={"loss": loss})
+def term(loss: bool, **default: Any) -> Any:
+    """A field of an objective's output: a term reported by its name, ``loss`` if it is one to plot; ``default``
+    (``default=None``): a term an objective may not have, not reported when ``None``."""
+    return field(metadata={"loss": loss}, **default)
 
 
 class ObjectiveTerms:
     """What an objective's output dataclass (its ``term`` fields) gives the trainer."""
 
     def terms(self) -> dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return {f.name: value for f in fields(self) if (value := getattr(self, f.name)) is not None}
 
     @classmethod
     def loss_terms(cls) -> tuple[str, ...]:

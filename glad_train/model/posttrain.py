@@ -73,38 +73,41 @@ class PosttrainOutput(ObjectiveTerms):
     loss: torch.Tensor = term(loss=True)  # action_ce + action_l1 + λ·distill
     action_ce: torch.Tensor = term(loss=True)
     action_l1: torch.Tensor = term(loss=True)
-    distill: torch.Tensor = term(loss=True)
     action_l1_first_step: torch.Tensor = term(loss=False)
     action_accuracy: torch.Tensor = term(loss=False)  # of the four target latent-action tokens, greedy
+    distill: torch.Tensor | None = term(loss=True, default=None)  # None: no alignment (--no-align), no term
 
 
 class PosttrainModel(nn.Module):
     """The (LoRA-wrapped) student, UniVLA's action decoder and the alignment head as one module: what DDP wraps or
-    FSDP shards. ``distill_weight`` 0 is UniVLA's recipe alone (the ablation baseline)."""
+    FSDP shards. ``teacher_dim`` ``None``: no alignment head and no targets, UniVLA's recipe alone (the ablation
+    baseline)."""
 
-    def __init__(self, student: Any, decoder: ActionDecoder, teacher_dim: int, pad_token_id: int,
+    def __init__(self, student: Any, decoder: ActionDecoder, teacher_dim: int | None, pad_token_id: int,
                  distill_weight: float = 1.0, distill_kind: str = "mse") -> None:  # fmt: skip
         super().__init__()
         self.student, self.decoder = student, decoder
         width = decoder.visual_pool.projection.in_features
-        self.align = AlignmentHead(width, width, teacher_dim)
+        self.align = None if teacher_dim is None else AlignmentHead(width, width, teacher_dim)
         self.pad_token_id, self.distill_weight, self.distill_kind = pad_token_id, distill_weight, distill_kind
 
     def forward(self, pixels: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor,
-                labels: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor) -> PosttrainOutput:
+                labels: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor | None = None) -> PosttrainOutput:
         losses = action_losses(self.student, self.decoder, input_ids=input_ids, attention_mask=attention_mask,
                                pixel_values=pixel_values(pixels), labels=labels, actions=actions,
                                pad_token_id=self.pad_token_id)  # fmt: skip
         out = losses.output
         patches = out.hidden_states[-1].shape[1] - input_ids.shape[1]
         image_states = out.hidden_states[-1][:, 1 : 1 + patches]  # the image tokens, as pretraining aligns them
-        distill = distill_loss(self.align(image_states), targets, self.distill_kind)
+        distill = None
+        if self.align is not None:
+            distill = distill_loss(self.align(image_states), targets, self.distill_kind)
         predicted = out.logits[:, patches:-1].argmax(-1)  # input token p >= 1 is predicted at Np + p - 1
         shifted = labels[:, 1:]
         chosen = shifted > self.pad_token_id
         accuracy = (predicted == shifted)[chosen].float().mean()
         return PosttrainOutput(
-            loss=losses.total + self.distill_weight * distill,
+            loss=losses.total if distill is None else losses.total + self.distill_weight * distill,
             action_ce=losses.ce,
             action_l1=losses.l1,
             distill=distill,

@@ -40,7 +40,8 @@ class MetricsLog:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         kept = [r for r in read_metrics(self.path) if r["step"] <= resume_step] if resume_step is not None else []
-        self.path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        if kept or self.path.exists():  # a fresh run's file appears with its first record, not empty before it
+            self.path.write_text("".join(json.dumps(r) + "\n" for r in kept))
         self.writer = None
         if tensorboard:
             # purge_step hides what an interrupted run logged after the checkpoint it is resumed from.

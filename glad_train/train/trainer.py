@@ -65,6 +65,7 @@ class RunResult:
     metrics_path: str | None = None
     curve_path: str | None = None
     samples_per_s: float = 0.0
+    trains_on: dict[str, Any] = field(default_factory=dict)  # the camera, split, actions and targets of the run
     rank: int = 0  # of the process that returns it: under torchrun, every process returns one
 
     @property
@@ -75,7 +76,8 @@ class RunResult:
         """What the command line prints: the final metrics of training and validation, and the files written."""
         return {"steps": self.steps, "train": self.final, "validation": self.validation[-1] if self.validation else {},
                 "samples_per_s": self.samples_per_s, "checkpoint": self.checkpoint, "resumed_from": self.resumed_from,
-                "metrics": self.metrics_path, "loss_curve": self.curve_path}  # fmt: skip
+                "metrics": self.metrics_path, "loss_curve": self.curve_path,
+                "trains_on": self.trains_on}  # fmt: skip
 
 
 @dataclass(kw_only=True)
@@ -89,6 +91,7 @@ class DataParts:
     on_device: Callable[[Batch], Batch]  # a loader's batch as the objective's keyword arguments, on the device
     batch_size_of: Callable[[Batch], int]  # the samples of a loader's batch
     checkpoint_contents: dict[str, Any]  # what a checkpoint carries besides the tensors and the skeleton's state
+    trains_on: dict[str, Any] = field(default_factory=dict)  # what the run trains on, for its start line and result
 
 
 @dataclass
@@ -134,6 +137,7 @@ class Trainer:
     # ── setup ──────────────────────────────────────────────────────────────────────────────────────────────────
     def setup(self) -> None:
         cfg = self.config
+        log.info("%s: starting (store %s, out %s)", self.recipe.title, cfg.cache, cfg.out)
         cfg.check_paths()
         self.env: DistEnv = init_distributed(cfg.device, group=cfg.strategy != "ddp")
         self.result.rank = self.env.rank
@@ -143,6 +147,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         checkpoint = self._load_checkpoint()
         self.data = self.recipe.build_data(cfg, self.env, checkpoint)
+        self.result.trains_on = self.data.trains_on
         placed = self.recipe.build_model(cfg, self.env, self.data, self.checkpoint_path)
         self.model, self.parallel, self.autocast = placed.model, placed.parallel, placed.autocast
         self.exporter = self.recipe.exporter(cfg, self.data, self.model)
@@ -217,6 +222,7 @@ class Trainer:
         if self.state.step >= last:
             # Nothing left: no evaluation, no export (the 7B would gather 30 GB onto rank 0 for nothing).
             log.info("nothing to do: the run is at step %d of %d", self.state.step, cfg.steps)
+            self.result.checkpoint = str(self.checkpoint_path)  # the finished run's, which this rerun resumed
             return self.result
         if env.is_main:
             self.metrics = MetricsLog(Path(cfg.out) / METRICS_FILE, self.state.step if self.checkpoint_path else None,
@@ -260,7 +266,7 @@ class Trainer:
                 self.result.history.append(record)
                 if self.metrics:
                     self.metrics.write(record)
-                bar.set_postfix({name: f"{terms[name]:.4f}" for name in self.recipe.loss_terms})
+                bar.set_postfix({name: f"{terms[name]:.4f}" for name in self.recipe.loss_terms if name in terms})
                 if env.is_main and not show and (self.state.step % print_every == 0 or self.state.step == last):
                     log.info("step %d/%d  %s  %.1f samples/s", self.state.step, cfg.steps, _terms_text(terms),
                              record["samples_per_s"])
@@ -349,10 +355,10 @@ class Trainer:
         if self.metrics is not None:
             self.metrics.close()
         env = getattr(self, "env", None)
-        if env is not None and env.is_main and self.result.history:
-            metrics_path = Path(self.config.out) / METRICS_FILE
+        metrics_path = Path(self.config.out) / METRICS_FILE
+        if env is not None and env.is_main and (self.result.history or metrics_path.is_file()):
             self.result.metrics_path = str(metrics_path)
-            if self.config.plot:
+            if self.config.plot and self.result.history:
                 curve = plot_loss_curve(read_metrics(metrics_path), Path(self.config.out) / CURVE_FILE,
                                         self.recipe.loss_terms, title=self.recipe.title)  # fmt: skip
                 self.result.curve_path = None if curve is None else str(curve)

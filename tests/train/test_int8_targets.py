@@ -21,7 +21,8 @@ def int8_store(train_store, tmp_path_factory):
 def test_training_on_int8_targets_gives_the_float16_runs_losses(train_store, int8_store, tmp_path):
     runs = {}
     for name, store in (("float16", train_store), ("int8", int8_store)):
-        pretrain(tiny_config(store, tmp_path / name, steps=3))
+        result = pretrain(tiny_config(store, tmp_path / name, steps=3))
+        assert result.trains_on["targets"]["encoding"] == name  # the run says what its targets are
         runs[name] = [(r["loss"], r["distill"]) for r in read_metrics(tmp_path / name / "metrics.jsonl") if "loss" in r]
     assert len(runs["int8"]) == 3
     for (loss16, distill16), (loss8, distill8) in zip(runs["float16"], runs["int8"]):

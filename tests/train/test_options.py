@@ -50,3 +50,22 @@ def test_bad_paths_are_refused_before_torch_is_imported(tmp_path):
     assert lines[2] == f"2 Error: --tokenizer {tmp_path / 'empty'} holds no tokenizer.json or tokenizer.model: not a " \
                        "tokenizer folder"
     assert lines[3] == "False"
+
+
+def test_posttrain_help_lists_only_options_post_training_accepts():
+    from glad_train.cli import main
+
+    shown = CliRunner().invoke(main, ["posttrain", "--help"]).output
+    for refused in ("--align-layer", "--fusion", "--freeze-vision", "--actions "):
+        assert refused not in shown
+    assert "--no-align" in shown and "continuous actions the" in " ".join(shown.split())
+    assert "--align-layer" in CliRunner().invoke(main, ["pretrain", "--help"]).output
+
+
+def test_pretrain_help_names_no_column_a_published_dataset_lacks():
+    from glad_train.cli import main
+
+    assert "latent_action " not in CliRunner().invoke(main, ["pretrain", "--help"]).output
+    from pathlib import Path
+
+    assert "--action-column latent_action" not in (Path(__file__).parents[2] / "docs" / "training.md").read_text()

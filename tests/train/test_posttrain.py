@@ -166,11 +166,35 @@ def test_pretraining_options_post_training_cannot_honour_are_refused(option, mes
         PosttrainConfig(cache="store.zarr", **option)
 
 
-def test_without_alignment_the_distillation_term_trains_nothing(libero_like, tmp_path):
+def test_without_alignment_the_distillation_term_trains_nothing(libero_like, tmp_path, monkeypatch, caplog):
+    from glad_train.data import TargetReader
+
+    def never(self, batch):
+        raise AssertionError("--no-align read the store's targets")
+
+    monkeypatch.setattr(TargetReader, "__call__", never)
     _, store = libero_like
-    result = posttrain(config(store, tmp_path, steps=1, no_align=True))
+    with caplog.at_level("INFO", logger="glad_train"):
+        result = posttrain(config(store, tmp_path, steps=1, no_align=True))
     record = result.history[-1]
     assert record["loss"] == pytest.approx(record["action_ce"] + record["action_l1"])
+    assert "distill" not in record
+    assert result.trains_on["alignment"] is False
+    assert "alignment off (--no-align): targets not read" in caplog.text
+    exported = Path(result.checkpoint)
+    assert (exported / "action_decoder.pt").is_file() and not (exported / "alignment_head.pt").exists()
+
+
+def test_post_training_says_what_it_trains_on(libero_like, tmp_path, caplog):
+    _, store = libero_like
+    with caplog.at_level("INFO", logger="glad_train"):
+        result = posttrain(config(store, tmp_path, steps=1))
+    trains_on = result.trains_on
+    assert trains_on["alignment"] is True
+    assert trains_on["actions"] | {"teacher": None} == {"kind": "latent codes", "array": "latent_actions",
+                                                       "teacher": None, "window": WINDOW, "chunks": "action"}
+    assert result.to_dict()["trains_on"] == trains_on
+    assert "alignment on" in caplog.text and f"window {WINDOW}), chunks of column 'action'" in caplog.text
 
 
 @pytest.mark.parametrize("case", ["no codes", "another window", "too few frames"])

@@ -4,6 +4,7 @@ exactly and start new runs, latent actions train, the CLI works and reports erro
 from __future__ import annotations
 
 import json
+import time
 
 import pytest
 import torch
@@ -141,9 +142,10 @@ def test_cli_pretrain_prints_losses_and_where_it_wrote(train_store, tmp_path):
 def test_cli_refuses_a_mismatched_store_in_one_line(train_store, other_dataset, tmp_path):
     result = CliRunner().invoke(main, ["pretrain", "--cache", str(train_store), "--root", str(other_dataset),
                                        "--out", str(tmp_path)])
-    assert result.exit_code == 1
-    assert result.output.startswith("Error: store ") and "fingerprint" in result.output
-    assert len(result.output.strip().splitlines()) == 1
+    errors = [line for line in result.output.splitlines() if line.startswith("Error:")]  # besides the stage lines
+    assert result.exit_code == 1 and len(errors) == 1
+    assert errors[0].startswith("Error: store ") and "fingerprint" in errors[0]
+    assert not [line for line in result.output.splitlines() if "Traceback" in line]
 
 
 def test_cli_refuses_a_grid_the_student_cannot_see(index_store, tmp_path):
@@ -175,3 +177,39 @@ def test_config_checks_values():
     assert PretrainConfig(cache="x", actions="bins").action_mode(store_has_codes=True) == "bins"
     assert PretrainConfig(cache="x", optim_preset="paper").optim.lr == 5e-7
     assert PretrainConfig(cache="x", lr=3e-4).optim.lr == 3e-4
+
+
+def test_training_says_what_it_trains_on_and_which_camera_of_several(train_store, tmp_path, caplog):
+    started = time.time()
+    with caplog.at_level("INFO", logger="glad_train"):
+        result = pretrain(tiny_config(train_store, tmp_path / "a", steps=1, batch_size=2, val_episodes=1))
+    stages = [r for r in caplog.records if r.name == "glad_train"]
+    assert stages[0].created - started < 1.0  # no long silence: the first stage is logged at once
+    messages = [r.getMessage() for r in stages]
+    for stage in ("pretrain: starting", "store: opening", "dataset: ", "model: the tiny student"):
+        assert any(m.startswith(stage) for m in messages), stage
+    assert "holds cameras observation.images.top, observation.images.wrist: training on 'observation.images.top', " \
+           "the first (choose with --camera)" in caplog.text
+    trains_on = result.trains_on
+    assert trains_on["camera"] == "observation.images.top"
+    assert trains_on["cameras"] == ["observation.images.top", "observation.images.wrist"]
+    assert trains_on["train"] == {"episodes": 3, "samples": 15} and trains_on["validation"] == {"episodes": 1,
+                                                                                                "samples": 4}
+    assert trains_on["actions"] == {"kind": "bins", "bins": 256, "column": "action"}
+    assert trains_on["targets"] | {"layer": None} == {"array": "features", "teacher": "vggt-tiny", "layer": None,
+                                                      "encoding": "float16"}
+    assert "alignment" not in trains_on  # pretraining always aligns
+    start_line = next(m for m in messages if m.startswith("training on camera"))
+    assert "3 episodes, 15 samples; validation 1 episodes, 4 samples" in start_line
+    assert "OpenVLA's 256 bins of dataset column 'action'" in start_line and "float16" in start_line
+    caplog.clear()
+    with caplog.at_level("INFO", logger="glad_train"):
+        chosen = pretrain(tiny_config(train_store, tmp_path / "b", steps=1, batch_size=2,
+                                      camera="observation.images.wrist"))
+    assert chosen.trains_on["camera"] == "observation.images.wrist" and "choose with --camera" not in caplog.text
+
+
+def test_a_float_column_read_as_latent_codes_says_to_bin_it(train_store, tmp_path):
+    with pytest.raises(ConfigError, match=r"--action-column 'action' .* holds float values, not latent codes .*: "
+                       r"continuous actions: add --actions bins$"):
+        pretrain(tiny_config(train_store, tmp_path, steps=1, batch_size=2, action_column="action"))

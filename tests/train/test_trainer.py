@@ -35,8 +35,9 @@ def test_a_resumed_run_with_nothing_left_stops_before_evaluating_and_exporting(t
     monkeypatch.setattr(Trainer, "evaluate", lambda self: pytest.fail("evaluated with nothing to do"))
     monkeypatch.setattr(Trainer, "save", lambda self, export=False: pytest.fail("saved with nothing to do"))
     again = pretrain(tiny_config(train_store, tmp_path, steps=2, val_episodes=1, resume="latest"))
-    assert (again.steps, again.history, again.checkpoint) == (2, [], None)
-    assert again.resumed_from == done.checkpoint
+    assert (again.steps, again.history) == (2, [])
+    assert again.resumed_from == again.checkpoint == done.checkpoint  # the finished run's, not null
+    assert again.to_dict()["metrics"] == str(tmp_path / "metrics.jsonl")
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == files
 
 
@@ -74,6 +75,26 @@ def test_a_failed_start_leaves_the_out_folder_usable(train_store, tmp_path):
         pretrain(tiny_config(train_store, tmp_path, steps=1, report_to="tensorboard", tokenizer=str(tmp_path / "no")))
     assert not (tmp_path / "metrics.jsonl").exists()
     assert pretrain(tiny_config(train_store, tmp_path, steps=1)).steps == 1  # not refused as "not empty"
+
+
+def test_a_run_failing_at_its_first_step_leaves_no_empty_metrics_file(train_store, tmp_path, monkeypatch):
+    def fails(self, **batch):
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(GladModel, "forward", fails)
+    with pytest.raises(RuntimeError, match="out of memory"):
+        pretrain(tiny_config(train_store, tmp_path, steps=1))
+    assert not (tmp_path / "metrics.jsonl").exists()
+
+
+def test_val_episodes_are_checked_before_the_samples_are_read_and_shown_as_a_count(train_store, tmp_path,
+                                                                                  monkeypatch):  # fmt: skip
+    import importlib
+
+    recipe = importlib.import_module("glad_train.train.recipes.pretrain")  # the package re-exports a function so named
+    monkeypatch.setattr(recipe, "load_tokenizer", lambda *a: pytest.fail("read on with a bad --val-episodes"))
+    with pytest.raises(ConfigError, match=r"^--val-episodes 4 leaves no training episodes \(the dataset has 4\)$"):
+        pretrain(tiny_config(train_store, tmp_path, steps=1, val_episodes=4))
 
 
 def test_out_naming_a_file_is_refused_in_one_line(train_store, tmp_path):

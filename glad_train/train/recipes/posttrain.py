@@ -101,7 +101,6 @@ def _chunk_samples(cfg: PosttrainConfig, paired: PairedData, tokenizer: UniVLATo
     source = StoreCodes(paired.cache, paired.camera, cfg.verify_checksums)
     chunks = PosttrainSamples(statistics.normalise(actions).astype(np.float32), starts.astype(np.int64), source,
                               cfg.window, cfg.seed)  # fmt: skip
-    log.info("actions: %r chunks of %d, the codes of store %s (window %d)", column, cfg.window, cfg.cache, window)
 
     def frames(info: DatasetInfo, episodes: list[int]) -> np.ndarray:
         found = chunk_frames(info, episodes, cfg.window)
@@ -114,8 +113,12 @@ def _chunk_samples(cfg: PosttrainConfig, paired: PairedData, tokenizer: UniVLATo
         actions=LatentActions(source, tokenizer.act_ids), action_mode="latent", codes=codes, frames=frames,
         item_extras={"posttrain": chunks},
         drawn_per_epoch=True,  # the history prompt, drawn from (seed, epoch, frame)
-        batch_keys=("pixels", "input_ids", "attention_mask", "labels", "actions", "targets"),
+        batch_keys=("pixels", "input_ids", "attention_mask", "labels", "actions")
+        + (() if cfg.no_align else ("targets",)),  # --no-align: the objective reads no targets
         checkpoint_contents={"action_statistics": asdict(statistics), "dataset_name": dataset_name},
+        actions_from={"kind": "latent codes", "array": LATENT_ACTIONS, "teacher": codes.provenance.teacher.name,
+                      "window": window, "chunks": column},
+        aligned=not cfg.no_align,
         statistics=statistics, dataset_name=dataset_name,
     )  # fmt: skip
 
@@ -137,8 +140,8 @@ def _build_model(cfg: PosttrainConfig, env: DistEnv, data: PretrainData, checkpo
                                   f"{width}")  # fmt: skip
         else:
             decoder = ActionDecoder(width, cfg.decoder_width, cfg.window, ACTION_DIM)
-        weight = 0.0 if cfg.no_align else cfg.distill_weight
-        return PosttrainModel(student, decoder, data.paired.feature_dim, data.tokenizer.pad_id, weight,
+        teacher_dim = None if cfg.no_align else data.paired.feature_dim  # --no-align: no alignment head
+        return PosttrainModel(student, decoder, teacher_dim, data.tokenizer.pad_id, cfg.distill_weight,
                               cfg.distill_loss)  # fmt: skip
 
     return build_student_objective(cfg, env, checkpoint_path, data.tokenizer, objective)
@@ -158,7 +161,8 @@ def _exporter(cfg: PosttrainConfig, data: PretrainData, model: nn.Module) -> Exp
         lora.save_pretrained(folder / ADAPTER_DIR)
         save_file({k: v.contiguous() for k, v in adapter.items()}, folder / ADAPTER_DIR / "adapter_model.safetensors")
         torch.save(part("decoder."), folder / DECODER_FILE)
-        torch.save(part("align."), folder / ALIGNMENT_FILE)
+        if not cfg.no_align:  # without alignment there is no head, trained or not
+            torch.save(part("align."), folder / ALIGNMENT_FILE)
         statistics = samples.statistics.to_univla(samples.dataset_name)
         (folder / STATISTICS_FILE).write_text(json.dumps(statistics, indent=2) + "\n")
         if cfg.init_from is not None:

@@ -47,6 +47,7 @@ from glad_train.data import (
     split_episodes,
     teacher_crop,
 )
+from glad_train.data.tokens import NUM_BINS
 from glad_train.errors import ConfigError, DataMismatchError
 from glad_train.model import PATCH_GRID, GladModel, GladOutput, UniVLA, make_student, rebuild_buffers
 from glad_train.train.checkpoint import Exporter, check_init_from, check_resumable, export_student
@@ -75,6 +76,8 @@ class Samples:
     drawn_per_epoch: bool = False  # whether items draw something anew each epoch besides the augmentation
     batch_keys: tuple[str, ...] = BATCH_KEYS  # the objective's arguments
     checkpoint_contents: dict[str, Any] = field(default_factory=dict)  # what else a checkpoint carries
+    actions_from: dict[str, Any] = field(default_factory=dict)  # where the action tokens come from (the start line)
+    aligned: bool | None = None  # a recipe whose alignment may be off: whether it is on (off: no targets read)
 
 
 SamplesOf = Callable[[RunConfig, PairedData, UniVLATokenizer, "dict[str, Any] | None"], Samples]
@@ -95,42 +98,66 @@ def pretrain_samples(cfg: RunConfig, paired: PairedData, tokenizer: UniVLATokeni
                      checkpoint: dict[str, Any] | None) -> Samples:  # fmt: skip
     """Every frame a sample; its action tokens latent codes (of the store or a column) or OpenVLA's bins."""
     mode = cfg.action_mode(store_has_codes=LATENT_ACTIONS in paired.store.arrays)
-    actions, codes = _actions(cfg, mode, paired, tokenizer, checkpoint)
-    return Samples(actions=actions, action_mode=mode, codes=codes, frames=frames_of)
+    actions, codes, actions_from = _actions(cfg, mode, paired, tokenizer, checkpoint)
+    return Samples(actions=actions, action_mode=mode, codes=codes, frames=frames_of, actions_from=actions_from)
 
 
 def _actions(cfg: RunConfig, mode: str, paired: PairedData, tokenizer: UniVLATokenizer,
-             checkpoint: dict[str, Any] | None) -> tuple[ActionTokens, FeatureStore | None]:  # fmt: skip
-    """The action tokens, and the store's latent actions where the codes come from there."""
+             checkpoint: dict[str, Any] | None) -> tuple[ActionTokens, FeatureStore | None, dict[str, Any]]:
+    """The action tokens, the store's latent actions where the codes come from there, and where they come from."""
     if mode == "latent":
         if cfg.action_column is not None:
-            log.info("actions: latent, four codes per frame from dataset column %r", cfg.action_column)
-            return LatentActions(ColumnCodes(cfg.action_column), tokenizer.act_ids), None
+            column_codes = ColumnCodes(cfg.action_column)
+            column_codes.check(paired.root)
+            return (LatentActions(column_codes, tokenizer.act_ids), None,
+                    {"kind": "latent codes", "column": cfg.action_column})  # fmt: skip
         codes = open_latent_actions(paired, cfg.verify_checksums)
         teacher = codes.provenance.teacher
-        log.info("actions: latent, the codes of store %s (%s, window %d)", cfg.cache, teacher.name,
-                 teacher.params["window"])
         if not teacher.real_teacher:
             log.warning("the latent actions of store %s were made with random weights: not a real latent action "
                         "model (demos only)", cfg.cache)
         source = StoreCodes(paired.cache, paired.camera, cfg.verify_checksums)
-        return LatentActions(source, tokenizer.act_ids), codes
+        return (LatentActions(source, tokenizer.act_ids), codes,
+                {"kind": "latent codes", "array": LATENT_ACTIONS, "teacher": teacher.name,
+                 "window": teacher.params["window"]})  # fmt: skip
     column = cfg.action_column or "action"
-    log.info("actions: OpenVLA's 256 bins of dataset column %r%s", column,
-             "" if cfg.actions else " (the store holds no latent actions)")
     # A resumed run keeps its bins even if the dataset's statistics moved since (the dataset grew).
     low, high = checkpoint["action_bounds"] if checkpoint is not None else action_bounds(paired.root, column)
-    return BinnedActions(column, tokenizer.bins_start, tuple(low), tuple(high)), None
+    return (BinnedActions(column, tokenizer.bins_start, tuple(low), tuple(high)), None,
+            {"kind": "bins", "bins": NUM_BINS, "column": column})  # fmt: skip
+
+
+def _trains_on_text(trains_on: dict[str, Any]) -> str:
+    """The start line: what a run trains on, in words."""
+    actions, targets = trains_on["actions"], trains_on["targets"]
+    if actions["kind"] == "bins":
+        action_text = f"OpenVLA's {actions['bins']} bins of dataset column {actions['column']!r}"
+    elif "column" in actions:
+        action_text = f"latent codes of dataset column {actions['column']!r}"
+    else:
+        action_text = f"latent codes of array {actions['array']} ({actions['teacher']}, window {actions['window']})"
+    if "chunks" in actions:
+        action_text += f", chunks of column {actions['chunks']!r}"
+    text = (f"training on camera {trains_on['camera']!r} (of {', '.join(trains_on['cameras'])}): "
+            f"{trains_on['train']['episodes']} episodes, {trains_on['train']['samples']} samples; validation "
+            f"{trains_on['validation']['episodes']} episodes, {trains_on['validation']['samples']} samples; "
+            f"actions: {action_text}; targets: the {targets['array']} array of store {trains_on['store']} (teacher "
+            f"{targets['teacher']}, layer {targets['layer']}, {targets['encoding']})")  # fmt: skip
+    if "alignment" in trains_on:
+        text += f"; alignment {'on' if trains_on['alignment'] else 'off (--no-align): targets not read'}"
+    return text
 
 
 def build_data(cfg: RunConfig, env: DistEnv, checkpoint: dict[str, Any] | None,
                samples_of: SamplesOf = pretrain_samples) -> PretrainData:  # fmt: skip
     """The store's targets beside the dataset's frames, split, sampled and loaded; ``samples_of`` says what the
     samples are."""
+    log.info("store: opening %s and checking it against its dataset", cfg.cache)
     paired = open_paired(cfg.cache, cfg.root, cfg.camera, cfg.verify_checksums, cfg.target_array)
-    teacher = paired.store.provenance.teacher
-    log.info("targets: the %s array of store %s (teacher %s, layer %s, grid %s)", cfg.target_array, cfg.cache,
-             teacher.name, teacher.params.get("layer"), teacher.params.get("grid"))  # fmt: skip
+    cameras = paired.store.cameras
+    if cfg.camera is None and len(cameras) > 1:
+        log.warning("store %s holds cameras %s: training on %r, the first (choose with --camera)", cfg.cache,
+                    ", ".join(cameras), paired.camera)  # fmt: skip
     if paired.grid != PATCH_GRID:
         rows, cols = PATCH_GRID
         raise DataMismatchError(
@@ -138,6 +165,8 @@ def build_data(cfg: RunConfig, env: DistEnv, checkpoint: dict[str, Any] | None,
             f"patches); the UniVLA student sees {rows}x{cols} patches ({rows * cols} image tokens): extract with "
             f"--grid {rows}x{cols}"
         )
+    train_val = split_episodes(len(paired.info.episodes), cfg.val_episodes)  # checked before the samples are read
+    log.info("dataset: the samples of %s, camera %r", paired.root, paired.camera)
     tokenizer = load_tokenizer(cfg.tokenizer)
     samples = samples_of(cfg, paired, tokenizer, checkpoint)
     codes = samples.codes
@@ -148,7 +177,7 @@ def build_data(cfg: RunConfig, env: DistEnv, checkpoint: dict[str, Any] | None,
         paired = replace(paired, quarantined=paired.quarantined | left_out)
     view = StudentView(teacher_crop(*paired.frame_shape, paired.preprocessing))
     spec = PairedSpec(paired.root, paired.cache, paired.camera, view, cfg.verify_checksums, cfg.target_array)
-    train_eps, val_eps = map(paired.usable, split_episodes(len(paired.info.episodes), cfg.val_episodes))
+    train_eps, val_eps = map(paired.usable, train_val)
     if paired.quarantined:
         log.warning("leaving out quarantined episodes %s (no targets or latent actions for %s)",
                     sorted(paired.quarantined), paired.camera)
@@ -176,11 +205,24 @@ def build_data(cfg: RunConfig, env: DistEnv, checkpoint: dict[str, Any] | None,
              "train_frames": len(train_frames), "val_frames": len(val_frames)}  # fmt: skip
     if checkpoint is not None:
         check_resumable(checkpoint, cfg, env.world_size, tokenizer.fingerprint, split, inputs, samples.action_mode)
+    teacher = paired.store.provenance.teacher
+    trains_on = {"store": cfg.cache, "camera": paired.camera, "cameras": list(cameras),
+                 "train": {"episodes": len(train_eps), "samples": len(train_frames)},
+                 "validation": {"episodes": len(val_eps), "samples": len(val_frames)},
+                 "actions": samples.actions_from,
+                 "targets": {"array": cfg.target_array, "teacher": teacher.name, "layer": teacher.params.get("layer"),
+                             "encoding": paired.store.layout.stored_dtype}}  # fmt: skip
+    if samples.aligned is not None:
+        trains_on["alignment"] = samples.aligned
+    if env.is_main:
+        log.info("%s", _trains_on_text(trains_on))
     bounds = (samples.actions.low, samples.actions.high) if isinstance(samples.actions, BinnedActions) else None
     contents = {"tokenizer": tokenizer.fingerprint, "action_bounds": bounds, "split": split, "inputs": inputs,
                 "action_mode": samples.action_mode} | samples.checkpoint_contents  # fmt: skip
 
     def on_device(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        if samples.aligned is False:
+            return {k: batch[k].to(env.device, non_blocking=True) for k in samples.batch_keys}
         batch = read_targets(batch)
         moved = {k: batch[k].to(env.device, non_blocking=True) for k in samples.batch_keys}
         moved["targets"] = read_targets.decode(moved["targets"])
@@ -190,6 +232,7 @@ def build_data(cfg: RunConfig, env: DistEnv, checkpoint: dict[str, Any] | None,
 
     return PretrainData(sampler=sampler, loader=loader, val_loader=val_loader, on_device=on_device,
                         batch_size_of=lambda batch: batch["pixels"].shape[0], checkpoint_contents=contents,
+                        trains_on=trains_on,
                         paired=paired, tokenizer=tokenizer, samples=samples, train_data=train_data,
                         read_targets=read_targets)  # fmt: skip
 
@@ -205,6 +248,8 @@ def build_student_objective(cfg: RunConfig, env: DistEnv, checkpoint_path: Path 
     resuming = checkpoint_path is not None
     if cfg.init_from is not None and not resuming:
         check_init_from(cfg.init_from, env)
+    log.info("model: the %s student%s", cfg.preset, f" from {checkpoint_path}" if resuming else
+             f" from {cfg.init_from}" if cfg.init_from else ", randomly initialised")  # fmt: skip
     # A resumed run's tensors are in its checkpoint's sharded training state: only the layout is built here (on
     # the meta device, from the checkpoint's config.json), sharded, then filled by load_training_state.
     student = make_student(cfg.preset, checkpoint_path or cfg.init_from, tokenizer.size, tokenizer.pad_id,
