@@ -162,3 +162,31 @@ def test_a_failed_checkpoint_save_is_one_line_naming_the_file_and_leaves_nothing
                        r"failed \((rank 0: OSError: \[Errno 28\] )?No space left on device\); nothing of it was kept$"):
         pretrain(tiny_config(train_store, out, steps=1, batch_size=2))
     assert list((out / "checkpoints").iterdir()) == []
+
+
+def test_a_save_past_the_file_size_limit_is_one_line_and_leaves_nothing(train_store, tmp_path):
+    """A real failed write (``ulimit -f``, as a full disk fails it), in a process of its own."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    # The limit from the save on: reading the dataset writes caches of its own.
+    script = ("import resource, sys\n"
+              "import glad_train.train.trainer as trainer\n"
+              "real = trainer.save_checkpoint\n"
+              "def limited(*args, **kwargs):\n"
+              "    resource.setrlimit(resource.RLIMIT_FSIZE, (65536, resource.RLIM_INFINITY))\n"
+              "    return real(*args, **kwargs)\n"
+              "trainer.save_checkpoint = limited\n"
+              "from glad_train.cli import main\n"
+              "sys.argv = ['glad-train'] + sys.argv[1:]\n"
+              "main()\n")
+    run = subprocess.run([sys.executable, "-c", script, "--log-format", "text", "pretrain", "--cache",
+                          str(train_store), "--out", str(out), "--steps", "1", "--batch-size", "2", "--no-progress",
+                          "--no-plot"], capture_output=True, text=True, env=os.environ | {"PYTHONPATH": os.getcwd()},
+                         timeout=600)  # fmt: skip
+    errors = [line for line in run.stderr.splitlines() if line.startswith("Error:")]
+    assert run.returncode != 0 and "Traceback" not in run.stderr, run.stderr[-3000:]
+    assert len(errors) == 1 and "Error: cannot write checkpoint " in errors[0] and "failed (" in errors[0], errors
+    assert not [p for p in (out / "checkpoints").iterdir()]  # nothing half-written, under any name
