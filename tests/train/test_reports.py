@@ -75,10 +75,13 @@ def test_cli_logs_json_lines_in_featcaches_format(train_store, tmp_path, restore
     assert printed["steps"] == 2 and printed["train"]["step"] == 2 and {"loss", "distill"} <= printed["train"].keys()
     ours = [json.loads(line) for line in result.stderr.splitlines() if '"logger": "glad_train"' in line]
     assert [(r["level"], r["message"].split()[0]) for r in ours] == [
+        ("INFO", "pretrain:"), ("INFO", "store:"),  # the start-up stages, as they begin
         ("WARNING", "the"),  # the store's features are of a random-weight teacher
-        ("INFO", "targets:"), ("INFO", "actions:"), ("INFO", "step"), ("INFO", "step"), ("INFO", "step"),
+        ("WARNING", "store"),  # of its two cameras, the run took the first
+        ("INFO", "dataset:"), ("INFO", "training"),  # what it trains on
+        ("INFO", "model:"), ("INFO", "step"), ("INFO", "step"), ("INFO", "step"),
         ("WARNING", "loss_curve.png")]
-    assert "made with random weights" in ours[0]["message"] and "teacher vggt-tiny" in ours[1]["message"]
-    assert "bins" in ours[2]["message"]
-    assert ours[5]["message"].startswith("step 2: loss ")
+    assert "made with random weights" in ours[2]["message"] and "teacher vggt-tiny" in ours[5]["message"]
+    assert "bins" in ours[5]["message"]
+    assert ours[9]["message"].startswith("step 2: loss ")
     assert "WARNING:glad_train" not in result.stderr
