@@ -124,8 +124,8 @@ def open_paired(cache: str, root: str | None = None, camera: str | None = None,
             "recompute the store with `featcache run SPEC --rebuild` (or `featcache extract --overwrite`)"
         )
     if not store.provenance.teacher.real_teacher:
-        log.warning("the features of store %s were made with random weights (--random-init): not a real teacher "
-                    "(demos only)", cache)
+        log.warning("the %s array of store %s (teacher %s) was made with random weights (--random-init): not a real "
+                    "teacher (demos only)", store.layout.array, cache, store.provenance.teacher.name)  # fmt: skip
     grid = tuple(store.provenance.teacher.params["grid"])
     if grid[0] * grid[1] != store.layout.num_patches:
         raise DataMismatchError(

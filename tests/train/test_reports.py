@@ -82,6 +82,7 @@ def test_cli_logs_json_lines_in_featcaches_format(train_store, tmp_path, restore
         ("INFO", "model:"), ("INFO", "step"), ("INFO", "step"), ("INFO", "step"),
         ("WARNING", "loss_curve.png")]
     assert "made with random weights" in ours[2]["message"] and "teacher vggt-tiny" in ours[5]["message"]
+    assert ours[2]["message"].startswith("the features array of store ")  # which array it means
     assert "bins" in ours[5]["message"]
     assert ours[9]["message"].startswith("step 2: loss ")
     assert "WARNING:glad_train" not in result.stderr
