@@ -33,13 +33,14 @@ def recorded_rows_sample(store: FeatureStore, camera: str, count: int) -> dict[i
     done = sorted(store.done_shards(camera, refresh=True))
     chosen = sorted({done[i] for i in np.linspace(0, len(done) - 1, min(count, len(done))).round().astype(int)})
     rows = {}
+    encoding, state = store.layout.encoding, store.book.encoding_state(camera)
     for shard in chosen if done else ():
         record, stored = store.recorded_rows(camera, shard)
-        encoding = store.layout.encoding
         finite = np.flatnonzero(~encoding.invalid_rows(stored))
-        values = encoding.decode(stored, store.book.encoding_state(camera))
-        for offset in finite[np.linspace(0, len(finite) - 1, min(len(finite), -(-count // len(chosen)))).astype(int)]:
-            rows[record.start + int(offset)] = values[offset]
+        picked = finite[np.linspace(0, len(finite) - 1, min(len(finite), -(-count // len(chosen)))).astype(int)]
+        # Only the rows picked are decoded (an int8 shard's decode is a rotation per row).
+        for offset, values in zip(picked, encoding.decode(stored[picked], state), strict=True):
+            rows[record.start + int(offset)] = values
     return rows
 
 

@@ -78,9 +78,15 @@ def _weights(in_size: int, out_size: int, name: str) -> np.ndarray:
     return matrix
 
 
+@functools.cache
+def _device_weights(in_size: int, out_size: int, name: str, device: torch.device) -> torch.Tensor:
+    """``_weights`` on ``device``, copied there once rather than with every batch."""
+    return torch.from_numpy(_weights(in_size, out_size, name)).to(device)
+
+
 def _pass(pixels: torch.Tensor, out_size: int, name: str) -> torch.Tensor:
     """One pass along the last axis of float64 ``pixels``: Pillow's integer sums, rounding and clamping."""
-    weights = torch.from_numpy(_weights(pixels.shape[-1], out_size, name)).to(pixels.device)
+    weights = _device_weights(pixels.shape[-1], out_size, name, pixels.device)
     sums = pixels @ weights + (1 << (_PRECISION_BITS - 1))
     return torch.floor(sums * (1.0 / (1 << _PRECISION_BITS))).clamp_(0, 255)
 
